@@ -1,0 +1,43 @@
+# fusionloc: every target sets itself up (virtual environment, system library, packages).
+PYTHON ?= python3
+VENV ?= .venv
+TORCH ?= torch==2.13.0
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+DEMO_OUT ?= demo-out
+
+.PHONY: setup demo test bench lint clean
+
+setup: $(STAMP)
+
+# open3d-cpu needs the system library libusb-1.0.
+$(STAMP): pyproject.toml
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  if [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null; then \
+	    echo "installing libusb-1.0-0 (needed by open3d)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; \
+	  else \
+	    echo "error: open3d needs the system library libusb-1.0; install it (Debian/Ubuntu: sudo apt-get install libusb-1.0-0) and rerun" >&2; exit 1; \
+	  fi; \
+	fi
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q "$(TORCH)"
+	$(BIN)/python -m pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/python -m fusionloc.tools.demo --out $(DEMO_OUT)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/python -m fusionloc.bench.run --json bench-results.json
+
+lint: $(STAMP)
+	$(BIN)/ruff check fusionloc calib dataset reloc tools bench tests
+	$(BIN)/mypy fusionloc calib dataset reloc
+
+clean:
+	rm -rf $(VENV) $(DEMO_OUT) bench-results.json .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,129 @@
+"""The dataset layout written by ``build-dataset`` and read by training and evaluation.
+
+::
+
+    OUT/dataset.yaml                 everything needed to reproduce the dataset
+    OUT/dataset_<split>.txt          PoseNet / Cambridge manifest (3 header lines, then
+                                     ``<split>/rgb/<n>.png X Y Z W P Q R``, quaternion w first)
+    OUT/<split>/rgb/<n>.png          camera image
+    OUT/<split>/range/<n>.png        uint16 range in millimetres, 0 = no return (same name)
+    OUT/<split>/poses.tum            camera optical frame in the world, header stamps
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+
+from fusionloc.atomic import write_text_atomic
+from fusionloc.calib.transforms import poses_from_tq, quat_wxyz_from_xyzw, quat_xyzw_from_wxyz, tq_from_poses
+from fusionloc.errors import DatasetError
+
+MANIFEST_HEADER = (
+    "fusionloc dataset, PoseNet (Cambridge Landmarks) format\n"
+    "ImageFile, Camera Position [X Y Z], Camera Orientation [W P Q R]\n"
+    "\n"
+)
+RANGE_MM_PER_UNIT = 1.0  # uint16 PNG stores millimetres
+
+
+def manifest_path(root: str | os.PathLike[str], split: str) -> Path:
+    return Path(root) / f"dataset_{split}.txt"
+
+
+def rgb_relpath(split: str, name: str) -> str:
+    return f"{split}/rgb/{name}"
+
+
+def range_relpath_for(rgb_relpath: str) -> str:
+    """``<split>/rgb/<n>.png`` -> ``<split>/range/<n>.png``."""
+    parts = rgb_relpath.split("/")
+    if len(parts) < 3 or parts[-2] != "rgb":
+        raise DatasetError(f"manifest path {rgb_relpath!r}: expected '<split>/rgb/<file>'")
+    return "/".join([*parts[:-2], "range", parts[-1]])
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """One split's manifest: image paths relative to the dataset root and camera poses in the world."""
+
+    rgb_paths: list[str]
+    T_world_cam: NDArray[np.float64]  # (N,4,4)
+
+    def __len__(self) -> int:
+        return len(self.rgb_paths)
+
+    @property
+    def range_paths(self) -> list[str]:
+        return [range_relpath_for(p) for p in self.rgb_paths]
+
+
+def format_manifest(rgb_paths: list[str], T_world_cam: NDArray[np.float64]) -> str:
+    t, q_xyzw = tq_from_poses(T_world_cam)
+    q_wxyz = quat_wxyz_from_xyzw(q_xyzw)
+    lines = [
+        f"{p} {x[0]:.6f} {x[1]:.6f} {x[2]:.6f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n"
+        for p, x, q in zip(rgb_paths, t, q_wxyz, strict=True)
+    ]
+    return MANIFEST_HEADER + "".join(lines)
+
+
+def write_manifest(root: str | os.PathLike[str], split: str, rgb_paths: list[str],
+                   T_world_cam: NDArray[np.float64]) -> Path:
+    path = manifest_path(root, split)
+    write_text_atomic(path, format_manifest(rgb_paths, T_world_cam))
+    return path
+
+
+def read_manifest(root: str | os.PathLike[str], split: str) -> Manifest:
+    """Parse ``dataset_<split>.txt``; every error names the file and line."""
+    path = manifest_path(root, split)
+    if not path.is_file():
+        present = sorted(p.name for p in Path(root).glob("dataset_*.txt")) if Path(root).is_dir() else []
+        raise DatasetError(f"{path}: split {split!r} not found (manifests present: {present or 'none'})")
+    lines = path.read_text(encoding="utf-8").splitlines()
+    paths: list[str] = []
+    rows: list[list[float]] = []
+    for lineno, line in enumerate(lines[3:], 4):
+        if not line.strip():
+            continue
+        parts = line.split()
+        if len(parts) != 8:
+            raise DatasetError(f"{path}:{lineno}: expected '<image> X Y Z W P Q R', got {len(parts)} fields")
+        try:
+            rows.append([float(v) for v in parts[1:]])
+        except ValueError as err:
+            raise DatasetError(f"{path}:{lineno}: pose is not numeric ({err})") from err
+        paths.append(parts[0])
+    if not paths:
+        raise DatasetError(f"{path}: split {split!r} is empty")
+    arr = np.asarray(rows)
+    if not np.all(np.isfinite(arr)):
+        raise DatasetError(f"{path}: NaN or inf in poses")
+    q_xyzw = quat_xyzw_from_wxyz(arr[:, 3:])
+    norms = np.linalg.norm(q_xyzw, axis=1)
+    if np.any(norms < 1e-9):
+        raise DatasetError(f"{path}:{4 + int(np.argmin(norms))}: zero quaternion")
+    return Manifest(paths, poses_from_tq(arr[:, :3], q_xyzw / norms[:, None]))
+
+
+def read_dataset_yaml(root: str | os.PathLike[str]) -> dict[str, object]:
+    path = Path(root) / "dataset.yaml"
+    if not path.is_file():
+        raise DatasetError(f"{path}: not a fusionloc dataset (dataset.yaml missing)")
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as err:
+        raise DatasetError(f"{path}: invalid YAML ({err})") from err
+    if not isinstance(data, dict):
+        raise DatasetError(f"{path}: expected a mapping at the top level")
+    return data
+
+
+def write_dataset_yaml(root: str | os.PathLike[str], data: dict[str, object]) -> None:
+    write_text_atomic(Path(root) / "dataset.yaml", yaml.safe_dump(data, sort_keys=False))

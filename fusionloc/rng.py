@@ -1,0 +1,27 @@
+"""One place for randomness: numpy generators from seeds, and torch seeding."""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+
+RngLike = np.random.Generator | int | None
+
+
+def as_generator(rng: RngLike) -> np.random.Generator:
+    """Return ``rng`` if it is a Generator, else a new one seeded with it (None = fresh entropy)."""
+    if isinstance(rng, np.random.Generator):
+        return rng
+    return np.random.default_rng(rng)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed Python, numpy's legacy global state and torch (if importable) with ``seed``."""
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    try:
+        import torch
+    except ImportError:  # torch is optional for the geometry core
+        return
+    torch.manual_seed(seed)

@@ -1,0 +1,43 @@
+import numpy as np
+import pytest
+
+from fusionloc.calib.lidar_edges import edge_weights, rings_from_elevation, rings_from_scan_order, scan_edges
+from fusionloc.errors import InputError
+
+
+def ring_points(ranges, elevation_rad, az_rad):
+    return np.stack([ranges * np.cos(elevation_rad) * np.cos(az_rad),
+                     ranges * np.cos(elevation_rad) * np.sin(az_rad),
+                     ranges * np.sin(elevation_rad)], axis=1)
+
+
+def test_edge_weight_formula_on_one_ring():
+    ranges = np.array([5.0, 5.0, 2.0, 2.0, 5.0, 4.0])
+    az = np.radians(np.arange(6) * 0.5)
+    P = ring_points(ranges, np.zeros(6), az)
+    shuffled = np.random.default_rng(0).permutation(6)
+    X = edge_weights(P[shuffled], np.zeros(6, int))
+    expected = np.sqrt([0.0, 0.0, 3.0, 3.0, 0.0, 1.0])
+    np.testing.assert_allclose(X, expected[shuffled], atol=1e-9)
+
+
+def test_gap_in_azimuth_breaks_neighbours():
+    P = ring_points(np.array([5.0, 2.0]), np.zeros(2), np.radians([0.0, 5.0]))
+    np.testing.assert_allclose(edge_weights(P, np.zeros(2, int)), 0.0)
+
+
+def test_rings_from_scan_order_and_elevation():
+    az = np.radians(np.linspace(-179, 179, 100))
+    rings_true = np.repeat([0, 1, 2], 100)
+    el = np.radians(np.array([-2.0, 0.0, 2.0]))[rings_true]
+    P = ring_points(np.full(300, 10.0), el, np.tile(az, 3))
+    np.testing.assert_array_equal(rings_from_scan_order(P), rings_true)
+    np.testing.assert_array_equal(rings_from_elevation(P), rings_true)
+    assert scan_edges(P, scan_ordered=True).max() == 0.0
+
+
+def test_bad_inputs():
+    with pytest.raises(InputError, match="rings"):
+        edge_weights(np.zeros((3, 3)), np.zeros(2))
+    with pytest.raises(InputError, match="points_lidar"):
+        scan_edges(np.full((3, 3), np.nan))

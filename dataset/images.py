@@ -1,0 +1,93 @@
+"""Camera images: ``sensor_msgs/Image`` and ``CompressedImage`` to RGB uint8, and the dataset's RGB resize.
+
+Raw encodings rgb8, bgr8, rgba8, bgra8, mono8 and mono16 (``step`` row padding and
+``is_bigendian`` honoured; mono16 keeps its high byte); compressed jpeg and png. ``resize_rgb`` is
+the one resize both ``build-dataset`` and ``relocalize`` use.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from fusionloc.calib.camera import CameraModel
+from fusionloc.errors import BagError, InputError
+
+RAW_ENCODINGS: dict[str, tuple[str, int]] = {
+    "rgb8": ("u1", 3), "bgr8": ("u1", 3), "rgba8": ("u1", 4), "bgra8": ("u1", 4),
+    "mono8": ("u1", 1), "mono16": ("u2", 1),
+}
+TO_RGB = {"bgr8": cv2.COLOR_BGR2RGB, "rgba8": cv2.COLOR_RGBA2RGB, "bgra8": cv2.COLOR_BGRA2RGB,
+          "mono8": cv2.COLOR_GRAY2RGB}
+
+
+def _where(source: str) -> str:
+    return f"{source}: " if source else ""
+
+
+def decode_raw_image(msg: Any, source: str = "") -> NDArray[np.uint8]:
+    """RGB (H,W,3) uint8 of a ``sensor_msgs/Image``."""
+    encoding = str(msg.encoding).lower()
+    if encoding not in RAW_ENCODINGS:
+        raise BagError(f"{_where(source)}image encoding {msg.encoding!r} is not supported "
+                       f"(supported: {', '.join(RAW_ENCODINGS)})")
+    code, channels = RAW_ENCODINGS[encoding]
+    dtype = np.dtype((">" if msg.is_bigendian else "<") + code)
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    row_bytes = w * channels * dtype.itemsize
+    data = np.asarray(msg.data, dtype=np.uint8)
+    if step < row_bytes or len(data) < step * h or h == 0 or w == 0:
+        raise BagError(f"{_where(source)}image data holds {len(data)} bytes, expected {h} rows of "
+                       f"step {step} >= {row_bytes} ({w} px x {channels} x {dtype.itemsize} B)")
+    pixels = np.ndarray((h, w, channels), dtype=dtype, buffer=data, strides=(step, channels * dtype.itemsize,
+                                                                            dtype.itemsize))
+    if encoding == "mono16":
+        pixels = (pixels >> 8).astype(np.uint8)
+        encoding = "mono8"
+    if encoding == "rgb8":
+        return np.ascontiguousarray(pixels)
+    src = np.ascontiguousarray(pixels)
+    return cv2.cvtColor(src[..., 0] if encoding == "mono8" else src, TO_RGB[encoding])
+
+
+def decode_compressed_image(msg: Any, source: str = "") -> NDArray[np.uint8]:
+    """RGB (H,W,3) uint8 of a ``sensor_msgs/CompressedImage`` (jpeg or png)."""
+    fmt = str(msg.format).lower()
+    if "jpeg" not in fmt and "jpg" not in fmt and "png" not in fmt:
+        raise BagError(f"{_where(source)}compressed image format {msg.format!r} is not supported "
+                       "(supported: jpeg, png)")
+    image = cv2.imdecode(np.asarray(msg.data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise BagError(f"{_where(source)}compressed image ({msg.format}) cannot be decoded")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def decode_image(msg: Any, source: str = "") -> NDArray[np.uint8]:
+    """RGB (H,W,3) uint8 of an ``Image`` or ``CompressedImage`` message."""
+    if hasattr(msg, "encoding"):
+        return decode_raw_image(msg, source)
+    return decode_compressed_image(msg, source)
+
+
+def resize_rgb(image_rgb: NDArray[np.uint8], size_wh: tuple[int, int]) -> NDArray[np.uint8]:
+    """The dataset's RGB resize to ``size_wh`` = (W, H): area averaging down, bilinear up."""
+    if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
+        raise InputError(f"image_rgb: expected (H,W,3), got {image_rgb.shape}")
+    h, w = image_rgb.shape[:2]
+    if (w, h) == tuple(size_wh):
+        return image_rgb
+    shrink = size_wh[0] <= w and size_wh[1] <= h
+    return cv2.resize(image_rgb, tuple(size_wh), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def camera_from_info(msg: Any, source: str = "") -> CameraModel:
+    """CameraModel of a ``sensor_msgs/CameraInfo`` (ROS1 ``K``/``D`` or ROS2 ``k``/``d`` fields)."""
+    from fusionloc.calib.formats import camera_from_ros
+
+    K9 = msg.K if hasattr(msg, "K") else msg.k
+    D = msg.D if hasattr(msg, "D") else msg.d
+    return camera_from_ros(int(msg.width), int(msg.height), K9, D, msg.distortion_model,
+                           source or "camera_info")

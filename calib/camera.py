@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from fusionloc.calib.kernels import MODEL_FISHEYE, MODEL_PINHOLE, distort_array
 from fusionloc.calib.transforms import check_finite, check_shape
 from fusionloc.errors import InputError
 
@@ -81,22 +82,11 @@ class CameraModel:
 
     def distort(self, xy: Array) -> Array:
         """Map undistorted normalised coordinates (x/z, y/z) (N,2) to distorted ones (N,2)."""
-        x, y = xy[:, 0], xy[:, 1]
-        if self.model == "pinhole":
-            k1, k2, p1, p2, k3 = self.distortion
-            r2 = x * x + y * y
-            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-            yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-            return np.stack([xd, yd], axis=1)
-        # Equidistant: theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)
-        k1, k2, k3, k4 = self.distortion
-        r = np.hypot(x, y)
-        theta = np.arctan(r)
-        t2 = theta * theta
-        theta_d = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
-        scale = np.where(r > 1e-12, theta_d / np.maximum(r, 1e-12), 1.0)
-        return xy * scale[:, None]
+        return distort_array(np.ascontiguousarray(xy, dtype=np.float64), self.model_code, self.distortion)
+
+    @property
+    def model_code(self) -> int:
+        return MODEL_FISHEYE if self.model == "fisheye" else MODEL_PINHOLE
 
     def undistort_normalized(self, xy_d: Array) -> Array:
         """Inverse of :meth:`distort` by Newton iterations (N,2) -> (N,2)."""

@@ -13,7 +13,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fusionloc.calib.camera import CameraModel
-from fusionloc.calib.transforms import check_shape, transform_points
+from fusionloc.calib.kernels import lidar_range_image_kernel
+from fusionloc.calib.transforms import check_shape
+from fusionloc.errors import InputError
 
 RangeMode = Literal["euclidean", "z"]
 DEFAULT_MIN_DEPTH_M = 0.05
@@ -89,12 +91,29 @@ def zbuffer(pixel_index: NDArray[np.int64], depth: NDArray[np.floating], shape: 
 def range_image(points_cam: ArrayLike, camera: CameraModel, *, mode: RangeMode = "euclidean",
                 min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> NDArray[np.float32]:
     """Range image (H,W) float32 in metres, 0 = no return; nearest return per pixel."""
-    proj = project_points(points_cam, camera, mode=mode, min_depth_m=min_depth_m)
+    P = check_shape(points_cam, (None, 3), "points_cam")
+    P = P[P[:, 2] > min_depth_m]  # cull points behind the camera before projecting
+    proj = project_points(P, camera, mode=mode, min_depth_m=min_depth_m)
     image, _ = zbuffer(proj.pixel_index, proj.range_m, (camera.height, camera.width))
     return image
 
 
 def lidar_range_image(points_lidar: ArrayLike, T_cam_lidar: ArrayLike, camera: CameraModel, *,
                       mode: RangeMode = "euclidean", min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> NDArray[np.float32]:
-    """Range image of LiDAR-frame points (N,3) seen by ``camera`` through ``T_cam_lidar``."""
-    return range_image(transform_points(T_cam_lidar, points_lidar), camera, mode=mode, min_depth_m=min_depth_m)
+    """Range image of LiDAR-frame points (N,3) seen by ``camera`` through ``T_cam_lidar``.
+
+    Same result as ``range_image(transform_points(T_cam_lidar, points_lidar), camera)``, in one
+    compiled pass (transform, cull, project, z-buffer).
+    """
+    P = np.asarray(points_lidar)
+    if P.ndim != 2 or P.shape[1] != 3:
+        raise InputError(f"points_lidar: expected shape (N,3), got {P.shape}")
+    if P.dtype not in (np.float32, np.float64):
+        P = P.astype(np.float64)
+    if mode not in ("euclidean", "z"):
+        raise ValueError(f"mode: expected 'euclidean' or 'z', got {mode!r}")
+    T = check_shape(T_cam_lidar, (4, 4), "T_cam_lidar")
+    image = np.zeros((camera.height, camera.width), dtype=np.float32)
+    lidar_range_image_kernel(P, T, camera.K, camera.model_code, camera.distortion, camera.has_distortion,
+                             float(min_depth_m), mode == "euclidean", image)
+    return image

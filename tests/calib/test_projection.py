@@ -84,3 +84,18 @@ def test_lidar_range_image_uses_extrinsic():
     T_cam_lidar = from_rotvec([0, 0, 0], [0, 0, 1.0])  # camera 1 m behind the LiDAR along z
     img = lidar_range_image(np.array([[0.0, 0.0, 2.0]]), T_cam_lidar, cam)
     assert img.max() == pytest.approx(3.0)
+
+
+def test_fused_lidar_kernel_equals_numpy_path():
+    from fusionloc.calib.transforms import transform_points
+
+    rng = np.random.default_rng(7)
+    for model, dist in [("pinhole", [-0.17, 0.025, 0.001, -0.0005, 0.001]), ("fisheye", [0.02, -0.01, 0.003, 0.0])]:
+        cam = CameraModel(model, 320, 200, np.array([[180.0, 0, 160], [0, 180, 100], [0, 0, 1]]), np.array(dist))
+        P = rng.uniform(-20, 20, (20000, 3))
+        T = from_rotvec(rng.normal(0, 0.3, 3), rng.normal(0, 0.3, 3))
+        for mode in ("euclidean", "z"):
+            fused = lidar_range_image(P.astype(np.float32), T, cam, mode=mode)
+            ref = range_image(transform_points(T, P.astype(np.float32).astype(np.float64)), cam, mode=mode)
+            same = np.isclose(fused, ref, rtol=1e-6, atol=0)
+            assert same.mean() > 0.999 and (ref > 0).sum() > 1000

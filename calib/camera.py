@@ -162,7 +162,7 @@ class CameraModel:
                 self.K, self.distortion, np.eye(3), self.K, self.size, cv2.CV_32FC1)
         else:
             map1, map2 = cv2.initUndistortRectifyMap(self.K, self.distortion, None, self.K, self.size, cv2.CV_32FC1)
-        return cv2.remap(image, map1, map2, interpolation)
+        return cv2.remap(np.asarray(image), map1, map2, interpolation)
 
     def scaled(self, width: int, height: int) -> CameraModel:
         """This camera resampled to ``width`` x ``height`` (pixel-centre convention kept)."""

@@ -88,7 +88,7 @@ def _load_yaml(path: PathLike) -> dict[str, Any]:
 
 def _checked_camera(model: str, width: Any, height: Any, K: Array, dist: Array, source: str) -> CameraModel:
     try:
-        return CameraModel(model, int(width), int(height), K, dist)  # type: ignore[arg-type]
+        return CameraModel(model, int(width), int(height), K, dist)
     except (TypeError, ValueError) as err:
         raise FormatError(f"{source}: image width/height must be integers ({err})") from err
     except FusionlocError as err:
@@ -128,7 +128,7 @@ def read_camera_yaml(path: PathLike) -> CameraModel:
     data = _load_yaml(p)
     cm = _require(data, "camera_matrix", str(p))
     dc = _require(data, "distortion_coefficients", str(p))
-    k_data = cm.get("data") if isinstance(cm, dict) else cm
+    k_data = _require(cm, "data", f"{p}: camera_matrix") if isinstance(cm, dict) else cm
     d_data = dc.get("data") if isinstance(dc, dict) else dc
     return camera_from_ros(_require(data, "image_width", str(p)), _require(data, "image_height", str(p)),
                            k_data, d_data if d_data is not None else [],

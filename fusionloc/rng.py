@@ -17,9 +17,8 @@ def as_generator(rng: RngLike) -> np.random.Generator:
 
 
 def seed_everything(seed: int) -> None:
-    """Seed Python, numpy's legacy global state and torch (if importable) with ``seed``."""
+    """Seed Python's ``random`` and torch (if importable) with ``seed``; numpy draws go through generators."""
     random.seed(seed)
-    np.random.seed(seed % (2**32))
     try:
         import torch
     except ImportError:  # torch is optional for the geometry core

@@ -1,0 +1,104 @@
+"""Ray-cast camera of the rig simulator.
+
+API: ``render_camera(world, T_map_cam, camera, rng, *, t_s=0.0, condition=None) -> (H,W,3) uint8 RGB``.
+One ray per pixel centre through ``camera.unproject`` (so plumb_bob distortion is exact; rays are
+cached per camera), first hits from ``Scene.cast``, Lambert shading under the condition's sun with
+cast shadows (shadow rays only for lit-facing hit pixels), hemispherical ambient light, a sky
+gradient with a sun glow for misses, exposure, sRGB gamma and Gaussian sensor noise drawn from
+``rng``. ``depth_image(world, T_map_cam, camera)`` returns the ray-cast Euclidean range (H,W) in
+metres (inf = sky), the camera's view of the same surfaces the LiDAR measures.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusionloc.calib.camera import CameraModel
+from fusionloc.calib.transforms import check_shape, validate_transform
+from fusionloc.rng import RngLike, as_generator
+from fusionloc.tools.sim_world import Condition, World
+
+SHADOW_OFFSET_M = 2e-3
+NOISE_DN = 1.5              # sensor noise, standard deviation in 8-bit counts
+_RAY_CACHE: dict[bytes, NDArray[np.float32]] = {}
+_RAY_CACHE_SIZE = 4
+
+
+def camera_rays(camera: CameraModel) -> NDArray[np.float32]:
+    """Unit rays (H*W,3) float32 through every pixel centre, row-major; cached per camera."""
+    key = repr((camera.model, camera.width, camera.height)).encode() + camera.K.tobytes() + camera.distortion.tobytes()
+    rays = _RAY_CACHE.get(key)
+    if rays is None:
+        u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64), np.arange(camera.height, dtype=np.float64))
+        rays = camera.unproject(np.column_stack([u.ravel(), v.ravel()])).astype(np.float32)
+        if len(_RAY_CACHE) >= _RAY_CACHE_SIZE:
+            _RAY_CACHE.pop(next(iter(_RAY_CACHE)))
+        _RAY_CACHE[key] = rays
+    return rays
+
+
+def _world_rays(T_map_cam: NDArray[np.float64], camera: CameraModel) -> NDArray[np.float32]:
+    T = validate_transform(check_shape(T_map_cam, (4, 4), "T_map_cam"), "T_map_cam")
+    rays_cam = camera_rays(camera)
+    rays = np.empty((len(rays_cam), 6), dtype=np.float32)
+    rays[:, :3] = T[:3, 3]
+    rays[:, 3:] = rays_cam @ T[:3, :3].T.astype(np.float32)
+    return rays
+
+
+def depth_image(world: World, T_map_cam: NDArray[np.float64], camera: CameraModel,
+                t_s: float = 0.0) -> NDArray[np.float32]:
+    """Ray-cast Euclidean range (H,W) float32 in metres from the camera centre; inf where nothing is hit."""
+    hits = world.scene_at(t_s).cast(_world_rays(T_map_cam, camera))
+    return hits.t.reshape(camera.height, camera.width)
+
+
+def _gamma_lut() -> NDArray[np.float32]:
+    """8-bit values of linear intensities 0..1 in 4096 steps (sRGB-like gamma 1/2.2)."""
+    return (np.linspace(0.0, 1.0, GAMMA_LUT_SIZE) ** (1 / 2.2) * 255.0 + 0.5).astype(np.float32)
+
+
+GAMMA_LUT_SIZE = 4096
+_GAMMA_LUT = _gamma_lut()
+
+
+def render_camera(world: World, T_map_cam: NDArray[np.float64], camera: CameraModel, rng: RngLike = None,
+                  *, t_s: float = 0.0, condition: Condition | None = None) -> NDArray[np.uint8]:
+    """Render the image (H,W,3) uint8 RGB seen by ``camera`` at pose ``T_map_cam`` at time ``t_s``."""
+    cond = world.condition if condition is None else condition
+    gen = as_generator(rng)
+    scene = world.scene_at(t_s)
+    rays = _world_rays(T_map_cam, camera)
+    hits = scene.cast(rays)
+    sun = cond.sun_dir_map().astype(np.float32)
+    sun_rgb = np.asarray(cond.sun_rgb, dtype=np.float32)
+    horizon = np.asarray(cond.sky_horizon_rgb, dtype=np.float32)
+    zenith = np.asarray(cond.sky_zenith_rgb, dtype=np.float32)
+    hit = hits.hit
+    d = rays[:, 3:]
+    # misses get t = 0 so that every array below stays finite; their colour is the sky
+    points = rays[:, :3] + np.where(hit, hits.t, 0.0)[:, None] * d
+    normal = hits.normal
+    albedo, _ = scene.surface(np.where(hit, hits.tri, 0), points)
+    lambert = normal @ sun
+    facing = np.flatnonzero(hit & (lambert > 0))
+    shadow_rays = np.empty((len(facing), 6), dtype=np.float32)
+    shadow_rays[:, :3] = points[facing] + SHADOW_OFFSET_M * normal[facing]
+    shadow_rays[:, 3:] = sun
+    lit = np.zeros(len(rays), dtype=np.float32)
+    lit[facing] = np.where(scene.occluded(shadow_rays), 0.0, lambert[facing])
+    # Lambert: L = albedo * (E_sun * max(n.s, 0) * visible + ambient * (0.6 + 0.4 n_z) * sky)
+    sky_light = cond.ambient * (0.6 + 0.4 * normal[:, 2])
+    radiance = albedo * (lit[:, None] * sun_rgb + sky_light[:, None] * horizon)
+    if not hit.all():
+        miss = np.flatnonzero(~hit)
+        dm = d[miss]
+        up = np.clip(dm[:, 2], 0.0, 1.0)[:, None] ** 0.6
+        glow = np.clip(dm @ sun, 0.0, 1.0) ** 64
+        radiance[miss] = (1 - up) * horizon + up * zenith + glow[:, None] * sun_rgb
+    # exposure, gamma (lookup table), sensor noise
+    level = np.clip(radiance * (cond.exposure * (GAMMA_LUT_SIZE - 1)), 0.0, GAMMA_LUT_SIZE - 1).astype(np.int32)
+    value = _GAMMA_LUT[level]
+    value += gen.standard_normal(value.shape, dtype=np.float32) * NOISE_DN
+    return np.clip(value, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)

@@ -1,0 +1,581 @@
+"""Procedural campus for the rig simulator: geometry, materials and lighting conditions.
+
+API:
+
+- ``build_world(world_seed, condition, *, pedestrians=None, length_m=160, width_m=40) -> World``:
+  a straight avenue along map x (``0 .. length_m``) with driving lanes at y = +-1.75 m, parking
+  strips with parked cars, raised sidewalks with trees, street lamps and benches, lawns, and
+  buildings on both sides whose facades have real depth (recessed windows between piers and floor
+  bands, doors, ground-floor pillars under a canopy, balconies, parapets). Facade styles repeat
+  along the avenue, so distant views look alike. The geometry depends only on ``world_seed``; the
+  condition changes foliage (colour, crown density), ground colours, light and pedestrians.
+- ``World.scene_at(t_s) -> Scene``: an Open3D ``RaycastingScene`` of the world at time ``t_s``
+  (pedestrians walk along the sidewalks; the calibration board, if any, is placed by
+  ``World.with_board``). ``Scene.cast(rays)`` returns hit distance, flat triangle index and unit
+  normals facing the ray; ``Scene.surface(tri, points_world)`` gives albedo (linear RGB) and LiDAR
+  reflectivity with procedural textures (grass, asphalt with lane markings, paving, plaster).
+- ``CONDITIONS`` / ``get_condition(name)``: ``train`` (summer noon), ``test1`` (autumn afternoon),
+  ``test2`` (winter morning).
+
+Map frame: x along the avenue, y to its left, z up, metres; the road surface is z = 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+import open3d as o3d
+from numpy.typing import NDArray
+
+from fusionloc.calib.target import TargetBoard
+from fusionloc.calib.transforms import check_shape, transform_points
+from fusionloc.errors import SimulationError
+from fusionloc.rng import as_generator
+
+F32 = NDArray[np.float32]
+
+LANE_Y_M = 1.75           # centre of each driving lane
+ROAD_HALF_M = 5.5         # driving lanes |y| < 3.5, parking strips 3.5 .. 5.5
+LANE_EDGE_M = 3.5
+SIDEWALK_OUT_M = 9.5
+SIDEWALK_HEIGHT_M = 0.12
+FACADE_Y_M = 12.0
+FLOOR_HEIGHT_M = 3.2
+
+# texture kinds (per triangle)
+TEX_PLAIN, TEX_GRASS, TEX_ASPHALT, TEX_PAVING, TEX_PLASTER = range(5)
+
+
+@dataclass(frozen=True)
+class Condition:
+    """Light, season and crowd of one recording condition (colours are linear RGB in 0..1)."""
+
+    name: str
+    sun_azimuth_rad: float      # from map +x towards +y
+    sun_elevation_rad: float
+    sun_rgb: tuple[float, float, float]
+    sky_zenith_rgb: tuple[float, float, float]
+    sky_horizon_rgb: tuple[float, float, float]
+    ambient: float
+    exposure: float
+    foliage_rgb: tuple[float, float, float]
+    foliage_density: float      # crown size factor, 0..1
+    grass_rgb: tuple[float, float, float]
+    pedestrians: int
+
+    def sun_dir_map(self) -> NDArray[np.float64]:
+        """Unit vector (3,) from the scene towards the sun, map frame."""
+        ce = np.cos(self.sun_elevation_rad)
+        return np.array([ce * np.cos(self.sun_azimuth_rad), ce * np.sin(self.sun_azimuth_rad),
+                         np.sin(self.sun_elevation_rad)])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+
+
+CONDITIONS: dict[str, Condition] = {
+    "train": Condition("train", np.radians(35.0), np.radians(58.0), (1.0, 0.97, 0.9),
+                       (0.25, 0.45, 0.85), (0.7, 0.8, 0.92), 0.35, 1.0,
+                       (0.16, 0.36, 0.08), 1.0, (0.22, 0.42, 0.12), 4),
+    "test1": Condition("test1", np.radians(-60.0), np.radians(28.0), (1.0, 0.78, 0.55),
+                       (0.35, 0.45, 0.7), (0.85, 0.75, 0.6), 0.3, 1.15,
+                       (0.62, 0.3, 0.06), 0.75, (0.35, 0.33, 0.12), 8),
+    "test2": Condition("test2", np.radians(150.0), np.radians(15.0), (0.9, 0.92, 1.0),
+                       (0.5, 0.58, 0.72), (0.82, 0.84, 0.88), 0.5, 1.0,
+                       (0.3, 0.25, 0.2), 0.35, (0.78, 0.8, 0.84), 6),
+}
+
+
+def get_condition(name: str) -> Condition:
+    """The named condition; :class:`SimulationError` names the valid ones otherwise."""
+    try:
+        return CONDITIONS[name]
+    except KeyError:
+        raise SimulationError(f"condition: expected one of {sorted(CONDITIONS)}, got {name!r}") from None
+
+
+# --- mesh building -----------------------------------------------------------------------------
+_BOX = o3d.geometry.TriangleMesh.create_box(1.0, 1.0, 1.0)
+_BOX_V = np.asarray(_BOX.vertices) - 0.5
+_BOX_T = np.asarray(_BOX.triangles)
+_CYL = o3d.geometry.TriangleMesh.create_cylinder(radius=1.0, height=1.0, resolution=8, split=1)
+_CYL_V = np.asarray(_CYL.vertices)
+_CYL_T = np.asarray(_CYL.triangles)
+_BLOB = o3d.geometry.TriangleMesh.create_icosahedron(1.0).subdivide_midpoint(1)
+_BLOB_V = np.asarray(_BLOB.vertices) / np.linalg.norm(np.asarray(_BLOB.vertices), axis=1, keepdims=True)
+_BLOB_T = np.asarray(_BLOB.triangles)
+
+
+def _rot_z(yaw: float) -> NDArray[np.float64]:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class MeshBuilder:
+    """Collects triangles with per-triangle albedo, LiDAR reflectivity and texture kind."""
+
+    vertices: list[NDArray[np.float64]] = field(default_factory=list)
+    triangles: list[NDArray[np.int64]] = field(default_factory=list)
+    albedo: list[NDArray[np.float64]] = field(default_factory=list)
+    reflectivity: list[NDArray[np.float64]] = field(default_factory=list)
+    texture: list[NDArray[np.uint8]] = field(default_factory=list)
+    _count: int = 0
+
+    def add(self, vertices: NDArray[np.float64], triangles: NDArray[np.int64], albedo: Any,
+            reflectivity: float, texture: int = TEX_PLAIN) -> None:
+        n = len(triangles)
+        self.vertices.append(np.asarray(vertices, dtype=np.float64))
+        self.triangles.append(np.asarray(triangles, dtype=np.int64) + self._count)
+        self._count += len(vertices)
+        self.albedo.append(np.broadcast_to(np.asarray(albedo, dtype=np.float64), (n, 3)))
+        self.reflectivity.append(np.full(n, reflectivity))
+        self.texture.append(np.full(n, texture, dtype=np.uint8))
+
+    def box(self, lo: Any, hi: Any, albedo: Any, reflectivity: float, texture: int = TEX_PLAIN) -> None:
+        """Axis-aligned box between corners ``lo`` and ``hi`` (map frame)."""
+        lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+        self.add((_BOX_V + 0.5) * (hi - lo) + lo, _BOX_T, albedo, reflectivity, texture)
+
+    def oriented_box(self, center: Any, size: Any, yaw: float, albedo: Any, reflectivity: float) -> None:
+        v = _BOX_V * np.asarray(size) @ _rot_z(yaw).T + np.asarray(center)
+        self.add(v, _BOX_T, albedo, reflectivity)
+
+    def cylinder(self, base: Any, radius: float, height: float, albedo: Any, reflectivity: float) -> None:
+        """Vertical 8-sided cylinder standing on ``base`` (x, y, z)."""
+        v = _CYL_V * np.array([radius, radius, height]) + np.asarray(base) + np.array([0.0, 0.0, height / 2])
+        self.add(v, _CYL_T, albedo, reflectivity)
+
+    def blob(self, center: Any, radii: Any, rng: np.random.Generator, albedo: NDArray[np.float64],
+             reflectivity: float) -> None:
+        """Irregular ellipsoid (80 triangles) with per-triangle colour variation, e.g. a tree crown."""
+        bumps = rng.uniform(0.8, 1.15, size=(len(_BLOB_V), 1))
+        v = _BLOB_V * bumps * np.asarray(radii) + np.asarray(center)
+        shade = rng.uniform(0.75, 1.2, size=(len(_BLOB_T), 1))
+        self.add(v, _BLOB_T, np.clip(albedo * shade, 0, 1), reflectivity)
+
+    def quad(self, corners: Any, albedo: Any, reflectivity: float, texture: int = TEX_PLAIN) -> None:
+        """Planar quad from 4 corners in order."""
+        self.add(np.asarray(corners, dtype=np.float64), np.array([[0, 1, 2], [0, 2, 3]]), albedo,
+                 reflectivity, texture)
+
+    def part(self, name: str) -> Part:
+        if not self.triangles:
+            raise SimulationError(f"world part {name!r} has no triangles")
+        return Part(name, np.concatenate(self.vertices).astype(np.float32),
+                    np.concatenate(self.triangles).astype(np.uint32),
+                    np.concatenate(self.albedo).astype(np.float32),
+                    np.concatenate(self.reflectivity).astype(np.float32),
+                    np.concatenate(self.texture))
+
+
+@dataclass(frozen=True)
+class Part:
+    """One geometry of the scene: vertices (V,3), triangles (T,3) and per-triangle materials."""
+
+    name: str
+    vertices: F32
+    triangles: NDArray[np.uint32]
+    albedo: F32          # (T,3) linear RGB
+    reflectivity: F32    # (T,) LiDAR reflectivity 0..1 (diffuse), > 1 retro-reflective
+    texture: NDArray[np.uint8]
+
+
+# --- hits and scenes ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Hits:
+    """Result of :meth:`Scene.cast` for N rays: ``t`` (N,) distance in ray-direction units (inf =
+    miss), ``tri`` (N,) flat triangle index (-1 = miss), ``normal`` (N,3) unit normals facing the ray."""
+
+    t: F32
+    tri: NDArray[np.int64]
+    normal: F32
+
+    @property
+    def hit(self) -> NDArray[np.bool_]:
+        return self.tri >= 0
+
+
+class Scene:
+    """A committed ``RaycastingScene`` and the material tables of its triangles."""
+
+    def __init__(self, parts: list[Part]) -> None:
+        self.raycaster = o3d.t.geometry.RaycastingScene()
+        offsets = [0]
+        for p in parts:
+            gid = self.raycaster.add_triangles(o3d.core.Tensor(p.vertices), o3d.core.Tensor(p.triangles))
+            if gid != len(offsets) - 1:
+                raise SimulationError(f"unexpected geometry id {gid} for part {p.name!r}")
+            offsets.append(offsets[-1] + len(p.triangles))
+        self.offsets = np.asarray(offsets, dtype=np.int64)
+        self.albedo = np.concatenate([p.albedo for p in parts])
+        self.reflectivity = np.concatenate([p.reflectivity for p in parts])
+        self.texture = np.concatenate([p.texture for p in parts])
+        self.part_names = [p.name for p in parts]
+        self.triangle_count = int(self.offsets[-1])
+
+    def cast(self, rays: F32) -> Hits:
+        """First hits of rays (N,6) float32 ``[ox oy oz dx dy dz]``."""
+        out = self.raycaster.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays, dtype=np.float32)))
+        t = out["t_hit"].numpy()
+        gid = out["geometry_ids"].numpy()
+        hit = gid != o3d.t.geometry.RaycastingScene.INVALID_ID
+        offsets = np.append(self.offsets[:-1], -1)  # a miss maps to the sentinel, plus primitive 0
+        tri = offsets[np.minimum(gid, len(offsets) - 1)] + np.where(hit, out["primitive_ids"].numpy(), 0)
+        normal = out["primitive_normals"].numpy()
+        normal *= np.where(np.einsum("ij,ij->i", normal, rays[:, 3:]) > 0, -1.0, 1.0).astype(np.float32)[:, None]
+        return Hits(t, tri, normal)
+
+    def occluded(self, rays: F32, tnear: float = 0.0) -> NDArray[np.bool_]:
+        """True where rays (N,6) float32 hit anything beyond ``tnear``."""
+        if len(rays) == 0:
+            return np.zeros(0, dtype=bool)
+        out = self.raycaster.test_occlusions(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays)), tnear=tnear)
+        return out.numpy().astype(bool)
+
+    def surface(self, tri: NDArray[np.int64], points_world: F32) -> tuple[F32, F32]:
+        """Textured albedo (N,3) and LiDAR reflectivity (N,) at hit points (N,3) on triangles ``tri``."""
+        albedo = self.albedo[tri].copy()
+        refl = self.reflectivity[tri].copy()
+        kind = self.texture[tri]
+        x, y = points_world[:, 0], points_world[:, 1]
+        for tex in (TEX_GRASS, TEX_ASPHALT, TEX_PAVING, TEX_PLASTER):
+            sel = np.flatnonzero(kind == tex)
+            if len(sel) == 0:
+                continue
+            xs, ys = x[sel], y[sel]
+            if tex == TEX_GRASS:
+                f = 0.7 + 0.5 * _value_noise(xs, ys, 0.35, 11) + 0.2 * _value_noise(xs, ys, 2.0, 12)
+            elif tex == TEX_ASPHALT:
+                f = 0.85 + 0.3 * _value_noise(xs, ys, 0.15, 21)
+            elif tex == TEX_PAVING:
+                # 0.5 m slabs with dark joints
+                gx, gy = np.abs(((xs + 0.25) % 0.5) - 0.25), np.abs(((ys + 0.25) % 0.5) - 0.25)
+                f = np.where(np.minimum(gx, gy) > 0.235, 0.9 + 0.2 * _value_noise(xs, ys, 0.5, 31), 0.55)
+            else:
+                zs = points_world[sel, 2]
+                f = 0.9 + 0.2 * _value_noise(xs + ys, zs, 0.4, 41)
+            albedo[sel] *= f[:, None].astype(np.float32)
+            if tex == TEX_ASPHALT:
+                mark = _lane_marking(xs, ys)
+                albedo[sel[mark]] = 0.85
+                refl[sel[mark]] = 1.5  # retro-reflective paint
+        return albedo, refl
+
+
+def _value_noise(x: F32, y: F32, cell_m: float, salt: int) -> F32:
+    """Bilinear value noise in [0, 1) on a ``cell_m`` grid, hashed from the cell index."""
+    gx, gy = x / cell_m, y / cell_m
+    ix, iy = np.floor(gx), np.floor(gy)
+    fx, fy = (gx - ix).astype(np.float32), (gy - iy).astype(np.float32)
+    ix, iy = ix.astype(np.int64), iy.astype(np.int64)
+
+    def h(a: NDArray[np.int64], b: NDArray[np.int64]) -> F32:
+        v = (a * 73856093) ^ (b * 19349663) ^ (salt * 83492791)
+        v = (v ^ (v >> 13)) * 1274126177
+        return ((v >> 8) & 0xFFFF).astype(np.float32) / 65536.0
+
+    top = h(ix, iy) * (1 - fx) + h(ix + 1, iy) * fx
+    bottom = h(ix, iy + 1) * (1 - fx) + h(ix + 1, iy + 1) * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def _lane_marking(x: F32, y: F32) -> NDArray[np.bool_]:
+    """Dashed centre line (3 m on, 3 m off) and solid lane edge lines, 0.15 m wide."""
+    centre = (np.abs(y) < 0.075) & ((x % 6.0) < 3.0)
+    edge = np.abs(np.abs(y) - (LANE_EDGE_M - 0.1)) < 0.075
+    return centre | edge
+
+
+# --- world ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Walker:
+    """A pedestrian walking along a sidewalk at constant speed, wrapping around the avenue ends."""
+
+    x0_m: float
+    y_m: float
+    speed_mps: float
+    height_m: float
+    shirt_rgb: tuple[float, float, float]
+
+    def x_at(self, t_s: float, length_m: float) -> float:
+        return float((self.x0_m + self.speed_mps * t_s) % length_m)
+
+
+@dataclass(frozen=True)
+class World:
+    """Static parts, walkers and an optional calibration board; see the module docstring."""
+
+    world_seed: int
+    condition: Condition
+    length_m: float
+    width_m: float
+    parts: tuple[Part, ...]
+    walkers: tuple[Walker, ...] = ()
+    board: TargetBoard | None = None
+    T_map_board: NDArray[np.float64] | None = None
+    _cache: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def triangle_count(self) -> int:
+        return sum(len(p.triangles) for p in self.parts)
+
+    def with_board(self, board: TargetBoard, T_map_board: NDArray[np.float64]) -> World:
+        """This world with ``board`` placed at ``T_map_board`` (board frame: see calib.target)."""
+        T = check_shape(T_map_board, (4, 4), "T_map_board")
+        return replace(self, board=board, T_map_board=T.copy(), _cache={})
+
+    def dynamic_parts(self, t_s: float) -> list[Part]:
+        parts = []
+        if self.walkers:
+            mb = MeshBuilder()
+            for w in self.walkers:
+                _walker_mesh(mb, w.x_at(t_s, self.length_m), w.y_m, w.height_m, w.shirt_rgb)
+            parts.append(mb.part("pedestrians"))
+        if self.board is not None and self.T_map_board is not None:
+            parts.append(board_part(self.board, self.T_map_board))
+        return parts
+
+    def scene_at(self, t_s: float = 0.0) -> Scene:
+        """The scene at time ``t_s`` (seconds from the start of the recording); cached per time."""
+        key = 0.0 if not self.walkers else float(t_s)
+        if self._cache.get("t") != key:
+            self._cache["scene"] = Scene(list(self.parts) + self.dynamic_parts(key))
+            self._cache["t"] = key
+        return self._cache["scene"]
+
+
+def _walker_mesh(mb: MeshBuilder, x: float, y: float, height: float, shirt: tuple[float, float, float]) -> None:
+    legs = 0.47 * height
+    mb.box((x - 0.12, y - 0.18, 0.0), (x + 0.12, y + 0.18, legs), (0.12, 0.12, 0.18), 0.15)
+    mb.box((x - 0.14, y - 0.22, legs), (x + 0.14, y + 0.22, 0.86 * height), shirt, 0.3)
+    mb.box((x - 0.1, y - 0.09, 0.87 * height), (x + 0.1, y + 0.09, height), (0.55, 0.4, 0.3), 0.3)
+
+
+def board_part(board: TargetBoard, T_map_board: NDArray[np.float64], thickness_m: float = 0.01) -> Part:
+    """The board as a thin plate with four real circular holes, placed at ``T_map_board``.
+
+    Each quadrant of the board is a rectangle around one hole centre; the annulus between the hole
+    circle and the rectangle outline is split into quads along rays from the hole centre (the
+    rectangle corners are among the ray angles, so every outer edge is straight).
+    """
+    w2, h2 = board.width_m / 2, board.height_m / 2
+    front_v, front_t = [], []
+    for cx, cy, _ in board.hole_centers_board():
+        x0, x1 = (-w2, 0.0) if cx < 0 else (0.0, w2)
+        y0, y1 = (-h2, 0.0) if cy < 0 else (0.0, h2)
+        corners = np.arctan2(np.array([y0, y0, y1, y1]) - cy, np.array([x0, x1, x1, x0]) - cx)
+        ang = np.unique(np.concatenate([np.linspace(-np.pi, np.pi, 49)[:-1], corners]) % (2 * np.pi))
+        d = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        with np.errstate(divide="ignore"):
+            tx = np.where(d[:, 0] > 0, (x1 - cx) / d[:, 0], np.where(d[:, 0] < 0, (x0 - cx) / d[:, 0], np.inf))
+            ty = np.where(d[:, 1] > 0, (y1 - cy) / d[:, 1], np.where(d[:, 1] < 0, (y0 - cy) / d[:, 1], np.inf))
+        inner = np.array([cx, cy]) + board.hole_radius_m * d
+        outer = np.array([cx, cy]) + np.minimum(tx, ty)[:, None] * d
+        n = len(ang)
+        base = sum(len(v) for v in front_v)
+        front_v.append(np.concatenate([inner, outer]))
+        i = np.arange(n)
+        j = (i + 1) % n
+        front_t.append(base + np.concatenate([np.stack([i, j, n + j], 1), np.stack([i, n + j, n + i], 1)]))
+    xy = np.concatenate(front_v)
+    tris = np.concatenate(front_t)
+    mb = MeshBuilder()
+    for z in (0.0, thickness_m):  # front (facing the rig) and back faces
+        mb.add(np.column_stack([xy, np.full(len(xy), z)]), tris, (0.8, 0.8, 0.78), 0.7)
+    vertices = transform_points(T_map_board, np.concatenate(mb.vertices))
+    mb.vertices = [vertices]
+    return mb.part("board")
+
+
+def build_world(world_seed: int, condition: Condition | str, *, pedestrians: int | None = None,
+                length_m: float = 160.0, width_m: float = 40.0) -> World:
+    """The procedural campus for ``world_seed`` under ``condition`` (name or :class:`Condition`)."""
+    cond = get_condition(condition) if isinstance(condition, str) else condition
+    if not (np.isfinite(length_m) and 40.0 <= length_m <= 2000.0):
+        raise SimulationError(f"world length_m: expected 40 .. 2000 m, got {length_m}")
+    if not (np.isfinite(width_m) and 2 * (FACADE_Y_M + 4.0) <= width_m <= 200.0):
+        raise SimulationError(f"world width_m: expected {2 * (FACADE_Y_M + 4.0):.0f} .. 200 m, got {width_m}")
+    n_walkers = cond.pedestrians if pedestrians is None else int(pedestrians)
+    if n_walkers < 0:
+        raise SimulationError(f"pedestrians: expected a count >= 0, got {n_walkers}")
+    rng = as_generator(world_seed)
+    L, half_w = float(length_m), float(width_m) / 2
+    parts = [_ground(L, cond), _road(L), _sidewalks(L), _buildings(rng, L, half_w),
+             _trees(as_generator([world_seed, 1]), L, cond), _street_furniture(as_generator([world_seed, 2]), L),
+             _cars(as_generator([world_seed, 3]), L)]
+    walker_rng = as_generator([world_seed, 4, list(CONDITIONS).index(cond.name) if cond.name in CONDITIONS else 9])
+    walkers = tuple(
+        Walker(float(walker_rng.uniform(0, L)), float(walker_rng.choice([-1, 1]) * walker_rng.uniform(6.2, 8.8)),
+               float(walker_rng.choice([-1, 1]) * walker_rng.uniform(1.0, 1.6)), float(walker_rng.uniform(1.55, 1.9)),
+               tuple(float(c) for c in walker_rng.uniform(0.05, 0.8, 3)))
+        for _ in range(n_walkers))
+    return World(int(world_seed), cond, L, float(width_m), tuple(parts), walkers)
+
+
+def _ground(L: float, cond: Condition) -> Part:
+    mb = MeshBuilder()
+    g, far = cond.grass_rgb, 200.0
+    z = SIDEWALK_HEIGHT_M - 0.02
+    for s in (-1, 1):  # lawns beside the sidewalks, out to the horizon
+        y0, y1 = s * SIDEWALK_OUT_M, s * far
+        mb.quad([(-far, y0, z), (L + far, y0, z), (L + far, y1, z), (-far, y1, z)], g, 0.35, TEX_GRASS)
+    for x0, x1 in ((-far, -20.0), (L + 20.0, L + far)):  # beyond the road ends
+        mb.quad([(x0, -SIDEWALK_OUT_M, 0.0), (x1, -SIDEWALK_OUT_M, 0.0), (x1, SIDEWALK_OUT_M, 0.0),
+                 (x0, SIDEWALK_OUT_M, 0.0)], g, 0.35, TEX_GRASS)
+    return mb.part("ground")
+
+
+def _road(L: float) -> Part:
+    mb = MeshBuilder()
+    mb.quad([(-20.0, -ROAD_HALF_M, 0.0), (L + 20.0, -ROAD_HALF_M, 0.0), (L + 20.0, ROAD_HALF_M, 0.0),
+             (-20.0, ROAD_HALF_M, 0.0)], (0.12, 0.12, 0.13), 0.12, TEX_ASPHALT)
+    return mb.part("road")
+
+
+def _sidewalks(L: float) -> Part:
+    mb = MeshBuilder()
+    for s in (-1, 1):
+        y0, y1 = sorted((s * ROAD_HALF_M, s * SIDEWALK_OUT_M))
+        mb.box((-20.0, y0, -0.05), (L + 20.0, y1, SIDEWALK_HEIGHT_M), (0.55, 0.53, 0.5), 0.4, TEX_PAVING)
+    return mb.part("sidewalks")
+
+
+FACADE_STYLES = (  # wall colour, window bay width, pier width, floors, balconies, colonnade
+    ((0.72, 0.64, 0.52), 1.6, 0.8, 4, True, False),
+    ((0.55, 0.25, 0.18), 1.4, 0.6, 3, False, True),
+    ((0.8, 0.8, 0.78), 1.8, 0.7, 5, True, True),
+)
+
+
+def _buildings(rng: np.random.Generator, L: float, half_w: float) -> Part:
+    mb = MeshBuilder()
+    styles = rng.permutation(len(FACADE_STYLES))[:2]  # two styles alternate: views repeat
+    for s in (-1, 1):
+        x = -10.0 + rng.uniform(0, 4)
+        k = 0
+        while x < L + 10.0:
+            length = float(rng.uniform(16.0, 22.0))
+            style = FACADE_STYLES[styles[k % 2]]
+            _building(mb, rng, s, x, x + length, min(half_w, FACADE_Y_M + 10.0), style)
+            x += length + float(rng.uniform(3.0, 6.0))
+            k += 1
+    return mb.part("buildings")
+
+
+def _building(mb: MeshBuilder, rng: np.random.Generator, s: int, x0: float, x1: float, y_back: float,
+              style: tuple[Any, ...]) -> None:
+    wall, bay, pier, floors, balconies, colonnade = style
+    wall = np.clip(np.asarray(wall) * rng.uniform(0.9, 1.1), 0, 1)
+    height = floors * FLOOR_HEIGHT_M
+    recess = 0.3
+    yf = s * FACADE_Y_M                      # outer facade plane (pier faces)
+    yw = s * (FACADE_Y_M + recess)           # window plane, recessed
+    y_lo, y_hi = sorted((yw, s * y_back))
+    glass = (0.08, 0.1, 0.13)
+    # body: its road-facing side is the glass plane seen through the window openings
+    mb.box((x0, y_lo, 0.0), (x1, y_hi, height), wall, 0.5, TEX_PLASTER)
+    front = np.array([[x0, yw, 0.0], [x1, yw, 0.0], [x1, yw, height], [x0, yw, height]])
+    mb.quad(front - np.array([0.0, s * 0.005, 0.0]), glass, 0.05)
+    fy_lo, fy_hi = sorted((yf, yw))
+    n_bays = max(2, int((x1 - x0 - pier) // (bay + pier)))
+    step = (x1 - x0 - pier) / n_bays
+    for i in range(n_bays + 1):              # piers
+        px = x0 + i * step
+        mb.box((px, fy_lo, 0.0), (px + pier, fy_hi, height), wall, 0.5, TEX_PLASTER)
+    for f in range(floors + 1):              # floor bands: sill + slab
+        z0 = f * FLOOR_HEIGHT_M - (0.35 if f else 0.0)
+        z1 = min(height + 0.5, f * FLOOR_HEIGHT_M + (0.9 if f < floors else 0.5))
+        if f == 0:
+            continue                          # ground floor bands are split around the door
+        mb.box((x0, fy_lo, z0), (x1, fy_hi, z1), wall, 0.5, TEX_PLASTER)
+    door = int(rng.integers(0, n_bays))
+    for i in range(n_bays):
+        bx0, bx1 = x0 + i * step + pier, x0 + (i + 1) * step
+        if i == door:
+            dy_lo, dy_hi = sorted((yw - s * 0.02, yw - s * 0.08))
+            mb.box((bx0 + 0.1, dy_lo, 0.0), (bx1 - 0.1, dy_hi, 2.3), (0.3, 0.18, 0.1), 0.2)
+        else:
+            mb.box((bx0, fy_lo, 0.0), (bx1, fy_hi, 0.9), wall, 0.5, TEX_PLASTER)
+    # parapet and cornice
+    c_lo, c_hi = sorted((yf - s * 0.3, s * y_back))
+    mb.box((x0 - 0.3, c_lo, height), (x1 + 0.3, c_hi, height + 0.6), wall * 0.8, 0.45)
+    if colonnade:
+        cy = yf - s * 1.8
+        for i in range(n_bays + 1):
+            mb.cylinder((x0 + i * step + pier / 2, cy, 0.0), 0.22, FLOOR_HEIGHT_M, wall * 0.95, 0.5)
+        k_lo, k_hi = sorted((yf, yf - s * 2.2))
+        mb.box((x0, k_lo, FLOOR_HEIGHT_M), (x1, k_hi, FLOOR_HEIGHT_M + 0.3), wall * 0.85, 0.45)
+    if balconies:
+        for f in range(1, floors):
+            for i in range(n_bays):
+                if rng.random() > 0.4:
+                    continue
+                bx0, bx1 = x0 + i * step + pier * 0.3, x0 + (i + 1) * step + pier * 0.7
+                z = f * FLOOR_HEIGHT_M
+                b_lo, b_hi = sorted((yf, yf - s * 1.1))
+                mb.box((bx0, b_lo, z - 0.15), (bx1, b_hi, z), wall * 0.9, 0.5)
+                r_lo, r_hi = sorted((yf - s * 1.05, yf - s * 1.1))
+                mb.box((bx0, r_lo, z), (bx1, r_hi, z + 1.0), (0.25, 0.25, 0.27), 0.3)
+
+
+def _trees(rng: np.random.Generator, L: float, cond: Condition) -> Part:
+    mb = MeshBuilder()
+    foliage = np.asarray(cond.foliage_rgb)
+    for s in (-1, 1):
+        x = rng.uniform(0, 6)
+        while x < L:
+            y = s * rng.uniform(8.3, 9.0)
+            trunk_h = rng.uniform(2.2, 3.2)
+            mb.cylinder((x, y, SIDEWALK_HEIGHT_M), rng.uniform(0.12, 0.2), trunk_h + 0.8, (0.25, 0.18, 0.12), 0.3)
+            r = rng.uniform(1.4, 2.1) * cond.foliage_density
+            crown_rng = as_generator([int(rng.integers(2**31)), 7])
+            mb.blob((x, y, SIDEWALK_HEIGHT_M + trunk_h + r * 0.8), (r, r, r * 0.85), crown_rng, foliage, 0.25)
+            x += rng.uniform(9.0, 13.0)
+    return mb.part("trees")
+
+
+def _street_furniture(rng: np.random.Generator, L: float) -> Part:
+    mb = MeshBuilder()
+    z0 = SIDEWALK_HEIGHT_M
+    metal = (0.3, 0.32, 0.33)
+    for s in (-1, 1):
+        for x in np.arange(rng.uniform(2, 10), L, 25.0):   # street lamps with an arm over the road
+            y = s * (ROAD_HALF_M + 0.4)
+            mb.cylinder((x, y, z0), 0.08, 6.0, metal, 0.6)
+            a_lo, a_hi = sorted((y, y - s * 1.5))
+            mb.box((x - 0.05, a_lo, z0 + 5.9), (x + 0.05, a_hi, z0 + 6.05), metal, 0.6)
+        for x in np.arange(rng.uniform(5, 20), L, 30.0):   # benches facing the road
+            y = s * (SIDEWALK_OUT_M - 0.5)
+            d_lo, d_hi = sorted((y - s * 0.25, y + s * 0.25))
+            wood = (0.45, 0.3, 0.15)
+            mb.box((x - 0.9, d_lo, z0 + 0.42), (x + 0.9, d_hi, z0 + 0.47), wood, 0.35)
+            b_lo, b_hi = sorted((y + s * 0.2, y + s * 0.26))
+            mb.box((x - 0.9, b_lo, z0 + 0.5), (x + 0.9, b_hi, z0 + 0.9), wood, 0.35)
+            for lx in (-0.8, 0.8):
+                mb.box((x + lx - 0.04, d_lo, z0), (x + lx + 0.04, d_hi, z0 + 0.42), metal, 0.5)
+    return mb.part("furniture")
+
+
+CAR_COLOURS = ((0.6, 0.05, 0.05), (0.05, 0.1, 0.4), (0.7, 0.7, 0.72), (0.05, 0.05, 0.05), (0.85, 0.85, 0.8),
+               (0.2, 0.35, 0.2))
+
+
+def _cars(rng: np.random.Generator, L: float) -> Part:
+    mb = MeshBuilder()
+    for s in (-1, 1):
+        for x in np.arange(8.0, L - 8.0, 6.0):             # parking slots; the loop turns beyond them
+            if rng.random() > 0.55:
+                continue
+            cx, cy = x + rng.uniform(-0.4, 0.4), s * rng.uniform(4.4, 4.6)
+            paint = np.asarray(CAR_COLOURS[int(rng.integers(len(CAR_COLOURS)))])
+            yaw = rng.uniform(-0.05, 0.05)
+            mb.oriented_box((cx, cy, 0.7), (4.3, 1.8, 0.75), yaw, paint, 0.6)
+            mb.oriented_box((cx - 0.3, cy, 1.35), (2.3, 1.6, 0.6), yaw, paint * 0.5 + 0.02, 0.1)
+            for wx in (-1.4, 1.4):
+                for wy in (-0.8, 0.8):
+                    ox, oy, _ = _rot_z(yaw) @ np.array([wx, wy, 0.0])
+                    mb.oriented_box((cx + ox, cy + oy, 0.33), (0.65, 0.25, 0.65), yaw, (0.03, 0.03, 0.03), 0.05)
+    return mb.part("cars")

@@ -1,22 +1,95 @@
-"""`train-reloc`: Train a 3- or 4-channel GoogLeNet PoseNet on a built dataset."""
+"""`train-reloc`: Train a 3- or 4-channel GoogLeNet PoseNet on a built dataset.
+
+Settings come from the defaults, then ``--config FILE`` (or RUN/config.yaml with ``--resume``),
+then the flags given on the command line. Under ``torchrun`` every process runs this program
+and rank 0 writes the run folder.
+"""
 
 from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
-from fusionloc.errors import FusionlocError
-from fusionloc.tools.cli import add_verbose, run_main
+from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main, size_wxh
+
+# flag destination -> TrainConfig field
+FIELD_OF = {"dataset": "dataset", "output": "run_dir", "channels": "channels", "epochs": "epochs",
+            "batch_size": "batch_size", "lr": "lr", "beta": "beta", "learn_weights": "learn_weights",
+            "resize": "resize", "crop": "crop", "pretrained": "pretrained", "seed": "seed", "device": "device",
+            "amp": "amp", "workers": "workers", "val_split": "val_split", "train_split": "train_split",
+            "freeze_bn": "freeze_bn", "threads": "threads", "progress": "progress", "weight_decay": "weight_decay"}
+
+
+def _non_negative_int(text: str) -> int:
+    value = int(text) if text.lstrip("-").isdigit() else -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="train-reloc", description="Train a 3- or 4-channel GoogLeNet PoseNet on a built dataset.")
+    parser = argparse.ArgumentParser(prog="train-reloc", description="Train a 3- or 4-channel GoogLeNet PoseNet "
+                                     "on a built dataset.", argument_default=argparse.SUPPRESS)
+    parser.add_argument("dataset", nargs="?", metavar="DATASET", help="dataset folder written by build-dataset")
+    parser.add_argument("-o", "--output", metavar="RUN", help="run folder (config, metrics, checkpoints)")
+    parser.add_argument("--channels", choices=("rgb", "rgbd"), help="input channels (default rgbd)")
+    parser.add_argument("--epochs", type=positive_int, help="total epochs (default 30)")
+    parser.add_argument("--batch-size", type=positive_int, help="global batch size (default 32)")
+    parser.add_argument("--lr", type=positive_float, help="Adam learning rate (default 1e-4)")
+    parser.add_argument("--weight-decay", type=float, help="Adam weight decay (default 0)")
+    parser.add_argument("--beta", type=positive_float, help="quaternion loss weight (default 500)")
+    parser.add_argument("--learn-weights", action="store_true", help="learned loss weights (Kendall 2017)")
+    parser.add_argument("--resize", type=size_wxh, metavar="WxH", help="image size before cropping (455x256)")
+    parser.add_argument("--crop", type=positive_int, metavar="N", help="square crop in px, >= 64 (default 224)")
+    parser.add_argument("--pretrained", metavar="FILE", help="torchvision-format GoogLeNet state dict")
+    parser.add_argument("--seed", type=int, help="random seed (default 0)")
+    parser.add_argument("--device", choices=("cpu", "cuda"), help="default cpu")
+    parser.add_argument("--amp", action="store_true", help="mixed precision (fp16 on CUDA, bf16 on CPU)")
+    parser.add_argument("--workers", type=_non_negative_int, help="data loader processes (default 2)")
+    parser.add_argument("--threads", type=_non_negative_int, help="torch threads per process (0 = auto)")
+    parser.add_argument("--train-split", metavar="NAME", help="training split (default train)")
+    parser.add_argument("--val-split", metavar="NAME", help="validation split for checkpoint_best.pt")
+    parser.add_argument("--freeze-bn", action="store_true", help="batch norm uses running statistics")
+    parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
+    parser.add_argument("--config", type=Path, metavar="FILE", help="YAML config (e.g. an earlier RUN/config.yaml)")
+    parser.add_argument("--resume", action="store_true", help="continue RUN from checkpoint_last.pt")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing run in RUN")
     add_verbose(parser)
     return parser
 
 
+def resolve_config(args: argparse.Namespace) -> Any:
+    """TrainConfig from defaults, the config file, and the flags given."""
+    from fusionloc.errors import TrainingError
+    from fusionloc.reloc.train import CONFIG_FILE, TrainConfig, read_config
+
+    given = vars(args)
+    config_path = given.get("config")
+    if config_path is None and given.get("resume"):
+        if "output" not in given:
+            raise TrainingError("--resume needs -o RUN")
+        config_path = Path(given["output"]) / CONFIG_FILE
+    data = read_config(config_path) if config_path is not None else {}
+    cfg = TrainConfig.from_dict(data, str(config_path) if config_path else "defaults")
+    for dest, name in FIELD_OF.items():
+        if dest in given:
+            value = given[dest]
+            setattr(cfg, name, list(value) if name == "resize" else value)
+    return cfg
+
+
 def run(args: argparse.Namespace) -> int:
-    raise FusionlocError("train-reloc is not available in this version")
+    from fusionloc.reloc.train import train
+
+    cfg = resolve_config(args)
+    result = train(cfg, resume=getattr(args, "resume", False), overwrite=getattr(args, "overwrite", False))
+    if result.metrics:
+        last = result.metrics[-1]
+        print(f"{result.run_dir}: {result.epochs_done} epochs, last loss {last['loss']:.4f}, "
+              f"best epoch {result.best_epoch}")
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:

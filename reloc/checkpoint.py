@@ -1,0 +1,70 @@
+"""Checkpoints of a training run: plain tensors, dicts, numbers and strings only.
+
+Files load with ``torch.load(..., weights_only=True)``, so a checkpoint from elsewhere never
+runs code. RNG states (torch, numpy's legacy global state, Python's ``random``) are stored as
+tensors so that ``--resume`` continues bit-identically.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+from typing import Any
+
+import numpy as np
+import torch
+
+from fusionloc.atomic import atomic_path
+from fusionloc.errors import TrainingError
+
+FORMAT = "fusionloc-posenet-1"
+LAST = "checkpoint_last.pt"
+BEST = "checkpoint_best.pt"
+
+
+def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> None:
+    """Write ``payload`` (tagged with the format name) atomically to ``path``."""
+    with atomic_path(path) as tmp:
+        torch.save({"format": FORMAT, **payload}, tmp)
+
+
+def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read a checkpoint written by :func:`save_checkpoint` onto the CPU (weights only)."""
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError as err:
+        raise TrainingError(f"{path}: checkpoint not found") from err
+    except Exception as err:  # unpickling errors have many types; all mean "not our checkpoint"
+        first = str(err).splitlines()[0] if str(err) else ""
+        raise TrainingError(f"{path}: not a loadable weights-only checkpoint ({type(err).__name__}: {first})") from err
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise TrainingError(f"{path}: not a fusionloc PoseNet checkpoint (expected format {FORMAT!r})")
+    return data
+
+
+def capture_rng_state() -> dict[str, Any]:
+    """RNG states of torch (CPU and CUDA), numpy's global state and Python's ``random``."""
+    _, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()  # noqa: NPY002 (legacy state is saved)
+    py_version, py_state, py_gauss = random.getstate()
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy_keys": torch.from_numpy(np.asarray(np_keys, dtype=np.int64)),
+        "numpy_pos": int(np_pos), "numpy_has_gauss": int(np_has_gauss), "numpy_gauss": float(np_gauss),
+        "python_version": int(py_version), "python_state": torch.tensor(py_state, dtype=torch.int64),
+        "python_gauss": py_gauss,
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def restore_rng_state(state: dict[str, Any]) -> None:
+    """Inverse of :func:`capture_rng_state`."""
+    torch.set_rng_state(state["torch"])
+    np.random.set_state((  # noqa: NPY002 (legacy state is restored)
+        "MT19937", state["numpy_keys"].numpy().astype(np.uint32), state["numpy_pos"],
+                         state["numpy_has_gauss"], state["numpy_gauss"]))
+    random.setstate((state["python_version"], tuple(int(v) for v in state["python_state"].tolist()),
+                     state["python_gauss"]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])

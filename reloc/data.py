@@ -1,0 +1,198 @@
+"""Training and evaluation samples from a fusionloc dataset (manifest + RGB and range PNGs).
+
+A sample is ``(image (C,S,S) float32, xyz (3,) float32, q_wxyz (4,) float32)``: the RGB (and
+range) channels, resized to ``resize_wh`` when stored at another size, cropped to ``S`` (random
+in training, centred in evaluation) and normalised with per-channel statistics of the training
+split; RGB is scaled to [0, 1], range to metres (0 = no return) before normalisation.
+Labels: camera position in the world minus the training split's mean position (computed in
+float64: map coordinates can be large) and the unit quaternion on the w >= 0 hemisphere.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch.utils.data import Dataset
+
+from fusionloc.calib.transforms import poses_from_tq, quat_wxyz_from_xyzw, quat_xyzw_from_wxyz, tq_from_poses
+from fusionloc.dataset.layout import Manifest, range_relpath_for, read_manifest
+from fusionloc.errors import DatasetError, TrainingError
+
+CHANNELS = {"rgb": 3, "rgbd": 4}
+MM_PER_M = 1000.0
+STATS_MAX_FRAMES = 256
+
+
+def channel_count(channels: str) -> int:
+    if channels not in CHANNELS:
+        raise TrainingError(f"channels: expected 'rgb' or 'rgbd', got {channels!r}")
+    return CHANNELS[channels]
+
+
+@dataclass(frozen=True)
+class Normalization:
+    """Per-channel mean/std of the training split (RGB in [0,1], range in m) and its mean position."""
+
+    mean: NDArray[np.float32]  # (C,)
+    std: NDArray[np.float32]  # (C,)
+    position_mean_m: NDArray[np.float64]  # (3,)
+
+    def to_state(self) -> dict[str, torch.Tensor]:
+        return {"mean": torch.from_numpy(self.mean.copy()), "std": torch.from_numpy(self.std.copy()),
+                "position_mean_m": torch.from_numpy(self.position_mean_m.copy())}
+
+    @classmethod
+    def from_state(cls, state: dict[str, torch.Tensor]) -> Normalization:
+        return cls(state["mean"].numpy().astype(np.float32), state["std"].numpy().astype(np.float32),
+                   state["position_mean_m"].numpy().astype(np.float64))
+
+
+def labels_from_poses(T_world_cam: NDArray[np.float64],
+                      position_mean_m: NDArray[np.float64]) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """(xyz centred (N,3), q_wxyz (N,4) with w >= 0) as float32, centring done in float64."""
+    t, q_xyzw = tq_from_poses(T_world_cam)
+    q_wxyz = quat_wxyz_from_xyzw(q_xyzw)
+    q_wxyz = np.where(q_wxyz[:, :1] < 0, -q_wxyz, q_wxyz)
+    return (t - position_mean_m).astype(np.float32), q_wxyz.astype(np.float32)
+
+
+def poses_from_labels(xyz: NDArray[np.floating], q_wxyz: NDArray[np.floating],
+                      position_mean_m: NDArray[np.float64]) -> NDArray[np.float64]:
+    """T_world_cam (N,4,4) float64 from centred positions (N,3) and quaternions (N,4, normalised here)."""
+    t = np.asarray(xyz, dtype=np.float64) + position_mean_m
+    q = np.asarray(q_wxyz, dtype=np.float64)
+    norm = np.linalg.norm(q, axis=1, keepdims=True)
+    q = np.where(norm > 1e-12, q / np.maximum(norm, 1e-12), np.array([1.0, 0.0, 0.0, 0.0]))
+    return poses_from_tq(t, quat_xyzw_from_wxyz(q))
+
+
+def read_rgb(path: str | os.PathLike[str]) -> NDArray[np.uint8]:
+    """RGB image (H,W,3) uint8 from a PNG/JPEG file."""
+    image = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise DatasetError(f"{path}: image missing or unreadable")
+    if image.dtype != np.uint8:
+        raise DatasetError(f"{path}: expected an 8-bit RGB image, got {image.dtype}")
+    if image.ndim == 2:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
+    code = cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB
+    return cv2.cvtColor(image, code)
+
+
+def read_range_mm(path: str | os.PathLike[str]) -> NDArray[np.uint16]:
+    """Range image (H,W) uint16 in millimetres, 0 = no return."""
+    image = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise DatasetError(f"{path}: range PNG missing or unreadable")
+    if image.dtype != np.uint16 or image.ndim != 2:
+        raise DatasetError(f"{path}: expected a single-channel uint16 range PNG (mm), "
+                           f"got {image.dtype} with shape {image.shape}")
+    return image
+
+
+def stack_channels(rgb: NDArray[np.uint8], range_mm: NDArray[np.uint16] | None,
+                   resize_wh: tuple[int, int], name: str = "frame") -> NDArray[np.float32]:
+    """(H,W,C) float32 at ``resize_wh``: RGB / 255 and, if given, range in metres."""
+    width, height = resize_wh
+    if range_mm is not None and range_mm.shape != rgb.shape[:2]:
+        raise DatasetError(f"{name}: range image {range_mm.shape} and RGB image {rgb.shape[:2]} differ in size")
+    if rgb.shape[:2] != (height, width):
+        rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+        if range_mm is not None:  # nearest: never blend a return with "no return"
+            range_mm = cv2.resize(range_mm, (width, height), interpolation=cv2.INTER_NEAREST)
+    out = np.empty((height, width, 3 if range_mm is None else 4), np.float32)
+    np.multiply(rgb, np.float32(1.0 / 255.0), out=out[..., :3])
+    if range_mm is not None:
+        np.multiply(range_mm, np.float32(1.0 / MM_PER_M), out=out[..., 3])
+    return out
+
+
+def crop_offsets(shape_hw: tuple[int, int], crop: int, rng: np.random.Generator | None) -> tuple[int, int]:
+    """(row, col) of a ``crop`` square: uniform when ``rng`` is given, else centred."""
+    height, width = shape_hw
+    if crop > height or crop > width:
+        raise TrainingError(f"crop: {crop} px does not fit the resized image {width}x{height}")
+    if rng is None:
+        return (height - crop) // 2, (width - crop) // 2
+    return int(rng.integers(0, height - crop + 1)), int(rng.integers(0, width - crop + 1))
+
+
+def to_tensor(image_hwc: NDArray[np.float32], norm: Normalization) -> torch.Tensor:
+    """Normalised (C,H,W) float32 tensor."""
+    image = (image_hwc - norm.mean) / norm.std
+    return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))
+
+
+class FrameReader:
+    """Frames of one manifest at ``resize_wh``, (H,W,C) float32 before normalisation."""
+
+    def __init__(self, root: str | os.PathLike[str], manifest: Manifest, channels: str,
+                 resize_wh: tuple[int, int]) -> None:
+        self.root = Path(root)
+        self.manifest = manifest
+        self.use_range = channel_count(channels) == 4
+        self.resize_wh = resize_wh
+
+    def __len__(self) -> int:
+        return len(self.manifest)
+
+    def load(self, index: int) -> NDArray[np.float32]:
+        rgb_rel = self.manifest.rgb_paths[index]
+        rgb = read_rgb(self.root / rgb_rel)
+        range_mm = read_range_mm(self.root / range_relpath_for(rgb_rel)) if self.use_range else None
+        return stack_channels(rgb, range_mm, self.resize_wh, str(self.root / rgb_rel))
+
+
+class PoseDataset(Dataset):
+    """Samples of one split; ``train`` selects random crops (seeded by seed, epoch and index)."""
+
+    def __init__(self, root: str | os.PathLike[str], split: str, channels: str, resize_wh: tuple[int, int],
+                 crop: int, norm: Normalization, train: bool, seed: int = 0) -> None:
+        crop_offsets((resize_wh[1], resize_wh[0]), crop, None)
+        self.reader = FrameReader(root, read_manifest(root, split), channels, resize_wh)
+        self.crop = crop
+        self.norm = norm
+        self.train = train
+        self.seed = seed
+        self.epoch = 0
+        self.xyz, self.q_wxyz = labels_from_poses(self.reader.manifest.T_world_cam, norm.position_mean_m)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.reader)
+
+    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        image = self.reader.load(index)
+        rng = np.random.default_rng((self.seed, self.epoch, index)) if self.train else None
+        row, col = crop_offsets(image.shape[:2], self.crop, rng)
+        image = image[row:row + self.crop, col:col + self.crop]
+        return to_tensor(image, self.norm), torch.from_numpy(self.xyz[index]), torch.from_numpy(self.q_wxyz[index])
+
+
+def compute_normalization(root: str | os.PathLike[str], split: str, channels: str,
+                          resize_wh: tuple[int, int]) -> Normalization:
+    """Per-channel mean/std over up to ``STATS_MAX_FRAMES`` evenly spaced training frames."""
+    reader = FrameReader(root, read_manifest(root, split), channels, resize_wh)
+    n = len(reader)
+    picks = np.unique(np.linspace(0, n - 1, min(n, STATS_MAX_FRAMES)).round().astype(int))
+    total = np.zeros(channel_count(channels))
+    total_sq = np.zeros_like(total)
+    count = 0
+    for i in picks:
+        pixels = reader.load(int(i)).reshape(-1, len(total)).astype(np.float64)
+        total += pixels.sum(axis=0)
+        total_sq += np.square(pixels).sum(axis=0)
+        count += len(pixels)
+    mean = total / count
+    std = np.sqrt(np.maximum(total_sq / count - mean**2, 0.0))
+    std = np.where(std > 1e-6, std, 1.0)  # a constant channel (e.g. no returns) is only centred
+    position_mean_m = reader.manifest.T_world_cam[:, :3, 3].mean(axis=0)
+    return Normalization(mean.astype(np.float32), std.astype(np.float32), position_mean_m)

@@ -1,0 +1,112 @@
+"""Load a trained run and predict camera poses (used by eval-reloc and relocalize).
+
+``load_run(run_dir, device, which)`` returns a :class:`Predictor`; it predicts ``T_world_cam``
+for a whole split (manifest order) or for single frames given at the dataset's stored size.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch.utils.data import DataLoader
+
+from fusionloc.errors import TrainingError
+from fusionloc.reloc.checkpoint import BEST, LAST, load_checkpoint
+from fusionloc.reloc.data import (
+    Normalization,
+    PoseDataset,
+    channel_count,
+    crop_offsets,
+    poses_from_labels,
+    stack_channels,
+    to_tensor,
+)
+from fusionloc.reloc.posenet import PoseNet
+
+
+@torch.no_grad()
+def predict_labels(net: PoseNet, loader: DataLoader, device: torch.device) -> tuple[NDArray[np.float64], ...]:
+    """Final-head predictions over ``loader``: (xyz (N,3), q_wxyz (N,4), xyz_true, q_true), float64."""
+    net.eval()
+    parts: list[list[NDArray[np.float64]]] = [[], [], [], []]
+    for images, xyz, q in loader:
+        xyz_pred, q_pred = net(images.to(device, non_blocking=True))
+        for store, value in zip(parts, (xyz_pred, q_pred, xyz, q), strict=True):
+            store.append(value.double().cpu().numpy())
+    return tuple(np.concatenate(p) for p in parts)
+
+
+def pose_errors(xyz_pred: NDArray[np.float64], q_pred_wxyz: NDArray[np.float64], xyz_true: NDArray[np.float64],
+                q_true_wxyz: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per-frame translation error (m) and rotation error (deg) between predictions and truth."""
+    err_m = np.linalg.norm(xyz_pred - xyz_true, axis=1)
+    q_unit = q_pred_wxyz / np.maximum(np.linalg.norm(q_pred_wxyz, axis=1, keepdims=True), 1e-12)
+    dot = np.clip(np.abs(np.sum(q_unit * q_true_wxyz, axis=1)), 0.0, 1.0)
+    return err_m, np.degrees(2.0 * np.arccos(dot))
+
+
+class Predictor:
+    """A trained PoseNet with the normalisation and label frame of its training split."""
+
+    def __init__(self, checkpoint: dict, device: str = "cpu", source: str = "checkpoint") -> None:
+        cfg = checkpoint["config"]
+        self.source = source
+        self.channels: str = cfg["channels"]
+        self.resize_wh: tuple[int, int] = (int(cfg["resize"][0]), int(cfg["resize"][1]))
+        self.crop: int = int(cfg["crop"])
+        self.norm = Normalization.from_state(checkpoint["normalization"])
+        self.train_positions_m: NDArray[np.float64] = checkpoint["train_positions_m"].numpy().astype(np.float64)
+        self.device = torch.device(device)
+        self.net = PoseNet(channel_count(self.channels), cfg["dropout_aux"], cfg["dropout"])
+        self.net.load_state_dict(checkpoint["model"])
+        self.net.to(self.device).eval()
+
+    def check_dataset(self, dataset_dir: str | os.PathLike[str], split: str) -> None:
+        """Raise :class:`TrainingError` when the split lacks the range channel the model needs."""
+        if self.channels == "rgbd" and not (Path(dataset_dir) / split / "range").is_dir():
+            raise TrainingError(f"{self.source}: model expects rgbd input but {Path(dataset_dir) / split} has no "
+                                "range/ folder (train with --channels rgb or build the dataset with range)")
+
+    def predict_split(self, dataset_dir: str | os.PathLike[str], split: str,
+                      batch_size: int = 32) -> NDArray[np.float64]:
+        """T_world_cam (N,4,4) float64 for every frame of ``split``, in manifest order."""
+        self.check_dataset(dataset_dir, split)
+        data = PoseDataset(dataset_dir, split, self.channels, self.resize_wh, self.crop, self.norm, train=False)
+        loader = DataLoader(data, batch_size=batch_size, shuffle=False, pin_memory=self.device.type == "cuda")
+        xyz, q, _, _ = predict_labels(self.net, loader, self.device)
+        return poses_from_labels(xyz, q, self.norm.position_mean_m)
+
+    @torch.no_grad()
+    def predict(self, rgb_uint8: NDArray[np.uint8],
+                range_mm_uint16: NDArray[np.uint16] | None = None) -> NDArray[np.float64]:
+        """T_world_cam (4,4) for one frame: ``rgb_uint8`` (H,W,3) and, for rgbd models, range (H,W) in mm."""
+        rgb = np.asarray(rgb_uint8)
+        if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise TrainingError(f"rgb_uint8: expected (H,W,3) uint8, got {rgb.dtype} {rgb.shape}")
+        if self.channels == "rgbd":
+            if range_mm_uint16 is None:
+                raise TrainingError(f"{self.source}: model expects rgbd input, range_mm_uint16 is missing")
+            range_mm = np.asarray(range_mm_uint16)
+            if range_mm.dtype != np.uint16 or range_mm.shape != rgb.shape[:2]:
+                raise TrainingError(f"range_mm_uint16: expected {rgb.shape[:2]} uint16, "
+                                    f"got {range_mm.dtype} {range_mm.shape}")
+        else:
+            range_mm = None
+        image = stack_channels(rgb, range_mm, self.resize_wh, "frame")
+        row, col = crop_offsets(image.shape[:2], self.crop, None)
+        batch = to_tensor(image[row:row + self.crop, col:col + self.crop], self.norm)[None].to(self.device)
+        xyz, q = self.net(batch)
+        return poses_from_labels(xyz.double().cpu().numpy(), q.double().cpu().numpy(), self.norm.position_mean_m)[0]
+
+
+def load_run(run_dir: str | os.PathLike[str], device: str = "cpu", which: str = "best") -> Predictor:
+    """Predictor from ``run_dir/checkpoint_<which>.pt`` (``which`` is 'best' or 'last')."""
+    names = {"best": BEST, "last": LAST}
+    if which not in names:
+        raise TrainingError(f"which: expected 'best' or 'last', got {which!r}")
+    path = Path(run_dir) / names[which]
+    return Predictor(load_checkpoint(path), device=device, source=str(path))

@@ -1,0 +1,397 @@
+"""PoseNet training loop: Adam, per-epoch checkpoints and metrics, resume, DDP under torchrun.
+
+Run folder::
+
+    RUN/config.yaml           the resolved TrainConfig (reloadable with ``train-reloc --config``)
+    RUN/metrics.csv           per epoch: losses per head, validation median errors, images/s
+    RUN/checkpoint_last.pt    after every epoch (model, optimizer, RNG states, sampler epoch)
+    RUN/checkpoint_best.pt    lowest validation median translation error (or training loss
+                              when there is no validation split)
+
+Determinism: the sample order of epoch ``e`` is ``DistributedSampler``'s permutation seeded with
+``seed + e`` (also with one process), random crops are seeded by (seed, epoch, index), and the
+RNG states are saved with every checkpoint, so ``resume`` continues bit-identically on CPU.
+Under ``torchrun`` every process trains on its share of each global batch (gradients averaged
+by DDP) and rank 0 alone writes files.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import logging
+import math
+import os
+import shutil
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+import torch.distributed as dist
+import yaml
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, DistributedSampler
+from tqdm import tqdm
+
+from fusionloc.atomic import write_text_atomic
+from fusionloc.dataset.layout import read_manifest
+from fusionloc.errors import FormatError, OutputExistsError, TrainingError
+from fusionloc.reloc.checkpoint import (
+    BEST,
+    LAST,
+    capture_rng_state,
+    load_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+)
+from fusionloc.reloc.data import PoseDataset, channel_count, compute_normalization
+from fusionloc.reloc.googlenet import load_torchvision_weights, read_state_dict
+from fusionloc.reloc.inference import Predictor, pose_errors, predict_labels
+from fusionloc.reloc.loss import PoseLoss
+from fusionloc.reloc.posenet import HEAD_NAMES, MIN_CROP_PX, PoseNet
+from fusionloc.rng import seed_everything
+
+log = logging.getLogger(__name__)
+
+CONFIG_FILE = "config.yaml"
+METRICS_FILE = "metrics.csv"
+METRIC_COLUMNS = ("epoch", "loss", *(f"loss_{h}" for h in HEAD_NAMES), "s_x", "s_q", "val_median_m",
+                  "val_median_deg", "images_per_s", "epoch_s")
+# Fields that may change when a run is resumed; all others must match the checkpoint.
+RESUMABLE_FIELDS = ("epochs", "workers", "device", "threads", "progress", "dataset", "run_dir")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on (saved as RUN/config.yaml)."""
+
+    dataset: str = ""
+    run_dir: str = ""
+    channels: str = "rgbd"
+    train_split: str = "train"
+    val_split: str | None = None
+    epochs: int = 30
+    batch_size: int = 32
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    beta: float = 500.0
+    learn_weights: bool = False
+    resize: list[int] = field(default_factory=lambda: [455, 256])  # W, H
+    crop: int = 224
+    pretrained: str | None = None
+    seed: int = 0
+    device: str = "cpu"
+    amp: bool = False
+    workers: int = 2
+    threads: int = 0  # torch intra-op threads per process; 0 = the process's share of the cores
+    freeze_bn: bool = False  # batch norm uses running statistics (small batches, fine-tuning)
+    dropout_aux: float = 0.7
+    dropout: float = 0.5
+    progress: bool = True
+
+    def validate(self) -> TrainConfig:
+        channel_count(self.channels)
+        if not self.dataset:
+            raise TrainingError("dataset: no dataset folder given")
+        if not self.run_dir:
+            raise TrainingError("run_dir: no run folder given (-o RUN)")
+        if len(self.resize) != 2 or min(self.resize) <= 0:
+            raise TrainingError(f"resize: expected [W, H] > 0, got {self.resize}")
+        if not MIN_CROP_PX <= self.crop <= min(self.resize):
+            raise TrainingError(f"crop: expected {MIN_CROP_PX} <= crop <= {min(self.resize)} (resize "
+                                f"{self.resize[0]}x{self.resize[1]}), got {self.crop}")
+        for name in ("epochs", "batch_size"):
+            if getattr(self, name) <= 0:
+                raise TrainingError(f"{name}: expected a positive integer, got {getattr(self, name)}")
+        if not (self.lr > 0 and math.isfinite(self.lr)) or not self.beta > 0:
+            raise TrainingError(f"lr, beta: expected positive finite values, got {self.lr}, {self.beta}")
+        if self.device not in ("cpu", "cuda"):
+            raise TrainingError(f"device: expected 'cpu' or 'cuda', got {self.device!r}")
+        if self.device == "cuda" and not torch.cuda.is_available():
+            raise TrainingError("device: 'cuda' requested but torch sees no CUDA device")
+        return self
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "config") -> TrainConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise FormatError(f"{source}: unknown config keys {unknown} (known: {sorted(known)})")
+        cfg = cls(**data)
+        cfg.resize = [int(v) for v in cfg.resize]
+        return cfg
+
+
+def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Mapping from a YAML config file (safe loader)."""
+    try:
+        data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    except OSError as err:
+        raise FormatError(f"{path}: cannot read config ({err.strerror})") from err
+    except yaml.YAMLError as err:
+        raise FormatError(f"{path}: invalid YAML ({str(err).splitlines()[0]})") from err
+    if not isinstance(data, dict):
+        raise FormatError(f"{path}: expected a mapping of config keys")
+    return data
+
+
+def write_config(path: str | os.PathLike[str], cfg: TrainConfig) -> None:
+    write_text_atomic(path, yaml.safe_dump(cfg.to_dict(), sort_keys=False))
+
+
+@dataclass(frozen=True)
+class DistContext:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    local_world_size: int = 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: str) -> DistContext:
+    """Join the process group when started by torchrun (WORLD_SIZE > 1): gloo on CPU, nccl on CUDA."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistContext()
+    if not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device == "cuda" else "gloo")
+    return DistContext(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")),
+                       int(os.environ.get("LOCAL_WORLD_SIZE", str(world))))
+
+
+def default_threads(ctx: DistContext, workers: int) -> int:
+    """Intra-op threads: this process's share of the cores, leaving one per loader worker."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // ctx.local_world_size - workers // 2)
+
+
+def _worker_init(_: int) -> None:
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+
+
+class TrainModule(nn.Module):
+    """PoseNet and its loss in one module, so DDP also averages the learned loss weights."""
+
+    def __init__(self, net: PoseNet, criterion: PoseLoss) -> None:
+        super().__init__()
+        self.net = net
+        self.criterion = criterion
+
+    def forward(self, images: Tensor, xyz: Tensor, q: Tensor) -> tuple[Tensor, list[Tensor]]:
+        outputs = self.net(images)
+        return self.criterion([(x.float(), qq.float()) for x, qq in outputs], xyz, q)
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    run_dir: Path
+    epochs_done: int
+    best_epoch: int
+    best_value: float
+    metrics: list[dict[str, Any]]
+
+
+def _format_metrics(rows: list[dict[str, Any]]) -> str:
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=METRIC_COLUMNS, lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: ("" if row.get(k) is None else row[k]) for k in METRIC_COLUMNS})
+    return out.getvalue()
+
+
+def _prepare_run_dir(cfg: TrainConfig, resume: bool, overwrite: bool) -> Path:
+    run_dir = Path(cfg.run_dir)
+    outputs = [run_dir / n for n in (CONFIG_FILE, METRICS_FILE, LAST, BEST)]
+    if resume:
+        if not (run_dir / LAST).is_file():
+            raise TrainingError(f"{run_dir / LAST}: nothing to resume (no checkpoint_last.pt)")
+        return run_dir
+    present = [p.name for p in outputs if p.exists()]
+    if present and not overwrite:
+        raise OutputExistsError(f"{run_dir}: holds a run ({', '.join(present)}); pass --overwrite or --resume")
+    for path in outputs:
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return run_dir
+
+
+def _check_resume(cfg: TrainConfig, saved: dict[str, Any], path: Path) -> None:
+    diff = [f"{k}: {saved.get(k)!r} -> {v!r}" for k, v in cfg.to_dict().items()
+            if k not in RESUMABLE_FIELDS and saved.get(k) != v]
+    if diff:
+        raise TrainingError(f"{path}: cannot resume with a different setup ({'; '.join(diff)})")
+
+
+def _set_train_mode(module: nn.Module, freeze_bn: bool) -> None:
+    module.train()
+    if freeze_bn:
+        for m in module.modules():
+            if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                m.eval()
+
+
+def _check_channels(cfg: TrainConfig, split: str) -> None:
+    if cfg.channels == "rgbd" and not (Path(cfg.dataset) / split / "range").is_dir():
+        raise TrainingError(f"{Path(cfg.dataset) / split}: no range/ folder for --channels rgbd "
+                            "(use --channels rgb or a dataset with range images)")
+
+
+def train(cfg: TrainConfig, resume: bool = False, overwrite: bool = False) -> TrainResult:
+    """Train (or resume) the run described by ``cfg``; returns the metrics of every epoch."""
+    cfg.validate()
+    ctx = init_distributed(cfg.device)
+    try:
+        return _train(cfg, ctx, resume, overwrite)
+    finally:
+        if ctx.world_size > 1 and dist.is_initialized():
+            dist.destroy_process_group()
+
+
+def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) -> TrainResult:
+    if cfg.batch_size % ctx.world_size:
+        raise TrainingError(f"batch_size: {cfg.batch_size} is not divisible by the {ctx.world_size} processes")
+    torch.set_num_threads(cfg.threads or default_threads(ctx, cfg.workers))
+    device = torch.device(f"cuda:{ctx.local_rank}" if cfg.device == "cuda" else "cpu")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
+    run_dir = Path(cfg.run_dir)
+    if ctx.is_main:
+        _prepare_run_dir(cfg, resume, overwrite)
+    if ctx.world_size > 1:
+        dist.barrier()
+    for split in (cfg.train_split, cfg.val_split):
+        if split is not None:
+            read_manifest(cfg.dataset, split)
+            _check_channels(cfg, split)
+
+    seed_everything(cfg.seed)
+    checkpoint = load_checkpoint(run_dir / LAST) if resume else None
+    if checkpoint is not None:
+        _check_resume(cfg, checkpoint["config"], run_dir / LAST)
+        norm = Predictor(checkpoint, source=str(run_dir / LAST)).norm
+    else:
+        norm = compute_normalization(cfg.dataset, cfg.train_split, cfg.channels, tuple(cfg.resize))
+    resize_wh = (cfg.resize[0], cfg.resize[1])
+    train_set = PoseDataset(cfg.dataset, cfg.train_split, cfg.channels, resize_wh, cfg.crop, norm, True, cfg.seed)
+    val_set = (PoseDataset(cfg.dataset, cfg.val_split, cfg.channels, resize_wh, cfg.crop, norm, False)
+               if cfg.val_split else None)
+    positions_m = torch.from_numpy(train_set.reader.manifest.T_world_cam[:, :3, 3].copy())
+
+    net = PoseNet(channel_count(cfg.channels), cfg.dropout_aux, cfg.dropout)
+    if cfg.pretrained and checkpoint is None:
+        left = load_torchvision_weights(net, read_state_dict(cfg.pretrained), source=cfg.pretrained)
+        log.info("loaded %s; %d head tensors start from random init", cfg.pretrained, len(left))
+    criterion = PoseLoss(cfg.beta, cfg.learn_weights)
+    module = TrainModule(net, criterion).to(device)
+    if ctx.world_size > 1 and device.type == "cuda":
+        module = nn.SyncBatchNorm.convert_sync_batchnorm(module)
+    optimizer = torch.optim.Adam(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scaler = torch.amp.GradScaler("cuda", enabled=cfg.amp and device.type == "cuda")
+    rows: list[dict[str, Any]] = []
+    start_epoch, best_epoch, best_value = 0, 0, math.inf
+    if checkpoint is not None:
+        net.load_state_dict(checkpoint["model"])
+        criterion.load_state_dict(checkpoint["criterion"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        scaler.load_state_dict(checkpoint["scaler"])
+        restore_rng_state(checkpoint["rng"])
+        rows = list(checkpoint["metrics"])
+        start_epoch, best_epoch, best_value = checkpoint["epoch"], checkpoint["best_epoch"], checkpoint["best_value"]
+    trained: nn.Module = module
+    if ctx.world_size > 1:
+        device_ids = [device.index] if device.type == "cuda" else None
+        trained = nn.parallel.DistributedDataParallel(module, device_ids=device_ids)
+    if ctx.is_main:
+        write_config(run_dir / CONFIG_FILE, cfg)
+
+    sampler = DistributedSampler(train_set, num_replicas=ctx.world_size, rank=ctx.rank, shuffle=True, seed=cfg.seed)
+    pin = device.type == "cuda"
+    loader = DataLoader(train_set, batch_size=cfg.batch_size // ctx.world_size, sampler=sampler,
+                        num_workers=cfg.workers, pin_memory=pin, worker_init_fn=_worker_init if cfg.workers else None)
+    val_loader = (DataLoader(val_set, batch_size=cfg.batch_size, shuffle=False, num_workers=cfg.workers,
+                             pin_memory=pin, worker_init_fn=_worker_init if cfg.workers else None)
+                  if val_set is not None else None)
+    autocast_dtype = torch.float16 if device.type == "cuda" else torch.bfloat16
+
+    for epoch in range(start_epoch, cfg.epochs):
+        sampler.set_epoch(epoch)
+        train_set.set_epoch(epoch)
+        _set_train_mode(trained, cfg.freeze_bn)
+        sums = torch.zeros(1 + len(HEAD_NAMES), dtype=torch.float64)
+        seen = 0
+        t0 = time.perf_counter()
+        bar = tqdm(total=len(sampler) * ctx.world_size, unit="img", desc=f"epoch {epoch + 1}/{cfg.epochs}",
+                   disable=not (cfg.progress and ctx.is_main), leave=False, dynamic_ncols=True)
+        for step, (images, xyz, q) in enumerate(loader):
+            images, xyz, q = (t.to(device, non_blocking=pin) for t in (images, xyz, q))
+            with torch.autocast(device_type=device.type, dtype=autocast_dtype, enabled=cfg.amp):
+                total, per_head = trained(images, xyz, q)
+            values = torch.stack([total.detach(), *(h.detach() for h in per_head)]).double().cpu()
+            if ctx.world_size > 1:
+                dist.all_reduce(values)
+                values /= ctx.world_size
+            if not torch.isfinite(values).all():
+                last = run_dir / LAST
+                raise TrainingError(f"loss is not finite ({values[0].item()}) at epoch {epoch + 1} step {step + 1}: "
+                                    f"training stopped; last good checkpoint: {last if last.exists() else 'none yet'} "
+                                    "(lower --lr or check the labels)")
+            optimizer.zero_grad(set_to_none=True)
+            scaler.scale(total).backward()
+            scaler.step(optimizer)
+            scaler.update()
+            batch = len(images) * ctx.world_size
+            sums += values * batch
+            seen += batch
+            bar.update(batch)
+            bar.set_postfix(loss=f"{values[0].item():.3f}")
+        bar.close()
+        epoch_s = time.perf_counter() - t0
+        means = (sums / max(seen, 1)).tolist()
+        row: dict[str, Any] = {"epoch": epoch + 1, "loss": means[0],
+                               **{f"loss_{h}": v for h, v in zip(HEAD_NAMES, means[1:], strict=True)},
+                               "s_x": criterion.s_x.item() if cfg.learn_weights else None,
+                               "s_q": criterion.s_q.item() if cfg.learn_weights else None,
+                               "val_median_m": None, "val_median_deg": None,
+                               "images_per_s": seen / epoch_s, "epoch_s": epoch_s}
+        if ctx.is_main:
+            if val_loader is not None:
+                err_m, err_deg = pose_errors(*predict_labels(net, val_loader, device))
+                row["val_median_m"], row["val_median_deg"] = float(np.median(err_m)), float(np.median(err_deg))
+            rows.append(row)
+            value = row["val_median_m"] if val_loader is not None else row["loss"]
+            is_best = value < best_value
+            if is_best:
+                best_epoch, best_value = epoch + 1, value
+            payload = {"config": cfg.to_dict(), "epoch": epoch + 1, "model": net.state_dict(),
+                       "criterion": criterion.state_dict(), "optimizer": optimizer.state_dict(),
+                       "scaler": scaler.state_dict(), "normalization": norm.to_state(),
+                       "train_positions_m": positions_m, "metrics": rows, "best_epoch": best_epoch,
+                       "best_value": best_value, "rng": capture_rng_state()}
+            save_checkpoint(run_dir / LAST, payload)
+            if is_best:
+                save_checkpoint(run_dir / BEST, payload)
+            write_text_atomic(run_dir / METRICS_FILE, _format_metrics(rows))
+            log.info("epoch %d/%d: loss %.4f, val median %s m / %s deg, %.1f img/s", epoch + 1, cfg.epochs,
+                     row["loss"], _fmt(row["val_median_m"]), _fmt(row["val_median_deg"]), row["images_per_s"])
+        if ctx.world_size > 1:
+            dist.barrier()
+    return TrainResult(run_dir, cfg.epochs, best_epoch, best_value, rows)
+
+
+def _fmt(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f}"

@@ -1,0 +1,63 @@
+"""Evaluate a sequence of regressed poses against ground truth, raw and through the particle filter."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from fusionloc.errors import FilterError
+from fusionloc.reloc.metrics import check_poses, check_stamps, pose_errors, summarize
+from fusionloc.reloc.particle_filter import FilterConfig, FilteredSequence, filter_sequence
+from fusionloc.rng import RngLike
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Poses (N,4,4) of one sequence, their per-frame errors and, with the filter, its output."""
+
+    stamps_ns: NDArray[np.int64]
+    T_world_cam_gt: Array
+    T_world_cam_raw: Array
+    raw_translation_m: Array
+    raw_rotation_deg: Array
+    filtered: FilteredSequence | None = None
+    pf_translation_m: Array | None = None
+    pf_rotation_deg: Array | None = None
+    pf_config: FilterConfig | None = None
+
+    def metrics(self) -> dict[str, dict[str, float | int]]:
+        """``{'raw': summary, 'pf': summary}`` (``pf`` only with the filter); see :func:`summarize`."""
+        out = {"raw": summarize(self.raw_translation_m, self.raw_rotation_deg)}
+        if self.pf_translation_m is not None and self.pf_rotation_deg is not None:
+            out["pf"] = summarize(self.pf_translation_m, self.pf_rotation_deg)
+        return out
+
+    def medians(self, pf: bool) -> tuple[float, float]:
+        """(translation median (m), rotation median (deg)) of the raw or filtered poses."""
+        section = self.metrics()["pf" if pf else "raw"]
+        return float(section["translation_median_m"]), float(section["rotation_median_deg"])
+
+
+def evaluate_sequence(stamps_ns: ArrayLike, T_world_cam_pred: ArrayLike, T_world_cam_gt: ArrayLike,
+                      pf_config: FilterConfig | None = None, rng: RngLike = 0, pf: bool = False) -> Evaluation:
+    """Errors of predictions (N,4,4) against ground truth (N,4,4) at ``stamps_ns`` (N,).
+
+    With ``pf`` (or a ``pf_config``) the predictions are also smoothed by the particle filter.
+    """
+    stamps = check_stamps(stamps_ns, "stamps_ns")
+    T_pred = check_poses(T_world_cam_pred, "predicted poses")
+    T_gt = check_poses(T_world_cam_gt, "ground-truth poses")
+    for name, T in (("predicted poses", T_pred), ("ground-truth poses", T_gt)):
+        if len(T) != len(stamps):
+            raise FilterError(f"{name}: {len(T)} poses for {len(stamps)} stamps")
+    raw_t, raw_r = pose_errors(T_pred, T_gt, "predicted poses", "ground-truth poses")
+    if not pf and pf_config is None:
+        return Evaluation(stamps, T_gt, T_pred, raw_t, raw_r)
+    config = pf_config or FilterConfig()
+    filtered = filter_sequence(stamps, T_pred, config, rng)
+    pf_t, pf_r = pose_errors(filtered.T_world_cam, T_gt, "filtered poses", "ground-truth poses")
+    return Evaluation(stamps, T_gt, T_pred, raw_t, raw_r, filtered, pf_t, pf_r, config)

@@ -1,0 +1,350 @@
+"""Particle filter over 6-DOF camera poses (Jo et al. 2019, Algorithm 1), vectorised numpy.
+
+Each particle carries a position (m), an orientation quaternion (x y z w), a linear velocity
+(m/s) and an angular velocity (rad/s), all in the world frame. One step:
+
+1. predict: constant-velocity motion (Algorithm 1, line 6) driven by white linear and angular
+   acceleration noise, so the position and orientation process noise are set separately;
+2. weight: wᵢ ∝ exp(-‖P̂ₜ - xᵢ‖² / 2σ²) with the regressed pose P̂ₜ (line 7), in log space;
+   the position and quaternion parts may have separate scales;
+3. estimate: weighted mean position, Markley quaternion average, 6x6 covariance;
+4. resample: systematic, every step (the paper) or when the effective sample size < N/2.
+
+Robustness beyond the paper: a measurement farther than the gate from every particle is an
+outlier and is not applied; so is one whose likelihood underflows for every particle
+(``degenerate``). After ``recovery_after`` such measurements in a row a fraction of the particles
+is re-seeded around the latest measurement (``reseed``), which recovers from a kidnapping.
+A missing or NaN measurement predicts only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from fusionloc.calib.transforms import check_shape
+from fusionloc.errors import FilterError
+from fusionloc.reloc import quaternion as quat
+from fusionloc.rng import RngLike, as_generator
+
+Array = NDArray[np.float64]
+
+# Rows of the component-major (13, N) particle state: each component is a contiguous row.
+POS, QUAT, VEL, ANG = slice(0, 3), slice(3, 7), slice(7, 10), slice(10, 13)
+STATE_DIM = 13
+
+LOG_UNDERFLOW = math.log(np.finfo(np.float64).tiny)  # below this exp() is 0 in float64
+
+EVENTS = ("init", "update", "predict", "outlier", "degenerate", "reseed", "waiting")
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    """Particle filter settings. Noise values are standard deviations.
+
+    Process noise is a random walk of the velocities: ``velocity_noise_m_s`` and
+    ``angular_velocity_noise_rad_s`` are their standard deviations after one second (per √s).
+    """
+
+    particles: int = 1000
+    sigma: float = 0.1  # paper: σ of the pose-vector likelihood
+    sigma_position_m: float | None = None  # None: sigma
+    sigma_orientation: float | None = None  # quaternion distance ‖q̂ - q‖ (≈ half-angle, rad); None: sigma
+    velocity_noise_m_s: float = 1.0
+    angular_velocity_noise_rad_s: float = 0.2
+    init_position_m: float = 0.5
+    init_orientation_rad: float = 0.05
+    init_velocity_m_s: float = 2.0
+    init_angular_velocity_rad_s: float = 0.1
+    resample: str = "always"  # "always" (the paper) or "ess" (when ESS < N/2)
+    gate_position_m: float = 10.0  # a measurement farther from every particle is an outlier
+    gate_orientation_deg: float = 60.0
+    recovery_after: int = 5  # consecutive inconsistent measurements before re-seeding
+    reseed_fraction: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.particles < 2:
+            raise FilterError(f"particles: need at least 2, got {self.particles}")
+        positive = ("sigma", "gate_position_m", "gate_orientation_deg")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise FilterError(f"{name}: expected > 0, got {getattr(self, name)}")
+        for name in ("sigma_position_m", "sigma_orientation"):
+            value = getattr(self, name)
+            if value is not None and not (value > 0 and math.isfinite(value)):
+                raise FilterError(f"{name}: expected a finite value > 0, got {value}")
+        for name in ("velocity_noise_m_s", "angular_velocity_noise_rad_s", "init_position_m", "init_orientation_rad",
+                     "init_velocity_m_s", "init_angular_velocity_rad_s"):
+            value = getattr(self, name)
+            if not (value >= 0 and math.isfinite(value)):
+                raise FilterError(f"{name}: expected a finite value >= 0, got {value}")
+        if self.resample not in ("always", "ess"):
+            raise FilterError(f"resample: expected 'always' or 'ess', got {self.resample!r}")
+        if self.recovery_after < 1:
+            raise FilterError(f"recovery_after: expected >= 1, got {self.recovery_after}")
+        if not 0 < self.reseed_fraction <= 1:
+            raise FilterError(f"reseed_fraction: expected in (0, 1], got {self.reseed_fraction}")
+
+    @property
+    def sigma_p(self) -> float:
+        return self.sigma if self.sigma_position_m is None else self.sigma_position_m
+
+    @property
+    def sigma_q(self) -> float:
+        return self.sigma if self.sigma_orientation is None else self.sigma_orientation
+
+    def to_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, object]) -> FilterConfig:
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise FilterError(f"filter config: unknown fields {unknown}")
+        return cls(**data)  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """One filter step: the estimate ``T_world_cam`` (4,4), its covariance (6,6) over
+    [position (m), rotation vector at the mean (rad)], the effective sample size and what happened."""
+
+    T_world_cam: Array
+    covariance: Array
+    ess: float
+    event: str
+    events: tuple[str, ...] = field(default=())
+
+    @property
+    def reseeded(self) -> bool:
+        return "reseed" in self.events
+
+
+def systematic_resample(weights: Array, rng: np.random.Generator) -> NDArray[np.intp]:
+    """Indices (N,) drawn by systematic resampling of normalised ``weights`` (N,).
+
+    One uniform offset u ~ U[0,1): sample k takes the particle whose cumulative weight first
+    exceeds (u + k) / N, so particle i is drawn ⌊N wᵢ⌋ or ⌈N wᵢ⌉ times.
+    """
+    n = len(weights)
+    positions = (rng.random() + np.arange(n)) / n
+    cumulative = np.cumsum(weights)
+    cumulative[-1] = 1.0  # guard against rounding below the last position
+    return np.searchsorted(cumulative, positions, side="right")
+
+
+class ParticleFilter:
+    """Streaming filter: call :meth:`step` with each regressed pose (or None) and its stamp."""
+
+    def __init__(self, config: FilterConfig | None = None, rng: RngLike = None) -> None:
+        self.config = config or FilterConfig()
+        self.rng = as_generator(rng)
+        c = self.config
+        n = c.particles
+        self.state = np.zeros((STATE_DIM, n))
+        self.log_weights = np.zeros(n)
+        self.weights = np.full(n, 1.0 / n)
+        self.initialised = False
+        self.last_stamp_ns: int | None = None
+        self.inconsistent_run = 0
+        self._process_std = np.repeat([c.velocity_noise_m_s, c.angular_velocity_noise_rad_s], 3)[:, None]
+        self._init_std = np.repeat(
+            [c.init_position_m, c.init_orientation_rad, c.init_velocity_m_s, c.init_angular_velocity_rad_s], 3
+        )[:, None]
+        self._inv_2sp2 = 1.0 / (2.0 * c.sigma_p**2)
+        self._inv_2sq2 = 1.0 / (2.0 * c.sigma_q**2)
+        self._gate_p2 = c.gate_position_m**2
+        self._gate_dot = math.cos(math.radians(min(c.gate_orientation_deg, 180.0)) / 2.0)
+
+    # -- particle set ----------------------------------------------------------------------------
+    def _seed(self, rows: NDArray[np.intp] | slice, position: Array, quat_xyzw: Array,
+              velocity: Array, angular: Array) -> None:
+        """Draw particles ``rows`` around a pose with the initial spreads (Algorithm 1, line 4)."""
+        k = self.state[:, rows].shape[1]
+        noise = self.rng.standard_normal((12, k)) * self._init_std
+        seeded = np.empty((STATE_DIM, k))
+        seeded[POS] = position[:, None] + noise[0:3]
+        seeded[QUAT] = quat.multiply(quat.exp_rotvec(noise[3:6].T), quat_xyzw).T
+        seeded[VEL] = velocity[:, None] + noise[6:9]
+        seeded[ANG] = angular[:, None] + noise[9:12]
+        self.state[:, rows] = seeded
+
+    def _predict(self, dt_s: float) -> None:
+        """Constant-velocity motion (Algorithm 1, line 6) with velocity random walks.
+
+        Over dt the velocity changes by δv ~ N(0, σ² dt) and the pose moves by (v + δv/2) dt,
+        the exact integral of a velocity ramping linearly from v to v + δv; likewise for rotation.
+        """
+        s = self.state
+        dv = self.rng.standard_normal((6, s.shape[1]))
+        dv *= self._process_std * math.sqrt(dt_s)
+        s[POS] += (s[VEL] + 0.5 * dv[0:3]) * dt_s
+        rotvec = (s[ANG] + 0.5 * dv[3:6]) * dt_s
+        s[VEL] += dv[0:3]
+        s[ANG] += dv[3:6]
+        q = quat.multiply(quat.exp_rotvec(rotvec.T), s[QUAT].T)
+        q_rows = q.T
+        q_rows /= np.sqrt(np.einsum("ij,ij->j", q_rows, q_rows))
+        s[QUAT] = q_rows
+
+    def _log_likelihood(self, position: Array, quat_xyzw: Array) -> tuple[Array, bool]:
+        """Per-particle log-likelihood and whether any particle lies inside the gate."""
+        s = self.state
+        d = s[POS] - position[:, None]
+        dp2 = np.einsum("ij,ij->j", d, d)
+        absdot = np.abs(quat_xyzw @ s[QUAT])
+        # ‖q̂ - q‖² on the nearer hemisphere = 2 - 2|⟨q̂, q⟩|
+        loglik = -(dp2 * self._inv_2sp2 + (2.0 - 2.0 * absdot) * self._inv_2sq2)
+        inside = bool(np.any((dp2 <= self._gate_p2) & (absdot >= self._gate_dot)))
+        return loglik, inside
+
+    def _normalise(self) -> None:
+        lw = self.log_weights
+        lw -= lw.max()
+        w = np.exp(lw)
+        w /= w.sum()
+        self.weights = w
+
+    def _estimate(self) -> tuple[Array, Array]:
+        """Weighted mean pose (4,4) and covariance (6,6) of [position, rotation vector]."""
+        s, w = self.state, self.weights
+        mean_p = s[POS] @ w
+        q = s[QUAT].T
+        mean_q = quat.average(q, w)
+        dev = np.empty((6, s.shape[1]))
+        dev[0:3] = s[POS] - mean_p[:, None]
+        dev[3:6] = quat.log_rotvec(quat.multiply(q, quat.conjugate(mean_q))).T
+        cov = (dev * w) @ dev.T
+        T = np.eye(4)
+        T[:3, :3] = quat.to_matrix(mean_q)
+        T[:3, 3] = mean_p
+        return T, cov
+
+    def _resample(self) -> None:
+        idx = systematic_resample(self.weights, self.rng)
+        self.state = self.state[:, idx]
+        n = len(idx)
+        self.log_weights = np.zeros(n)
+        self.weights = np.full(n, 1.0 / n)
+
+    def effective_sample_size(self) -> float:
+        return float(1.0 / np.dot(self.weights, self.weights))
+
+    # -- public ----------------------------------------------------------------------------------
+    def step(self, T_world_cam_meas: ArrayLike | None, stamp_ns: int) -> StepResult:
+        """Advance to ``stamp_ns`` and apply the measured pose (4,4); None or NaN predicts only."""
+        position, quat_xyzw = self._measurement(T_world_cam_meas)
+        return self.step_tq(position, quat_xyzw, stamp_ns)
+
+    def step_tq(self, position: Array | None, quat_xyzw: Array | None, stamp_ns: int) -> StepResult:
+        """:meth:`step` with the measurement as position (3,) and unit quaternion (4,) x y z w."""
+        stamp_ns = int(stamp_ns)
+        have = position is not None and quat_xyzw is not None
+        if not self.initialised:
+            if not have:
+                nan = np.full((4, 4), np.nan)
+                return StepResult(nan, np.full((6, 6), np.nan), 0.0, "waiting", ("waiting",))
+            zero = np.zeros(3)
+            self._seed(slice(None), position, quat_xyzw, zero, zero)
+            self.initialised = True
+            self.last_stamp_ns = stamp_ns
+            self.log_weights[:] = 0.0
+            return self._finish(("init",), position, quat_xyzw)
+
+        assert self.last_stamp_ns is not None
+        if stamp_ns <= self.last_stamp_ns:
+            raise FilterError(f"stamp_ns: stamps must increase, got {stamp_ns} after {self.last_stamp_ns}")
+        self._predict((stamp_ns - self.last_stamp_ns) * 1e-9)
+        self.last_stamp_ns = stamp_ns
+        if not have:
+            self._normalise()
+            return self._finish(("predict",), None, None)
+        return self._update(position, quat_xyzw)
+
+    def _update(self, position: Array, quat_xyzw: Array) -> StepResult:
+        events: list[str] = []
+        loglik, inside = self._log_likelihood(position, quat_xyzw)
+        if inside and (self.log_weights + loglik).max() < LOG_UNDERFLOW:
+            events.append("degenerate")  # every linear-domain weight would be 0
+        elif not inside:
+            events.append("outlier")
+        if events:
+            self.inconsistent_run += 1
+            if self.inconsistent_run < self.config.recovery_after:
+                self._normalise()
+                return self._finish(tuple(events), None, None)
+            self._reseed(position, quat_xyzw)
+            events.append("reseed")
+            loglik, _ = self._log_likelihood(position, quat_xyzw)
+        else:
+            events.append("update")
+        self.inconsistent_run = 0
+        self.log_weights += loglik  # Algorithm 1, line 7, in log space
+        self._normalise()
+        return self._finish(tuple(events), position, quat_xyzw)
+
+    def _reseed(self, position: Array, quat_xyzw: Array) -> None:
+        """Replace the lowest-weight fraction of particles by draws around the measurement."""
+        n = self.config.particles
+        k = max(1, int(round(self.config.reseed_fraction * n)))
+        rows = np.argsort(self.log_weights)[:k]
+        velocity = self.state[VEL] @ self.weights
+        angular = self.state[ANG] @ self.weights
+        self._seed(rows, position, quat_xyzw, velocity, angular)
+        self.log_weights[rows] = self.log_weights.max()
+
+    def _finish(self, events: tuple[str, ...], position: Array | None, quat_xyzw: Array | None) -> StepResult:
+        if events[0] == "init":
+            self._normalise()
+        T, cov = self._estimate()
+        ess = self.effective_sample_size()
+        if self.config.resample == "always" or ess < 0.5 * self.config.particles:
+            self._resample()
+        return StepResult(T, cov, ess, events[-1], events)
+
+    @staticmethod
+    def _measurement(T_world_cam_meas: ArrayLike | None) -> tuple[Array | None, Array | None]:
+        if T_world_cam_meas is None:
+            return None, None
+        T = check_shape(T_world_cam_meas, (4, 4), "T_world_cam_meas")
+        if not np.all(np.isfinite(T[:3])):
+            return None, None
+        return T[:3, 3].copy(), quat.from_matrix(T[:3, :3])
+
+
+@dataclass(frozen=True)
+class FilteredSequence:
+    """Output of :func:`filter_sequence`: estimates (N,4,4), covariances (N,6,6), ESS (N,), events (N,)."""
+
+    T_world_cam: Array
+    covariance: Array
+    ess: Array
+    events: list[str]
+
+    def event_counts(self) -> dict[str, int]:
+        parts = [e.split("+") for e in self.events]
+        counts = {e: sum(e in p for p in parts) for e in EVENTS}
+        return {e: n for e, n in counts.items() if n}
+
+
+def filter_sequence(stamps_ns: ArrayLike, T_world_cam_meas: ArrayLike, config: FilterConfig | None = None,
+                    rng: RngLike = None) -> FilteredSequence:
+    """Run the filter over measured poses (N,4,4) at increasing ``stamps_ns`` (N,); NaN rows predict only."""
+    T_meas = check_shape(T_world_cam_meas, (None, 4, 4), "T_world_cam_meas")
+    stamps = np.asarray(stamps_ns)
+    if stamps.shape != (len(T_meas),):
+        raise FilterError(f"stamps_ns: expected shape ({len(T_meas)},), got {stamps.shape}")
+    pf = ParticleFilter(config, rng)
+    out_T = np.empty_like(T_meas)
+    out_cov = np.empty((len(T_meas), 6, 6))
+    ess = np.empty(len(T_meas))
+    events: list[str] = []
+    for i, (stamp, T) in enumerate(zip(stamps, T_meas, strict=True)):
+        result = pf.step(T, int(stamp))
+        out_T[i], out_cov[i], ess[i] = result.T_world_cam, result.covariance, result.ess
+        events.append("+".join(result.events))
+    return FilteredSequence(out_T, out_cov, ess, events)

@@ -1,0 +1,77 @@
+"""Evaluation figures (matplotlib, Agg): the trajectory plot of Jo et al. Fig. 5 and error CDFs."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusionloc.atomic import atomic_path
+
+Array = NDArray[np.float64]
+
+
+def _figure(ncols: int = 1, size: tuple[float, float] = (6.4, 5.2)):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, ncols, figsize=size, squeeze=False)
+    return plt, fig, axes[0]
+
+
+def _save(plt, fig, path: str | os.PathLike[str]) -> None:
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=120)
+    plt.close(fig)
+
+
+def plane_axes(positions_m: Array) -> tuple[int, int]:
+    """The two world axes (indices) along which ``positions_m`` (N,3) spread most: the map plane."""
+    spread = np.ptp(positions_m, axis=0)
+    first, second = np.argsort(spread)[::-1][:2]
+    return int(min(first, second)), int(max(first, second))
+
+
+def plot_trajectory(path: str | os.PathLike[str], gt_m: Array, posenet_m: Array, filtered_m: Array | None = None,
+                    train_m: Array | None = None, title: str = "") -> None:
+    """Top view of positions (N,3): training trajectory, test ground truth, PoseNet, filtered (Fig. 5)."""
+    everything = [a for a in (gt_m, posenet_m, filtered_m, train_m) if a is not None and len(a)]
+    i, j = plane_axes(np.concatenate(everything))
+    plt, fig, (ax,) = _figure()
+    if train_m is not None and len(train_m):
+        ax.plot(train_m[:, i], train_m[:, j], ".", color="0.75", ms=2, label="training trajectory")
+    ax.plot(posenet_m[:, i], posenet_m[:, j], ".", color="tab:red", ms=3, label="PoseNet")
+    ax.plot(gt_m[:, i], gt_m[:, j], "-", color="black", lw=1.5, label="ground truth")
+    if filtered_m is not None:
+        ax.plot(filtered_m[:, i], filtered_m[:, j], "-", color="tab:blue", lw=1.2, label="particle filter")
+    names = "xyz"
+    ax.set_xlabel(f"{names[i]} (m)")
+    ax.set_ylabel(f"{names[j]} (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+    if title:
+        ax.set_title(title)
+    _save(plt, fig, path)
+
+
+def plot_error_cdf(path: str | os.PathLike[str], translation_m: Mapping[str, Array],
+                   rotation_deg: Mapping[str, Array]) -> None:
+    """Cumulative distributions of translation and rotation errors, one curve per label."""
+    plt, fig, (ax_t, ax_r) = _figure(ncols=2, size=(10.0, 4.2))
+    for ax, series, unit in ((ax_t, translation_m, "translation error (m)"), (ax_r, rotation_deg,
+                                                                               "rotation error (deg)")):
+        for label, errors in series.items():
+            e = np.sort(np.asarray(errors, dtype=np.float64))
+            ax.step(e, np.arange(1, len(e) + 1) / len(e), where="post", label=label)
+        ax.set_xlabel(unit)
+        ax.set_ylabel("fraction of frames")
+        ax.set_ylim(0, 1)
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="lower right", fontsize="small")
+    _save(plt, fig, path)

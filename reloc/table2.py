@@ -1,0 +1,49 @@
+"""Table 2 of Jo et al. 2019: median pose errors of the four systems on each test split."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+from fusionloc.errors import FilterError
+
+
+@dataclass(frozen=True)
+class System:
+    """One row of Table 2: the network's input channels and whether the particle filter runs."""
+
+    name: str
+    channels: str
+    pf: bool
+
+
+SYSTEMS = (
+    System("PoseNet", "rgb", False),
+    System("PoseNet+Depth", "rgbd", False),
+    System("PoseNet+PF", "rgb", True),
+    System("Proposed", "rgbd", True),
+)
+
+# results[system name][split] = (translation median (m), rotation median (deg))
+Results = Mapping[str, Mapping[str, tuple[float, float]]]
+
+
+def _cell(value: float, digits: int) -> str:
+    return "-" if not math.isfinite(value) else f"{value:.{digits}f}"
+
+
+def format_table2(results: Results, splits: Sequence[str]) -> str:
+    """Markdown table: one row per system, columns Error XYZ (m) and Error Q (deg) per split."""
+    if not splits:
+        raise FilterError("splits: need at least one split")
+    missing = [(s.name, split) for s in SYSTEMS for split in splits if split not in results.get(s.name, {})]
+    if missing:
+        raise FilterError(f"table 2: no result for {missing[0][0]} on split {missing[0][1]!r}")
+    head = ["Method"] + [f"{split} Error XYZ (m)" for split in splits] + [f"{split} Error Q (deg)" for split in splits]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (2 * len(splits))) + "|"]
+    for system in SYSTEMS:
+        row = results[system.name]
+        cells = [_cell(row[s][0], 3) for s in splits] + [_cell(row[s][1], 2) for s in splits]
+        lines.append("| " + " | ".join([system.name, *cells]) + " |")
+    return "\n".join(lines) + "\n"

@@ -1,22 +1,98 @@
-"""`sim-rig`: Simulate a VLP-16 + camera rig and record ROS bags with ground truth."""
+"""`sim-rig`: Simulate a VLP-16 + camera rig and record ROS bags with ground truth.
+
+Sub-commands: ``drive OUT`` (a loop drive through the procedural campus) and ``calib-sweep OUT``
+(a static rig facing the 4-hole calibration board at N poses). See ``fusionloc.tools.sim_record``.
+"""
 
 from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
+from pathlib import Path
 
-from fusionloc.errors import FusionlocError
-from fusionloc.tools.cli import add_verbose, run_main
+from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main, size_wxh
+
+CONDITION_NAMES = ("train", "test1", "test2")
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from err
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return value
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("out", type=Path, help="output folder (bag, truth.yaml, gt.tum, config.yaml)")
+    p.add_argument("--format", choices=("ros1", "ros2", "mcap"), default="ros1",
+                   help="ros1 .bag, rosbag2 sqlite3 or rosbag2 mcap (default ros1)")
+    p.add_argument("--resolution", type=size_wxh, default=(1280, 720), metavar="WxH",
+                   help="camera image size (default 1280x720)")
+    p.add_argument("--camera-hz", type=positive_float, default=30.0, help="camera rate (default 30)")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of trajectory and sensor noise")
+    p.add_argument("--world-seed", type=_non_negative_int, default=0, help="seed of the procedural world")
+    p.add_argument("--extrinsic-seed", type=_non_negative_int, default=None,
+                   help="draw a random extrinsic within 10 deg / 20 cm of the default rig")
+    p.add_argument("--compressed", action="store_true", help="write JPEG /camera/image_raw/compressed")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    add_verbose(p)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sim-rig", description="Simulate a VLP-16 + camera rig and record ROS bags with ground truth.")
+    parser = argparse.ArgumentParser(prog="sim-rig", description="Simulate a VLP-16 + camera rig and record ROS bags "
+                                     "with ground truth.")
     add_verbose(parser)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{drive,calib-sweep}")
+    drive = sub.add_parser("drive", help="record a loop drive through the procedural campus")
+    _add_common(drive)
+    drive.add_argument("--condition", default="train", help="train | test1 (autumn) | test2 (winter)")
+    drive.add_argument("--frames", type=positive_int, default=100, help="number of LiDAR scans at 10 Hz")
+    drive.add_argument("--pedestrians", type=_non_negative_int, default=None,
+                       help="pedestrians on the sidewalks (default: the condition's)")
+    sweep = sub.add_parser("calib-sweep", help="record a static rig facing the calibration board")
+    _add_common(sweep)
+    sweep.add_argument("--poses", type=positive_int, default=8, help="board poses, each held about 1 s")
+    sweep.add_argument("--target", type=Path, default=None, help="target board YAML (default: the toolkit's board)")
+    sweep.add_argument("--condition", default="train", help="train | test1 | test2 (light of the scene)")
     return parser
 
 
+def _read_target(path: Path) -> dict[str, float]:
+    import yaml
+
+    from fusionloc.calib.target import TargetBoard
+    from fusionloc.errors import FormatError
+
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise FormatError(f"{path}: cannot read the target file ({err.strerror})") from err
+    except yaml.YAMLError as err:
+        raise FormatError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from err
+    if isinstance(data, dict) and isinstance(data.get("target"), dict):
+        data = data["target"]
+    return TargetBoard.from_dict(data, str(path)).to_dict()
+
+
 def run(args: argparse.Namespace) -> int:
-    raise FusionlocError("sim-rig is not available in this version")
+    from fusionloc.tools.sim_record import DriveConfig, SweepConfig, record_calib_sweep, record_drive
+
+    common = {"seed": args.seed, "world_seed": args.world_seed, "format": args.format,
+              "resolution": tuple(args.resolution), "camera_hz": args.camera_hz,
+              "extrinsic_seed": args.extrinsic_seed, "compressed": args.compressed, "condition": args.condition}
+    if args.command == "drive":
+        summary = record_drive(args.out, DriveConfig(frames=args.frames, pedestrians=args.pedestrians, **common),
+                               overwrite=args.overwrite)
+    else:
+        target = {} if args.target is None else {"target": _read_target(args.target)}
+        summary = record_calib_sweep(args.out, SweepConfig(poses=args.poses, **target, **common),
+                                     overwrite=args.overwrite)
+    counts = ", ".join(f"{topic} {n}" for topic, n in sorted(summary.counts.items()))
+    print(f"{summary.bag}: {summary.duration_s:.1f} s; {counts}")
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:

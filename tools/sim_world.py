@@ -72,7 +72,12 @@ class Condition:
                          np.sin(self.sun_elevation_rad)])
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.__dict__.items()}
+        def plain(v: Any) -> Any:
+            if isinstance(v, tuple):
+                return [float(c) for c in v]
+            return v if isinstance(v, (str, int)) else float(v)
+
+        return {k: plain(v) for k, v in self.__dict__.items()}
 
 
 CONDITIONS: dict[str, Condition] = {

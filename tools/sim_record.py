@@ -1,0 +1,397 @@
+"""Recording of simulated drives and calibration sweeps into ROS bags with ground truth.
+
+API:
+
+- ``Rig`` (``T_base_lidar``, ``T_base_cam``, ``camera``; ``T_cam_lidar``), ``default_rig(resolution)``
+  (camera 0.25 m in front of and 0.12 m above the LiDAR, looking forward; a ZED-like left camera),
+  ``rig_from_seed(extrinsic_seed, resolution)`` (the camera moved within 10 deg / 20 cm of it),
+  ``zed_left_camera(width, height)``.
+- ``DriveConfig`` / ``record_drive(out, config, overwrite=False) -> RecordSummary``: a loop drive.
+- ``SweepConfig`` / ``record_calib_sweep(out, config, overwrite=False) -> RecordSummary``: a static
+  rig facing the 4-hole board held about 1 s at each of N poses.
+
+Output folder: ``recording.bag`` (ros1) or ``recording/`` (rosbag2, sqlite3 or mcap storage),
+``truth.yaml`` (true ``T_cam_lidar`` and intrinsics in the project's calibration format; ``extra``
+holds seeds, condition, ``T_base_lidar``, ``T_base_cam``, target geometry and board poses),
+``gt.tum`` (camera optical frame in ``map`` at every camera stamp) and ``config.yaml`` (the config,
+reloadable with ``DriveConfig.from_dict`` / ``SweepConfig.from_dict``). Everything is written into a
+temporary folder renamed onto ``out`` at the end. Topics: ``/velodyne_points`` (10 Hz, stamp = start
+of the revolution, ``time`` = offset after it), ``/camera/image_raw`` (rgb8) or
+``/camera/image_raw/compressed`` (JPEG), ``/camera/camera_info``, ``/odom`` (base_link in map,
+100 Hz) and ``/tf_static``. Camera stamps run at ``camera_hz`` with a fixed phase offset from the
+scans. Same config -> byte-identical messages.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from fusionloc import __version__
+from fusionloc.atomic import atomic_dir
+from fusionloc.calib.camera import CameraModel, pinhole
+from fusionloc.calib.target import DEFAULT_TARGET, TargetBoard
+from fusionloc.calib.transforms import from_rotvec, invert, make_transform
+from fusionloc.errors import SimulationError
+from fusionloc.rng import as_generator
+from fusionloc.tools.sim_camera import render_camera
+from fusionloc.tools.sim_lidar import VLP16, scan_lidar
+from fusionloc.tools.sim_trajectory import loop_drive, static_pose, sweep_poses
+from fusionloc.tools.sim_world import CONDITIONS, World, build_world, get_condition
+
+log = logging.getLogger(__name__)
+Array = NDArray[np.float64]
+
+START_STAMP_NS = 1_700_000_000_000_000_000   # fixed start of every recording
+CAMERA_PHASE_NS = 13_700_000                  # camera stamps are offset from the scan stamps
+ODOM_PERIOD_NS = 10_000_000                   # 100 Hz
+FORMATS = ("ros1", "ros2", "mcap")
+FRAME_MAP, FRAME_BASE, FRAME_LIDAR, FRAME_CAMERA = "map", "base_link", "velodyne", "camera_optical"
+TOPIC_POINTS = "/velodyne_points"
+TOPIC_IMAGE = "/camera/image_raw"
+TOPIC_IMAGE_COMPRESSED = "/camera/image_raw/compressed"
+TOPIC_CAMERA_INFO = "/camera/camera_info"
+TOPIC_ODOM = "/odom"
+SWEEP_RIG_XY = (30.0, -1.75)                  # where the rig stands for a calibration sweep
+# optical frame (x right, y down, z forward) in base axes (x forward, y left, z up)
+R_BASE_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+LIDAR_HEIGHT_M = 1.9
+CAMERA_IN_LIDAR_M = (0.25, 0.0, 0.12)         # in front of and above the LiDAR
+MAX_EXTRINSIC_ROT_RAD = np.radians(10.0)
+MAX_EXTRINSIC_TRANS_M = 0.2
+
+
+def zed_left_camera(width: int = 1280, height: int = 720) -> CameraModel:
+    """A ZED-like left camera: 1280x720, fx = fy = 700, plumb_bob distortion; rescaled to ``width`` x ``height``."""
+    cam = pinhole(1280, 720, 700.0, 700.0, 641.3, 358.2, (-0.17, 0.025, 0.0006, -0.0004, 0.0))
+    return cam if (width, height) == (1280, 720) else cam.scaled(width, height)
+
+
+@dataclass(frozen=True)
+class Rig:
+    """Sensor placement on base_link and the camera intrinsics."""
+
+    T_base_lidar: Array
+    T_base_cam: Array
+    camera: CameraModel
+
+    @property
+    def T_cam_lidar(self) -> Array:
+        return invert(self.T_base_cam) @ self.T_base_lidar
+
+
+def default_rig(resolution: tuple[int, int] = (1280, 720)) -> Rig:
+    T_base_lidar = make_transform(np.eye(3), (0.0, 0.0, LIDAR_HEIGHT_M))
+    T_base_cam = make_transform(R_BASE_OPTICAL, np.array(CAMERA_IN_LIDAR_M) + (0.0, 0.0, LIDAR_HEIGHT_M))
+    return Rig(T_base_lidar, T_base_cam, zed_left_camera(*resolution))
+
+
+def rig_from_seed(extrinsic_seed: int | None, resolution: tuple[int, int] = (1280, 720)) -> Rig:
+    """The default rig, or with ``extrinsic_seed`` the camera moved by a random rotation of at most
+    10 deg (uniform axis) and a random translation of at most 20 cm (uniform in the ball)."""
+    rig = default_rig(resolution)
+    if extrinsic_seed is None:
+        return rig
+    gen = as_generator(extrinsic_seed)
+    axis = gen.normal(size=3)
+    angle = gen.uniform(0.0, MAX_EXTRINSIC_ROT_RAD)
+    direction = gen.normal(size=3)
+    radius = MAX_EXTRINSIC_TRANS_M * gen.uniform() ** (1 / 3)
+    delta = from_rotvec(axis / np.linalg.norm(axis) * angle, direction / np.linalg.norm(direction) * radius)
+    # the camera moves about its own centre: T_base_cam' = T_base_cam @ delta
+    return Rig(rig.T_base_lidar, rig.T_base_cam @ delta, rig.camera)
+
+
+# --- configs ----------------------------------------------------------------------------------
+def _check_common(fmt: str, resolution: tuple[int, int], camera_hz: float, seeds: dict[str, Any]) -> None:
+    if fmt not in FORMATS:
+        raise SimulationError(f"format: expected one of {list(FORMATS)}, got {fmt!r}")
+    w, h = resolution
+    if not (16 <= w <= 8192 and 16 <= h <= 8192):
+        raise SimulationError(f"resolution: expected 16..8192 pixels per side, got {w}x{h}")
+    if not (np.isfinite(camera_hz) and 0.5 <= camera_hz <= 200):
+        raise SimulationError(f"camera_hz: expected 0.5 .. 200 Hz, got {camera_hz}")
+    for name, value in seeds.items():
+        if value is not None and (not isinstance(value, int) or value < 0):
+            raise SimulationError(f"{name}: expected a non-negative integer seed, got {value!r}")
+
+
+def _from_dict(cls: type, data: dict[str, Any], source: str) -> Any:
+    if not isinstance(data, dict):
+        raise SimulationError(f"{source}: expected a mapping")
+    known = {f.name for f in fields(cls)}
+    unknown = set(data) - known
+    if unknown:
+        raise SimulationError(f"{source}: unknown fields {sorted(unknown)}; expected {sorted(known)}")
+    values = dict(data)
+    if "resolution" in values:
+        values["resolution"] = tuple(values["resolution"])
+    return cls(**values)
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    """``sim-rig drive``: ``frames`` LiDAR scans at 10 Hz along a loop drive under ``condition``."""
+
+    condition: str = "train"
+    frames: int = 100
+    seed: int = 0
+    world_seed: int = 0
+    format: str = "ros1"
+    resolution: tuple[int, int] = (1280, 720)
+    camera_hz: float = 30.0
+    pedestrians: int | None = None      # None: the condition's default
+    extrinsic_seed: int | None = None
+    compressed: bool = False
+
+    def __post_init__(self) -> None:
+        get_condition(self.condition)
+        if not (isinstance(self.frames, int) and self.frames >= 1):
+            raise SimulationError(f"frames: expected a positive number of scans, got {self.frames!r}")
+        if self.pedestrians is not None and self.pedestrians < 0:
+            raise SimulationError(f"pedestrians: expected a count >= 0, got {self.pedestrians}")
+        _check_common(self.format, self.resolution, self.camera_hz,
+                      {"seed": self.seed, "world_seed": self.world_seed, "extrinsic_seed": self.extrinsic_seed})
+
+    def to_dict(self) -> dict[str, Any]:
+        data = asdict(self)
+        data["resolution"] = list(self.resolution)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "drive config") -> DriveConfig:
+        return _from_dict(cls, data, source)
+
+
+@dataclass(frozen=True)
+class SweepConfig:
+    """``sim-rig calib-sweep``: a static rig facing ``target`` at ``poses`` placements, ``hold_scans`` each."""
+
+    poses: int = 8
+    target: dict[str, float] = field(default_factory=DEFAULT_TARGET.to_dict)
+    seed: int = 0
+    world_seed: int = 0
+    condition: str = "train"
+    format: str = "ros1"
+    resolution: tuple[int, int] = (1280, 720)
+    camera_hz: float = 30.0
+    hold_scans: int = 10                # 1 s at 10 Hz
+    pedestrians: int = 0
+    extrinsic_seed: int | None = None
+    compressed: bool = False
+
+    def __post_init__(self) -> None:
+        get_condition(self.condition)
+        TargetBoard.from_dict(self.target, "target")
+        if not (isinstance(self.poses, int) and self.poses >= 1):
+            raise SimulationError(f"poses: expected a positive number of board poses, got {self.poses!r}")
+        if not (isinstance(self.hold_scans, int) and self.hold_scans >= 1):
+            raise SimulationError(f"hold_scans: expected a positive number of scans, got {self.hold_scans!r}")
+        if self.pedestrians < 0:
+            raise SimulationError(f"pedestrians: expected a count >= 0, got {self.pedestrians}")
+        _check_common(self.format, self.resolution, self.camera_hz,
+                      {"seed": self.seed, "world_seed": self.world_seed, "extrinsic_seed": self.extrinsic_seed})
+
+    @property
+    def board(self) -> TargetBoard:
+        return TargetBoard.from_dict(self.target, "target")
+
+    def to_dict(self) -> dict[str, Any]:
+        data = asdict(self)
+        data["resolution"] = list(self.resolution)
+        return data
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "sweep config") -> SweepConfig:
+        return _from_dict(cls, data, source)
+
+
+@dataclass(frozen=True)
+class RecordSummary:
+    """What a recording holds: output folder, bag path, message counts per topic, duration."""
+
+    out: Path
+    bag: Path
+    counts: dict[str, int]
+    duration_s: float
+
+
+# --- recording ---------------------------------------------------------------------------------
+def _bag_name(fmt: str) -> str:
+    return "recording.bag" if fmt == "ros1" else "recording"
+
+
+def _camera_stamps(start_ns: int, end_ns: int, hz: float) -> NDArray[np.int64]:
+    period = 1e9 / hz
+    n = int(np.floor((end_ns - start_ns - CAMERA_PHASE_NS) / period)) + 1
+    stamps = start_ns + CAMERA_PHASE_NS + np.round(np.arange(max(n, 0)) * period).astype(np.int64)
+    return stamps[stamps < end_ns]
+
+
+def _seconds(stamp_ns: int) -> float:
+    return (int(stamp_ns) - START_STAMP_NS) * 1e-9
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """Everything a recording needs: world(s) over time, the base pose over time, stamps."""
+
+    world_at: Callable[[float], World]
+    T_map_base: Callable[[NDArray[np.float64]], Array]   # times_s (K,) -> (K,4,4)
+    scan_stamps: NDArray[np.int64]
+    camera_stamps: NDArray[np.int64]
+    odom_stamps: NDArray[np.int64]
+
+
+def _events(plan: _Plan) -> Iterator[tuple[int, int, int]]:
+    """(stamp_ns, kind, index) in time order; kind 0 odom, 1 scan, 2 image."""
+    stamps = np.concatenate([plan.odom_stamps, plan.scan_stamps, plan.camera_stamps])
+    kinds = np.concatenate([np.zeros(len(plan.odom_stamps), int), np.ones(len(plan.scan_stamps), int),
+                            np.full(len(plan.camera_stamps), 2)])
+    index = np.concatenate([np.arange(len(plan.odom_stamps)), np.arange(len(plan.scan_stamps)),
+                            np.arange(len(plan.camera_stamps))])
+    order = np.lexsort((kinds, stamps))
+    for i in order:
+        yield int(stamps[i]), int(kinds[i]), int(index[i])
+
+
+def _write_recording(tmp: Path, fmt: str, rig: Rig, plan: _Plan, seed: int, compressed: bool,
+                     desc: str) -> dict[str, int]:
+    from fusionloc.dataset.bagwrite import BagWriter
+
+    lidar_rng = as_generator([seed, 101])
+    camera_rng = as_generator([seed, 102])
+    counts: dict[str, int] = {}
+    image_topic = TOPIC_IMAGE_COMPRESSED if compressed else TOPIC_IMAGE
+    events = list(_events(plan))
+    with BagWriter(tmp / _bag_name(fmt), fmt) as bag:  # type: ignore[arg-type]
+        bag.add_tf_static(START_STAMP_NS, [(FRAME_BASE, FRAME_LIDAR, rig.T_base_lidar),
+                                           (FRAME_BASE, FRAME_CAMERA, rig.T_base_cam)])
+        counts["/tf_static"] = 1
+        for stamp, kind, _ in tqdm(events, desc=desc, unit="msg", smoothing=0.05, leave=False):
+            t = _seconds(stamp)
+            if kind == 0:
+                bag.add_odometry(TOPIC_ODOM, stamp, FRAME_MAP, FRAME_BASE, plan.T_map_base(np.array([t]))[0])
+                topic = TOPIC_ODOM
+            elif kind == 1:
+                def pose_fn(dt: NDArray[np.float64], t0: float = t) -> Array:
+                    return plan.T_map_base(t0 + dt) @ rig.T_base_lidar
+                points = scan_lidar(plan.world_at(t), pose_fn, lidar_rng, t_s=t)
+                bag.add_pointcloud2(TOPIC_POINTS, stamp, FRAME_LIDAR, points)
+                topic = TOPIC_POINTS
+            else:
+                T_map_cam = plan.T_map_base(np.array([t]))[0] @ rig.T_base_cam
+                image = render_camera(plan.world_at(t), T_map_cam, rig.camera, camera_rng, t_s=t)
+                if compressed:
+                    bag.add_compressed_image(image_topic, stamp, FRAME_CAMERA, image, fmt="jpeg")
+                else:
+                    bag.add_image(image_topic, stamp, FRAME_CAMERA, image, encoding="rgb8")
+                bag.add_camera_info(TOPIC_CAMERA_INFO, stamp, FRAME_CAMERA, rig.camera)
+                counts[TOPIC_CAMERA_INFO] = counts.get(TOPIC_CAMERA_INFO, 0) + 1
+                topic = image_topic
+            counts[topic] = counts.get(topic, 0) + 1
+    return counts
+
+
+def _nested_list(T: Array) -> list[list[float]]:
+    return [[float(v) for v in row] for row in T]
+
+
+def _write_truth(tmp: Path, rig: Rig, plan: _Plan, config: DriveConfig | SweepConfig, kind: str,
+                 extra: dict[str, Any]) -> None:
+    from fusionloc.calib.formats import Calibration, write_calibration
+    from fusionloc.dataset.tum import write_tum
+
+    t_cam = np.array([_seconds(s) for s in plan.camera_stamps])
+    T_map_cam = plan.T_map_base(t_cam) @ rig.T_base_cam if len(t_cam) else np.zeros((0, 4, 4))
+    write_tum(tmp / "gt.tum", plan.camera_stamps, T_map_cam,
+              comment=f"sim-rig {kind}: {FRAME_CAMERA} in {FRAME_MAP} at every camera stamp")
+    matrix = _nested_list
+    info = {"simulation": {"kind": kind, "config": config.to_dict(),
+                           "tf_frames": {"map": FRAME_MAP, "base": FRAME_BASE},
+                           "start_stamp_ns": START_STAMP_NS, "scan_stamp": "start of revolution",
+                           "lidar": {"beams": len(VLP16.elevations_deg), "range_sigma_m": VLP16.range_sigma_m,
+                                     "azimuth_step_deg": VLP16.azimuth_step_deg, "rate_hz": VLP16.rate_hz}},
+            "condition": config.condition, "lighting": CONDITIONS[config.condition].to_dict(),
+            "seeds": {"seed": config.seed, "world_seed": config.world_seed, "extrinsic_seed": config.extrinsic_seed},
+            "T_base_lidar": matrix(rig.T_base_lidar), "T_base_cam": matrix(rig.T_base_cam), **extra}
+    provenance = {"tool": "sim-rig", "version": __version__, "inputs": []}
+    write_calibration(tmp / "truth.yaml", Calibration(rig.T_cam_lidar, rig.camera, provenance=provenance,
+                                                      extra=info, lidar_frame=FRAME_LIDAR,
+                                                      camera_frame=FRAME_CAMERA))
+    (tmp / "config.yaml").write_text(yaml.safe_dump({kind: config.to_dict()}, sort_keys=False), encoding="utf-8")
+
+
+def _stamps(n_scans: int, camera_hz: float) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    period_ns = int(round(1e9 / VLP16.rate_hz))
+    scans = START_STAMP_NS + np.arange(n_scans, dtype=np.int64) * period_ns
+    end = START_STAMP_NS + n_scans * period_ns
+    odom = START_STAMP_NS + np.arange((end - START_STAMP_NS) // ODOM_PERIOD_NS + 1, dtype=np.int64) * ODOM_PERIOD_NS
+    return scans, _camera_stamps(START_STAMP_NS, end, camera_hz), odom
+
+
+def record_drive(out: str | Path, config: DriveConfig, *, overwrite: bool = False) -> RecordSummary:
+    """Record a loop drive into ``out`` (see the module docstring)."""
+    world = build_world(config.world_seed, config.condition, pedestrians=config.pedestrians)
+    rig = rig_from_seed(config.extrinsic_seed, config.resolution)
+    drive = loop_drive(world.length_m, as_generator([config.seed, 100]))
+    scans, cams, odom = _stamps(config.frames, config.camera_hz)
+    plan = _Plan(lambda t: world, drive.poses, scans, cams, odom)
+    extra = {"drive": {"lateral_offset_m": drive.lateral_offset_m, "base_speed_mps": drive.base_speed_mps,
+                       "start_arclength_m": drive.start_arclength_m},
+             "target": DEFAULT_TARGET.to_dict()}
+    return _record(out, config, rig, plan, "drive", extra, overwrite)
+
+
+def record_calib_sweep(out: str | Path, config: SweepConfig, *, overwrite: bool = False) -> RecordSummary:
+    """Record a static calibration sweep into ``out`` (see the module docstring)."""
+    board = config.board
+    world = build_world(config.world_seed, config.condition, pedestrians=config.pedestrians)
+    rig = rig_from_seed(config.extrinsic_seed, config.resolution)
+    T_map_base = static_pose(*SWEEP_RIG_XY)
+    T_map_cam = T_map_base @ rig.T_base_cam
+    placements = sweep_poses(config.poses, as_generator([config.seed, 200]))
+    worlds = [world.with_board(board, T_map_cam @ p.T_cam_board) for p in placements]
+    hold_s = config.hold_scans / VLP16.rate_hz
+    scans, cams, odom = _stamps(config.poses * config.hold_scans, config.camera_hz)
+
+    def world_at(t_s: float) -> World:
+        return worlds[min(int(np.floor(t_s / hold_s + 1e-9)), len(worlds) - 1)]
+
+    def poses(times_s: NDArray[np.float64]) -> Array:
+        return np.broadcast_to(T_map_base, (len(np.atleast_1d(times_s)), 4, 4)).copy()
+
+    plan = _Plan(world_at, poses, scans, cams, odom)
+    hold_ns = int(round(hold_s * 1e9))
+    T_lidar_map = invert(T_map_base @ rig.T_base_lidar)
+    board_poses = [{"start_ns": START_STAMP_NS + i * hold_ns, "end_ns": START_STAMP_NS + (i + 1) * hold_ns,
+                    "placement": p.to_dict(),
+                    "T_map_board": _nested_list(w.T_map_board),
+                    "T_lidar_board": _nested_list(T_lidar_map @ w.T_map_board)}
+                   for i, (p, w) in enumerate(zip(placements, worlds, strict=True))]
+    extra = {"target": board.to_dict(), "board_poses": board_poses}
+    return _record(out, config, rig, plan, "calib-sweep", extra, overwrite)
+
+
+def _record(out: str | Path, config: DriveConfig | SweepConfig, rig: Rig, plan: _Plan, kind: str,
+            extra: dict[str, Any], overwrite: bool) -> RecordSummary:
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise SimulationError(f"{out}: output exists and is not a folder")
+    try:
+        with atomic_dir(out, overwrite=overwrite) as tmp:
+            counts = _write_recording(tmp, config.format, rig, plan, config.seed, config.compressed, kind)
+            _write_truth(tmp, rig, plan, config, kind, extra)
+    except OSError as err:
+        raise SimulationError(f"{out}: cannot write the output ({err.strerror or err})") from err
+    duration = (len(plan.scan_stamps)) / VLP16.rate_hz
+    log.info("%s: %s", out, ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+    return RecordSummary(out, out / _bag_name(config.format), counts, duration)

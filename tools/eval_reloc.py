@@ -1,22 +1,211 @@
-"""`eval-reloc`: Evaluate a trained PoseNet (with the particle filter) and write Table 2."""
+"""`eval-reloc`: Evaluate a trained PoseNet (with the particle filter) and write Table 2.
+
+Three modes::
+
+    eval-reloc RUN --split NAME [--dataset DIR] [--pf] -o OUT      a trained run on a dataset split
+    eval-reloc --pred PRED.tum --gt GT.tum [--pf] -o OUT           any pose sequence (TUM files)
+    eval-reloc --table RUN_RGB RUN_RGBD --splits S1 S2 -o OUT      Table 2 of Jo et al. 2019
+
+OUT receives pred.tum, pf.tum (with --pf), gt.tum, errors.csv, metrics.yaml, trajectory.png and
+error_cdf.png; the table mode writes OUT/table2.md and one such folder per run, split and filter.
+"""
 
 from __future__ import annotations
 
 import argparse
+import logging
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
 
-from fusionloc.errors import FusionlocError
-from fusionloc.tools.cli import add_verbose, run_main
+from fusionloc.errors import FilterError
+from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main
+
+log = logging.getLogger("eval-reloc")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="eval-reloc", description="Evaluate a trained PoseNet (with the particle filter) and write Table 2.")
+    parser = argparse.ArgumentParser(prog="eval-reloc", description="Evaluate a trained PoseNet (with the particle "
+                                     "filter) and write Table 2.")
+    parser.add_argument("run", nargs="?", metavar="RUN", help="run folder written by train-reloc")
+    parser.add_argument("--split", metavar="NAME", help="dataset split to evaluate (with RUN)")
+    parser.add_argument("--dataset", type=Path, metavar="DIR", help="dataset folder (default: the run's own)")
+    parser.add_argument("--pred", type=Path, metavar="PRED.tum", help="regressed poses (TUM) of any regressor")
+    parser.add_argument("--gt", type=Path, metavar="GT.tum", help="ground-truth poses (TUM) for --pred")
+    parser.add_argument("--tolerance-ms", type=positive_float, default=10.0,
+                        help="stamp association tolerance for --pred/--gt (default 10 ms)")
+    parser.add_argument("--table", nargs=2, metavar=("RUN_RGB", "RUN_RGBD"), help="write Table 2 from two runs")
+    parser.add_argument("--splits", nargs="+", metavar="NAME", help="test splits of Table 2")
+    parser.add_argument("--pf", action="store_true", help="also smooth the poses with the particle filter")
+    parser.add_argument("--particles", type=positive_int, default=1000, help="particles (default 1000)")
+    parser.add_argument("--sigma", type=positive_float, default=0.1,
+                        help="measurement sigma of the filter (paper: 0.1)")
+    parser.add_argument("--sigma-position", type=positive_float, metavar="M",
+                        help="position sigma in m (default --sigma)")
+    parser.add_argument("--sigma-orientation", type=positive_float, metavar="S",
+                        help="quaternion-distance sigma (default --sigma)")
+    parser.add_argument("--resample", choices=("always", "ess"), default="always",
+                        help="resample every step (paper) or when ESS < N/2")
+    parser.add_argument("--seed", type=int, default=0, help="filter random seed (default 0)")
+    parser.add_argument("--device", default="cpu", help="torch device for the network (default cpu)")
+    parser.add_argument("--batch-size", type=positive_int, default=32, help="inference batch size")
+    parser.add_argument("--which", choices=("best", "last"), default="best", help="checkpoint to load")
+    parser.add_argument("-o", "--output", type=Path, required=True, metavar="OUTDIR", help="output folder")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     add_verbose(parser)
     return parser
 
 
+def filter_config(args: argparse.Namespace) -> Any:
+    from fusionloc.reloc.particle_filter import FilterConfig
+
+    return FilterConfig(particles=args.particles, sigma=args.sigma, sigma_position_m=args.sigma_position,
+                        sigma_orientation=args.sigma_orientation, resample=args.resample)
+
+
+def _mode(args: argparse.Namespace) -> str:
+    modes = [name for name, given in (("run", args.run is not None), ("pred", args.pred or args.gt),
+                                      ("table", args.table)) if given]
+    if len(modes) != 1:
+        raise FilterError("give exactly one of RUN --split NAME, --pred PRED.tum --gt GT.tum, "
+                          f"or --table RUN_RGB RUN_RGBD (got {modes or 'none'})")
+    mode = modes[0]
+    if mode == "run" and not args.split:
+        raise FilterError("RUN needs --split NAME")
+    if mode == "pred" and (args.pred is None or args.gt is None):
+        raise FilterError("--pred and --gt go together")
+    if mode == "table" and not args.splits:
+        raise FilterError("--table needs --splits S1 [S2 ...]")
+    return mode
+
+
+def run_dataset(run_dir: str | Path, dataset: Path | None) -> Path:
+    """The dataset folder of a run: ``dataset`` if given, else the one in RUN/config.yaml."""
+    if dataset is not None:
+        return dataset
+    from fusionloc.reloc.train import CONFIG_FILE, read_config
+
+    path = Path(run_dir) / CONFIG_FILE
+    value = read_config(path).get("dataset")
+    if not value:
+        raise FilterError(f"{path}: no 'dataset' field; pass --dataset DIR")
+    return Path(str(value))
+
+
+def split_truth(dataset: Path, split: str) -> tuple[Any, Any]:
+    """(stamps_ns (N,), T_world_cam (N,4,4)) of a split, from its manifest and poses.tum."""
+    from fusionloc.dataset.layout import read_manifest
+    from fusionloc.dataset.tum import read_tum
+
+    manifest = read_manifest(dataset, split)
+    stamps_ns, _ = read_tum(dataset / split / "poses.tum")
+    if len(stamps_ns) != len(manifest):
+        raise FilterError(f"{dataset / split / 'poses.tum'}: {len(stamps_ns)} poses but the manifest of split "
+                          f"{split!r} has {len(manifest)} frames")
+    return stamps_ns, manifest.T_world_cam
+
+
+def evaluate_run(predictor: Any, run_dir: str | Path, dataset: Path, split: str, args: argparse.Namespace,
+                 pf: bool) -> Any:
+    from fusionloc.reloc.evaluate import evaluate_sequence
+
+    stamps_ns, T_gt = split_truth(dataset, split)
+    log.info("predicting %d frames of split %r with %s", len(stamps_ns), split, run_dir)
+    T_pred = predictor.predict_split(dataset, split, batch_size=args.batch_size)
+    return evaluate_sequence(stamps_ns, T_pred, T_gt, filter_config(args) if pf else None, args.seed)
+
+
+def _report(ev: Any, out: Path) -> None:
+    for section, values in ev.metrics().items():
+        print(f"{section:>4}: {values['frames']} frames, translation median {values['translation_median_m']:.3f} m, "
+              f"rotation median {values['rotation_median_deg']:.2f} deg")
+    if ev.filtered is not None:
+        print(f"filter events: {ev.filtered.event_counts()}")
+    print(f"wrote {out}")
+
+
+def _run_mode(args: argparse.Namespace) -> int:
+    from fusionloc.reloc.eval_io import write_evaluation
+    from fusionloc.reloc.inference import load_run
+
+    dataset = run_dataset(args.run, args.dataset)
+    predictor = load_run(args.run, device=args.device, which=args.which)
+    ev = evaluate_run(predictor, args.run, dataset, args.split, args, args.pf)
+    info = {"source": {"run": str(args.run), "dataset": str(dataset), "split": args.split,
+                       "channels": predictor.channels, "checkpoint": args.which}}
+    write_evaluation(args.output, ev, train_positions_m=predictor.train_positions_m, info=info,
+                     title=f"{args.split} ({predictor.channels})", overwrite=args.overwrite)
+    _report(ev, args.output)
+    return 0
+
+
+def _pred_mode(args: argparse.Namespace) -> int:
+    from fusionloc.dataset.tum import read_tum
+    from fusionloc.reloc.eval_io import write_evaluation
+    from fusionloc.reloc.evaluate import evaluate_sequence
+    from fusionloc.reloc.metrics import associate
+
+    stamps_pred, T_pred = read_tum(args.pred)
+    stamps_gt, T_gt = read_tum(args.gt)
+    match = associate(stamps_pred, stamps_gt, int(round(args.tolerance_ms * 1e6)), str(args.pred), str(args.gt))
+    if len(match.unmatched_a_ns) or len(match.unmatched_b_ns):
+        log.warning("%d of %d predicted and %d of %d ground-truth stamps have no partner within %g ms",
+                    len(match.unmatched_a_ns), len(stamps_pred), len(match.unmatched_b_ns), len(stamps_gt),
+                    args.tolerance_ms)
+    ev = evaluate_sequence(stamps_pred[match.index_a], T_pred[match.index_a], T_gt[match.index_b],
+                           filter_config(args) if args.pf else None, args.seed)
+    info = {
+        "source": {"pred": str(args.pred), "gt": str(args.gt)},
+        "association": {
+            "tolerance_ms": args.tolerance_ms,
+            "matched": len(match),
+            "unmatched_pred": len(match.unmatched_a_ns),
+            "unmatched_gt": len(match.unmatched_b_ns),
+            "unmatched_pred_stamps_ns": [int(s) for s in match.unmatched_a_ns[:100]],
+            "unmatched_gt_stamps_ns": [int(s) for s in match.unmatched_b_ns[:100]],
+        },
+    }
+    write_evaluation(args.output, ev, info=info, title=args.pred.name, overwrite=args.overwrite)
+    _report(ev, args.output)
+    return 0
+
+
+def _table_mode(args: argparse.Namespace) -> int:
+    from fusionloc.atomic import atomic_dir
+    from fusionloc.reloc.eval_io import write_evaluation
+    from fusionloc.reloc.inference import load_run
+    from fusionloc.reloc.table2 import SYSTEMS, format_table2
+
+    results: dict[str, dict[str, tuple[float, float]]] = {s.name: {} for s in SYSTEMS}
+    with atomic_dir(args.output, overwrite=args.overwrite) as tmp:
+        for run_dir, channels in zip(args.table, ("rgb", "rgbd"), strict=True):
+            predictor = load_run(run_dir, device=args.device, which=args.which)
+            if predictor.channels != channels:
+                raise FilterError(f"{run_dir}: Table 2 needs a {channels} run here, this run is {predictor.channels}")
+            dataset = run_dataset(run_dir, args.dataset)
+            for split in args.splits:
+                ev = evaluate_run(predictor, run_dir, dataset, split, args, pf=True)
+                for system in SYSTEMS:
+                    if system.channels == channels:
+                        results[system.name][split] = ev.medians(system.pf)
+                info = {"source": {"run": str(run_dir), "dataset": str(dataset), "split": split,
+                                   "channels": channels, "checkpoint": args.which}}
+                write_evaluation(tmp / f"{split}_{channels}", ev, train_positions_m=predictor.train_positions_m,
+                                 info=info, title=f"{split} ({channels})", overwrite=True)
+        table = format_table2(results, args.splits)
+        (tmp / "table2.md").write_text(table, encoding="utf-8")
+    print(table, end="")
+    print(f"wrote {args.output / 'table2.md'}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
-    raise FusionlocError("eval-reloc is not available in this version")
+    from fusionloc.errors import OutputExistsError
+
+    mode = _mode(args)
+    if args.output.exists() and not args.overwrite:
+        raise OutputExistsError(f"{args.output}: output exists (pass --overwrite to replace it)")
+    return {"run": _run_mode, "pred": _pred_mode, "table": _table_mode}[mode](args)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -53,16 +53,20 @@ def decode_raw_image(msg: Any, source: str = "") -> NDArray[np.uint8]:
     return cv2.cvtColor(src[..., 0] if encoding == "mono8" else src, TO_RGB[encoding])
 
 
+def decode_compressed_bytes(data: Any, fmt: str, source: str = "") -> NDArray[np.uint8]:
+    """RGB (H,W,3) uint8 of jpeg or png bytes; ``fmt`` is the message's ``format`` string."""
+    name = str(fmt).lower()
+    if "jpeg" not in name and "jpg" not in name and "png" not in name:
+        raise BagError(f"{_where(source)}compressed image format {fmt!r} is not supported (supported: jpeg, png)")
+    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise BagError(f"{_where(source)}compressed image ({fmt}) cannot be decoded")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
 def decode_compressed_image(msg: Any, source: str = "") -> NDArray[np.uint8]:
     """RGB (H,W,3) uint8 of a ``sensor_msgs/CompressedImage`` (jpeg or png)."""
-    fmt = str(msg.format).lower()
-    if "jpeg" not in fmt and "jpg" not in fmt and "png" not in fmt:
-        raise BagError(f"{_where(source)}compressed image format {msg.format!r} is not supported "
-                       "(supported: jpeg, png)")
-    image = cv2.imdecode(np.asarray(msg.data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if image is None:
-        raise BagError(f"{_where(source)}compressed image ({msg.format}) cannot be decoded")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return decode_compressed_bytes(np.asarray(msg.data, dtype=np.uint8), msg.format, source)
 
 
 def decode_image(msg: Any, source: str = "") -> NDArray[np.uint8]:

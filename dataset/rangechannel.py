@@ -1,10 +1,10 @@
 """The range channel: a LiDAR scan rendered into the camera as uint16 millimetres (0 = no return).
 
-Points are projected at the camera's full resolution with its distortion, then each full-resolution
-pixel (col, row) maps to the stored pixel ``floor((col + 0.5) * W_out / W)`` (same for rows) and a
-z-buffer keeps the nearest return per stored pixel. This equals a full-resolution z-buffer followed
-by a min over each stored pixel's non-empty source pixels: empty pixels are never averaged in.
-Pure numpy; no I/O. ``densify_mm`` is the optional documented fill.
+The scan is projected at the camera's full resolution with its distortion and z-buffered
+(:func:`fusionloc.calib.projection.lidar_range_image`); then each non-empty full-resolution pixel
+(col, row) maps to the stored pixel ``floor((col + 0.5) * W_out / W)`` (same for rows) and the
+nearest return per stored pixel is kept: empty pixels are never averaged in. Pure numpy; no I/O.
+``densify_mm`` is the optional documented fill.
 """
 
 from __future__ import annotations
@@ -14,30 +14,34 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fusionloc.calib.camera import CameraModel
-from fusionloc.calib.projection import RangeMode, project_points, zbuffer
-from fusionloc.calib.transforms import check_shape, transform_points
+from fusionloc.calib.projection import RangeMode, lidar_range_image, zbuffer
+from fusionloc.calib.transforms import check_shape
 
 MAX_RANGE_MM = 65535  # uint16; farther returns are left out (0)
 DENSIFY_KERNEL_PX = 5
 
 
+def downsample_nearest_mm(range_m: NDArray[np.floating], size_wh: tuple[int, int]) -> NDArray[np.uint16]:
+    """Range image (H,W) metres (0 = empty) -> (H_out,W_out) uint16 mm keeping the nearest return."""
+    image = check_shape(range_m, (None, None), "range_m")
+    h, w = image.shape
+    w_out, h_out = int(size_wh[0]), int(size_wh[1])
+    row, col = np.nonzero(image)
+    range_mm = np.rint(image[row, col] * 1000.0)
+    keep = (range_mm >= 1) & (range_mm <= MAX_RANGE_MM)
+    # pixel centre (col + 0.5) scaled to the stored width, floored (integer arithmetic)
+    col_out = ((2 * col + 1) * w_out) // (2 * w)
+    row_out = ((2 * row + 1) * h_out) // (2 * h)
+    index = np.where(keep, row_out * w_out + col_out, -1)
+    out, _ = zbuffer(index, range_mm, (h_out, w_out))
+    return out.astype(np.uint16)
+
+
 def range_channel_mm(points_lidar: ArrayLike, T_cam_lidar: ArrayLike, camera: CameraModel,
                      size_wh: tuple[int, int], mode: RangeMode = "euclidean") -> NDArray[np.uint16]:
     """Range image (H,W) uint16 in mm at ``size_wh`` = (W, H) of LiDAR points (N,3) seen by ``camera``."""
-    pts = check_shape(points_lidar, (None, 3), "points_lidar")
-    w_out, h_out = int(size_wh[0]), int(size_wh[1])
-    proj = project_points(transform_points(T_cam_lidar, pts), camera, mode=mode)
-    range_mm = np.rint(proj.range_m * 1000.0)
-    keep = proj.in_image & (range_mm >= 1) & (range_mm <= MAX_RANGE_MM)
-    full = proj.pixel_index[keep]
-    row, col = np.divmod(full, camera.width)
-    # pixel centre (col + 0.5) scaled to the stored width, floored (integer arithmetic)
-    col_out = ((2 * col + 1) * w_out) // (2 * camera.width)
-    row_out = ((2 * row + 1) * h_out) // (2 * camera.height)
-    index = np.full(len(pts), -1, dtype=np.int64)
-    index[keep] = row_out * w_out + col_out
-    image, _ = zbuffer(index, range_mm, (h_out, w_out))
-    return image.astype(np.uint16)
+    full_m = lidar_range_image(points_lidar, T_cam_lidar, camera, mode=mode)
+    return downsample_nearest_mm(full_m, size_wh)
 
 
 def densify_mm(range_mm: NDArray[np.uint16], kernel_px: int = DENSIFY_KERNEL_PX) -> NDArray[np.uint16]:

@@ -1,0 +1,151 @@
+"""`eval-reloc` end to end: TUM pose sequences, bad inputs, and Table 2 on tiny trained runs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from train_fixtures import write_tiny_dataset
+
+from fusionloc.dataset.tum import read_tum, write_tum
+from fusionloc.reloc.metrics import METRIC_KEYS
+from fusionloc.reloc.synthetic import noisy_measurements, vehicle_trajectory
+from fusionloc.tools.eval_reloc import main as eval_main
+from fusionloc.tools.train_reloc import main as train_main
+
+OUTPUTS = {"pred.tum", "pf.tum", "gt.tum", "errors.csv", "metrics.yaml", "trajectory.png", "error_cdf.png"}
+
+
+@pytest.fixture()
+def tum_pair(tmp_path: Path) -> tuple[Path, Path, np.ndarray]:
+    stamps, T_true = vehicle_trajectory(120, rng=0)
+    T_meas, _ = noisy_measurements(T_true, 1.0, np.radians(3.0), 0.05, rng=1)
+    write_tum(tmp_path / "gt.tum", stamps, T_true)
+    write_tum(tmp_path / "pred.tum", stamps[5:] + 3_000_000, T_meas[5:])  # 3 ms late, 5 frames missing
+    return tmp_path / "pred.tum", tmp_path / "gt.tum", stamps
+
+
+def test_pred_gt_mode_writes_everything(tum_pair: tuple[Path, Path, np.ndarray], tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    pred, gt, stamps = tum_pair
+    out = tmp_path / "out"
+    rc = eval_main(["--pred", str(pred), "--gt", str(gt), "--pf", "--particles", "500", "--sigma-position", "1.0",
+                    "--sigma-orientation", "0.06", "-o", str(out)])
+    assert rc == 0
+    assert {p.name for p in out.iterdir()} == OUTPUTS
+    metrics = yaml.safe_load((out / "metrics.yaml").read_text())
+    assert tuple(metrics["raw"]) == METRIC_KEYS and tuple(metrics["pf"]) == METRIC_KEYS
+    assert metrics["raw"]["frames"] == 115
+    assert metrics["association"]["unmatched_gt"] == 5
+    assert metrics["pf"]["translation_median_m"] < metrics["raw"]["translation_median_m"]
+    rows = (out / "errors.csv").read_text().splitlines()
+    assert rows[0].startswith("frame,stamp_s,raw_translation_m") and len(rows) == 116
+    pf_stamps, _ = read_tum(out / "pf.tum")
+    np.testing.assert_array_equal(pf_stamps, stamps[5:] + 3_000_000)
+    assert "translation median" in capsys.readouterr().out
+    # the output is refused the second time, replaced with --overwrite
+    assert eval_main(["--pred", str(pred), "--gt", str(gt), "-o", str(out)]) == 1
+    assert eval_main(["--pred", str(pred), "--gt", str(gt), "-o", str(out), "--overwrite"]) == 0
+    assert not (out / "pf.tum").exists()
+
+
+def _one_line_error(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return err
+
+
+def test_bad_inputs_give_one_line_errors(tum_pair: tuple[Path, Path, np.ndarray], tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    pred, gt, stamps = tum_pair
+    out = str(tmp_path / "o")
+    empty = tmp_path / "empty.tum"
+    empty.write_text("# nothing\n")
+    assert eval_main(["--pred", str(empty), "--gt", str(gt), "-o", out]) == 1
+    assert "empty.tum" in _one_line_error(capsys)
+
+    dup = tmp_path / "dup.tum"
+    lines = gt.read_text().splitlines()
+    dup.write_text("\n".join([lines[0], lines[0], *lines[1:]]) + "\n")
+    assert eval_main(["--pred", str(dup), "--gt", str(gt), "-o", out]) == 1
+    assert "dup.tum: duplicate stamp" in _one_line_error(capsys)
+
+    far = tmp_path / "far.tum"
+    T = read_tum(gt)[1]
+    write_tum(far, stamps + 10**12, T)
+    assert eval_main(["--pred", str(far), "--gt", str(gt), "-o", out]) == 1
+    assert "only 0 of 120 stamps match" in _one_line_error(capsys)
+
+    nan = tmp_path / "nan.tum"
+    nan.write_text(lines[0] + "\n" + "1.0 nan 0 0 0 0 0 1\n")
+    assert eval_main(["--pred", str(nan), "--gt", str(gt), "-o", out]) == 1
+    assert "nan.tum" in _one_line_error(capsys)
+
+    zero_q = tmp_path / "zeroq.tum"
+    zero_q.write_text("1.0 0 0 0 0 0 0 0\n2.0 0 0 0 0 0 0 1\n")
+    assert eval_main(["--pred", str(zero_q), "--gt", str(gt), "-o", out]) == 1
+    assert "zeroq.tum" in _one_line_error(capsys)
+
+    one = tmp_path / "one.tum"
+    one.write_text(lines[0] + "\n")
+    assert eval_main(["--pred", str(one), "--gt", str(gt), "-o", out]) == 1
+    assert "need at least 2" in _one_line_error(capsys)
+
+    assert eval_main(["--pred", str(pred), "-o", out]) == 1
+    assert "--pred and --gt go together" in _one_line_error(capsys)
+    assert eval_main(["run_dir", "-o", out]) == 1
+    assert "--split" in _one_line_error(capsys)
+    assert eval_main(["-o", out]) == 1
+    assert "exactly one of" in _one_line_error(capsys)
+    with pytest.raises(SystemExit) as usage:
+        eval_main(["--pred", str(pred), "--gt", str(gt), "--particles", "0", "-o", out])
+    assert usage.value.code == 2
+
+
+@pytest.fixture(scope="module")
+def tiny_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    """A tiny dataset and an rgb and an rgbd run trained for one step each."""
+    root = tmp_path_factory.mktemp("table2")
+    dataset = write_tiny_dataset(root / "data", {"train": 4, "test1": 6, "test2": 5}, size_wh=(80, 64))
+    runs = []
+    for channels in ("rgb", "rgbd"):
+        run = root / f"run_{channels}"
+        rc = train_main([str(dataset), "-o", str(run), "--channels", channels, "--epochs", "1", "--batch-size", "4",
+                         "--resize", "80x64", "--crop", "64", "--workers", "0", "--no-progress", "--threads", "1"])
+        assert rc == 0
+        runs.append(run)
+    return dataset, runs[0], runs[1]
+
+
+def test_run_mode_on_a_tiny_run(tiny_runs: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    dataset, _, run_rgbd = tiny_runs
+    out = tmp_path / "eval"
+    assert eval_main([str(run_rgbd), "--split", "test1", "--pf", "--particles", "100", "-o", str(out)]) == 0
+    assert {p.name for p in out.iterdir()} == OUTPUTS
+    metrics = yaml.safe_load((out / "metrics.yaml").read_text())
+    assert metrics["raw"]["frames"] == 6 and metrics["pf"]["frames"] == 6
+    assert metrics["source"]["channels"] == "rgbd"
+    gt_stamps, _ = read_tum(out / "gt.tum")
+    np.testing.assert_array_equal(gt_stamps, read_tum(dataset / "test1" / "poses.tum")[0])
+
+
+def test_table2_on_tiny_runs(tiny_runs: tuple[Path, Path, Path], tmp_path: Path,
+                             capsys: pytest.CaptureFixture[str]) -> None:
+    dataset, run_rgb, run_rgbd = tiny_runs
+    out = tmp_path / "table"
+    rc = eval_main(["--table", str(run_rgb), str(run_rgbd), "--splits", "test1", "test2", "--dataset", str(dataset),
+                    "--particles", "100", "-o", str(out)])
+    assert rc == 0
+    table = (out / "table2.md").read_text()
+    assert table in capsys.readouterr().out
+    rows = table.splitlines()
+    assert [r.split(" | ")[0] for r in rows[2:]] == ["| PoseNet", "| PoseNet+Depth", "| PoseNet+PF", "| Proposed"]
+    rgbd = yaml.safe_load((out / "test2_rgbd" / "metrics.yaml").read_text())
+    proposed = rows[5].strip("| ").split(" | ")
+    assert float(proposed[2]) == pytest.approx(rgbd["pf"]["translation_median_m"], abs=5e-4)
+    assert float(proposed[4]) == pytest.approx(rgbd["pf"]["rotation_median_deg"], abs=5e-3)
+    # the runs are checked against their columns
+    assert eval_main(["--table", str(run_rgbd), str(run_rgb), "--splits", "test1", "-o", str(tmp_path / "x")]) == 1
+    assert "needs a rgb run" in capsys.readouterr().err

@@ -74,7 +74,7 @@ def poses_from_labels(xyz: NDArray[np.floating], q_wxyz: NDArray[np.floating],
 
 def read_rgb(path: str | os.PathLike[str]) -> NDArray[np.uint8]:
     """RGB image (H,W,3) uint8 from a PNG/JPEG file."""
-    image = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
+    image = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED) if os.path.isfile(path) else None
     if image is None:
         raise DatasetError(f"{path}: image missing or unreadable")
     if image.dtype != np.uint8:
@@ -87,7 +87,7 @@ def read_rgb(path: str | os.PathLike[str]) -> NDArray[np.uint8]:
 
 def read_range_mm(path: str | os.PathLike[str]) -> NDArray[np.uint16]:
     """Range image (H,W) uint16 in millimetres, 0 = no return."""
-    image = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED)
+    image = cv2.imread(os.fspath(path), cv2.IMREAD_UNCHANGED) if os.path.isfile(path) else None
     if image is None:
         raise DatasetError(f"{path}: range PNG missing or unreadable")
     if image.dtype != np.uint16 or image.ndim != 2:

@@ -74,8 +74,8 @@ class Predictor:
     def predict_split(self, dataset_dir: str | os.PathLike[str], split: str,
                       batch_size: int = 32) -> NDArray[np.float64]:
         """T_world_cam (N,4,4) float64 for every frame of ``split``, in manifest order."""
-        self.check_dataset(dataset_dir, split)
         data = PoseDataset(dataset_dir, split, self.channels, self.resize_wh, self.crop, self.norm, train=False)
+        self.check_dataset(dataset_dir, split)
         loader = DataLoader(data, batch_size=batch_size, shuffle=False, pin_memory=self.device.type == "cuda")
         xyz, q, _, _ = predict_labels(self.net, loader, self.device)
         return poses_from_labels(xyz, q, self.norm.position_mean_m)

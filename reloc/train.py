@@ -215,8 +215,6 @@ def _prepare_run_dir(cfg: TrainConfig, resume: bool, overwrite: bool) -> Path:
     run_dir = Path(cfg.run_dir)
     outputs = [run_dir / n for n in (CONFIG_FILE, METRICS_FILE, LAST, BEST)]
     if resume:
-        if not (run_dir / LAST).is_file():
-            raise TrainingError(f"{run_dir / LAST}: nothing to resume (no checkpoint_last.pt)")
         return run_dir
     present = [p.name for p in outputs if p.exists()]
     if present and not overwrite:
@@ -269,16 +267,14 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
     device = torch.device(f"cuda:{ctx.local_rank}" if cfg.device == "cuda" else "cpu")
     if device.type == "cuda":
         torch.cuda.set_device(device)
-    run_dir = Path(cfg.run_dir)
-    if ctx.is_main:
-        _prepare_run_dir(cfg, resume, overwrite)
-    if ctx.world_size > 1:
-        dist.barrier()
     for split in (cfg.train_split, cfg.val_split):
         if split is not None:
             read_manifest(cfg.dataset, split)
             _check_channels(cfg, split)
-
+    pretrained = read_state_dict(cfg.pretrained) if cfg.pretrained and not resume else None
+    run_dir = Path(cfg.run_dir)
+    if resume and not (run_dir / LAST).is_file():
+        raise TrainingError(f"{run_dir / LAST}: nothing to resume (no checkpoint_last.pt)")
     seed_everything(cfg.seed)
     checkpoint = load_checkpoint(run_dir / LAST) if resume else None
     if checkpoint is not None:
@@ -291,10 +287,14 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
     val_set = (PoseDataset(cfg.dataset, cfg.val_split, cfg.channels, resize_wh, cfg.crop, norm, False)
                if cfg.val_split else None)
     positions_m = torch.from_numpy(train_set.reader.manifest.T_world_cam[:, :3, 3].copy())
+    if ctx.is_main:
+        _prepare_run_dir(cfg, resume, overwrite)
+    if ctx.world_size > 1:
+        dist.barrier()
 
     net = PoseNet(channel_count(cfg.channels), cfg.dropout_aux, cfg.dropout)
-    if cfg.pretrained and checkpoint is None:
-        left = load_torchvision_weights(net, read_state_dict(cfg.pretrained), source=cfg.pretrained)
+    if pretrained is not None:
+        left = load_torchvision_weights(net, pretrained, source=str(cfg.pretrained))
         log.info("loaded %s; %d head tensors start from random init", cfg.pretrained, len(left))
     criterion = PoseLoss(cfg.beta, cfg.learn_weights)
     module = TrainModule(net, criterion).to(device)

@@ -64,7 +64,7 @@ def _read_target(path: Path) -> dict[str, float]:
     import yaml
 
     from fusionloc.calib.target import TargetBoard
-    from fusionloc.errors import FormatError
+    from fusionloc.errors import FormatError, InputError
 
     try:
         data = yaml.safe_load(path.read_text(encoding="utf-8"))
@@ -74,7 +74,11 @@ def _read_target(path: Path) -> dict[str, float]:
         raise FormatError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from err
     if isinstance(data, dict) and isinstance(data.get("target"), dict):
         data = data["target"]
-    return TargetBoard.from_dict(data, str(path)).to_dict()
+    try:
+        return TargetBoard.from_dict(data, str(path)).to_dict()
+    except InputError as err:
+        message = str(err)
+        raise FormatError(message if message.startswith(str(path)) else f"{path}: {message}") from err
 
 
 def run(args: argparse.Namespace) -> int:

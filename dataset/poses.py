@@ -1,9 +1,9 @@
 """Pose tracks: read from bag pose topics or ``/tf``, interpolate (linear + SLERP), static transforms.
 
 A :class:`PoseTrack` holds ``T_parent_child`` at strictly increasing header stamps. Interpolation
-is linear in translation and SLERP in rotation (``scipy.spatial.transform.Slerp``); a query more
-than ``tolerance_ns`` outside the track, or inside a gap longer than ``max_gap_ns``, is invalid
-(never extrapolated). Within the tolerance outside the track, the end pose is held.
+is linear in translation and SLERP in rotation (scipy ``Rotation``, per bracketing pair); within
+``tolerance_ns`` outside the track the end segment continues at constant velocity; a query farther
+out, or inside a gap longer than ``max_gap_ns``, is invalid (never extrapolated beyond that).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial.transform import Rotation, Slerp
+from scipy.spatial.transform import Rotation
 
 from fusionloc.calib.transforms import invert, poses_from_tq
 from fusionloc.dataset.bagread import (
@@ -78,31 +78,36 @@ class PoseTrack:
 
     def interpolate(self, stamps_ns: ArrayLike, tolerance_ns: int,
                     max_gap_ns: int | None = None) -> tuple[Array, NDArray[np.bool_]]:
-        """Poses (M,4,4) at ``stamps_ns`` (M,) and ``valid`` (M,); invalid rows are NaN."""
+        """Poses (M,4,4) at ``stamps_ns`` (M,) and ``valid`` (M,); invalid rows are NaN.
+
+        Inside the track: linear translation and SLERP between the bracketing poses. Up to
+        ``tolerance_ns`` outside it: the first or last segment continued at constant velocity (a
+        single pose is held). Farther out, or inside a gap longer than ``max_gap_ns``: invalid.
+        """
         query = np.atleast_1d(np.asarray(stamps_ns, dtype=np.int64))
         t = self.stamps_ns
         out = np.full((len(query), 4, 4), np.nan)
         valid = (query >= t[0] - tolerance_ns) & (query <= t[-1] + tolerance_ns)
-        clamped = np.clip(query, t[0], t[-1])
-        if max_gap_ns is not None and len(t) > 1:
-            right = np.clip(np.searchsorted(t, clamped, side="left"), 1, len(t) - 1)
-            on_sample = t[right] == clamped
-            gap = t[right] - t[right - 1]
-            valid &= on_sample | (gap <= max_gap_ns) | (clamped == t[0])
-        if not valid.any():
-            return out, valid
-        q = clamped[valid]
         if len(t) == 1:
             out[valid] = self.T_parent_child[0]
             return out, valid
-        seconds = (t - t[0]) * 1e-9
-        qs = (q - t[0]) * 1e-9
-        rotations = Slerp(seconds, Rotation.from_matrix(self.T_parent_child[:, :3, :3]))(qs)
-        # linear translation between the bracketing poses
-        translation = np.stack([np.interp(qs, seconds, self.T_parent_child[:, i, 3]) for i in range(3)], axis=1)
-        T = np.tile(np.eye(4), (len(q), 1, 1))
-        T[:, :3, :3] = rotations.as_matrix()
-        T[:, :3, 3] = translation
+        # bracketing segment [right - 1, right]; the end segments also serve just outside the track
+        right = np.clip(np.searchsorted(t, query, side="left"), 1, len(t) - 1)
+        if max_gap_ns is not None:
+            inside = (query > t[0]) & (query < t[-1]) & (t[right] != query)
+            valid &= ~inside | (t[right] - t[right - 1] <= max_gap_ns)
+        if not valid.any():
+            return out, valid
+        left, right = right[valid] - 1, right[valid]
+        frac = (query[valid] - t[left]) / (t[right] - t[left]).astype(np.float64)  # < 0 or > 1 outside
+        T_left, T_right = self.T_parent_child[left], self.T_parent_child[right]
+        R_left = Rotation.from_matrix(T_left[:, :3, :3])
+        delta = (R_left.inv() * Rotation.from_matrix(T_right[:, :3, :3])).as_rotvec()
+        # SLERP: R_left * exp(frac * log(R_left^T R_right)); linear translation
+        R = R_left * Rotation.from_rotvec(delta * frac[:, None])
+        T = np.tile(np.eye(4), (len(left), 1, 1))
+        T[:, :3, :3] = R.as_matrix()
+        T[:, :3, 3] = T_left[:, :3, 3] + frac[:, None] * (T_right[:, :3, 3] - T_left[:, :3, 3])
         out[valid] = T
         return out, valid
 

@@ -54,10 +54,17 @@ def evaluate_sequence(stamps_ns: ArrayLike, T_world_cam_pred: ArrayLike, T_world
     for name, T in (("predicted poses", T_pred), ("ground-truth poses", T_gt)):
         if len(T) != len(stamps):
             raise FilterError(f"{name}: {len(T)} poses for {len(stamps)} stamps")
-    raw_t, raw_r = pose_errors(T_pred, T_gt, "predicted poses", "ground-truth poses")
     if not pf and pf_config is None:
-        return Evaluation(stamps, T_gt, T_pred, raw_t, raw_r)
+        return evaluation_of(stamps, T_pred, T_gt)
     config = pf_config or FilterConfig()
-    filtered = filter_sequence(stamps, T_pred, config, rng)
-    pf_t, pf_r = pose_errors(filtered.T_world_cam, T_gt, "filtered poses", "ground-truth poses")
-    return Evaluation(stamps, T_gt, T_pred, raw_t, raw_r, filtered, pf_t, pf_r, config)
+    return evaluation_of(stamps, T_pred, T_gt, filter_sequence(stamps, T_pred, config, rng), config)
+
+
+def evaluation_of(stamps_ns: NDArray[np.int64], T_world_cam_pred: Array, T_world_cam_gt: Array,
+                  filtered: FilteredSequence | None = None, pf_config: FilterConfig | None = None) -> Evaluation:
+    """Errors of predictions and of an already computed filter output against ground truth (N,4,4)."""
+    raw_t, raw_r = pose_errors(T_world_cam_pred, T_world_cam_gt, "predicted poses", "ground-truth poses")
+    if filtered is None:
+        return Evaluation(stamps_ns, T_world_cam_gt, T_world_cam_pred, raw_t, raw_r)
+    pf_t, pf_r = pose_errors(filtered.T_world_cam, T_world_cam_gt, "filtered poses", "ground-truth poses")
+    return Evaluation(stamps_ns, T_world_cam_gt, T_world_cam_pred, raw_t, raw_r, filtered, pf_t, pf_r, pf_config)

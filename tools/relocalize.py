@@ -1,22 +1,206 @@
-"""`relocalize`: Relocalize a raw recording with the CNN and the particle filter."""
+"""`relocalize`: Relocalize a raw recording with the CNN and the particle filter.
+
+For each scan/image pair of the bag (paired as ``build-dataset`` pairs them: one sample per scan,
+the nearest image within half the scan period): render the range channel, regress the camera pose
+and update the filter (Jo et al. 2019, Algorithm 1). Writes the trajectory as TUM; with ``--gt`` (a
+pose topic of the bag, or a TUM file of camera poses) also the evaluation folder of ``eval-reloc``.
+"""
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+import logging
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
 
-from fusionloc.errors import FusionlocError
-from fusionloc.tools.cli import add_verbose, run_main
+from fusionloc.errors import FilterError
+from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main
+
+log = logging.getLogger("relocalize")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="relocalize", description="Relocalize a raw recording with the CNN and the particle filter.")
+    parser = argparse.ArgumentParser(prog="relocalize", description="Relocalize a raw recording with the CNN and "
+                                     "the particle filter.")
+    parser.add_argument("bag", type=Path, metavar="BAG", help="ROS1 .bag or rosbag2 folder (read-only)")
+    parser.add_argument("--run", type=Path, required=True, metavar="RUN", help="run folder written by train-reloc")
+    parser.add_argument("--calib", type=Path, required=True, metavar="CALIB.yaml", help="LiDAR-camera calibration")
+    parser.add_argument("-o", "--output", type=Path, required=True, metavar="TRAJ.tum", help="output trajectory")
+    parser.add_argument("--no-pf", action="store_true", help="write the network's poses, no particle filter")
+    parser.add_argument("--gt", metavar="TOPIC_OR_TUM", help="ground truth: a pose topic of the bag or a TUM file "
+                        "of camera poses; writes the evaluation into --eval-dir")
+    parser.add_argument("--eval-dir", type=Path, metavar="DIR", help="evaluation folder (default TRAJ_eval/)")
+    parser.add_argument("--gt-tolerance-ms", type=positive_float, default=10.0,
+                        help="stamp tolerance against a TUM ground truth (default 10 ms)")
+    parser.add_argument("--lidar-topic", help="PointCloud2 topic (auto-detected when unambiguous)")
+    parser.add_argument("--image-topic", help="Image or CompressedImage topic (auto-detected when unambiguous)")
+    parser.add_argument("--sync-tolerance", type=positive_float, metavar="S",
+                        help="scan/image pairing tolerance in s (default half the scan period)")
+    parser.add_argument("--particles", type=positive_int, default=1000, help="particles (default 1000)")
+    parser.add_argument("--sigma", type=positive_float, default=0.1, help="measurement sigma (paper: 0.1)")
+    parser.add_argument("--sigma-position", type=positive_float, metavar="M", help="position sigma (m)")
+    parser.add_argument("--sigma-orientation", type=positive_float, metavar="S", help="quaternion-distance sigma")
+    parser.add_argument("--resample", choices=("always", "ess"), default="always", help="resampling policy")
+    parser.add_argument("--seed", type=int, default=0, help="filter random seed")
+    parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    parser.add_argument("--which", choices=("best", "last"), default="best", help="checkpoint to load")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     add_verbose(parser)
     return parser
 
 
+def _pairs(bag: Any, lidar: str | None, image: str, tolerance_ns: int | None) -> tuple[Any, Any, Any]:
+    """(scan index, image index, image stamps) of the frames, sorted by image stamp."""
+    import numpy as np
+
+    from fusionloc.dataset.associate import associate, scan_period_ns
+
+    stamps: dict[str, list[int]] = {image: [], **({lidar: []} if lidar else {})}
+    for conn, _, raw in bag.messages(list(stamps)):
+        stamps[conn.topic].append(bag.stamp_ns(raw, conn.topic))
+    image_ns = np.asarray(stamps[image], dtype=np.int64)
+    if lidar is None:
+        order = np.argsort(image_ns, kind="stable")
+        return np.full(len(order), -1), order, image_ns[order]
+    scan_ns = np.asarray(stamps[lidar], dtype=np.int64)
+    tolerance = scan_period_ns(scan_ns) // 2 if tolerance_ns is None else tolerance_ns
+    pairs = associate(scan_ns, image_ns, tolerance, "lidar")
+    return pairs.scan_index, pairs.image_index, image_ns[pairs.image_index]
+
+
+def stream_frames(bag: Any, lidar: str | None, image: str, scan_index: Any, image_index: Any
+                  ) -> Iterator[tuple[int, Any, Any]]:
+    """Decoded ``(frame, rgb, points_lidar or None)`` in frame order, holding only unfinished frames."""
+    from fusionloc.dataset.images import decode_image
+    from fusionloc.dataset.pointcloud import decode_pointcloud2
+
+    by_scan: dict[int, list[int]] = {}
+    for frame, s in enumerate(scan_index):
+        if s >= 0:
+            by_scan.setdefault(int(s), []).append(frame)
+    by_image = {int(i): frame for frame, i in enumerate(image_index)}
+    parts: dict[int, dict[str, Any]] = {}
+    counters = {image: 0, **({lidar: 0} if lidar else {})}
+    next_frame = 0
+    for conn, _, raw in bag.messages(list(counters)):
+        k = counters[conn.topic]
+        counters[conn.topic] = k + 1
+        if conn.topic == image and k in by_image:
+            msg = bag.deserialize(raw, conn.msgtype, conn.topic)
+            parts.setdefault(by_image[k], {})["rgb"] = decode_image(msg, f"{bag.path}: {image}")
+        elif conn.topic == lidar and k in by_scan:
+            msg = bag.deserialize(raw, conn.msgtype, conn.topic)
+            xyz = decode_pointcloud2(msg, source=f"{bag.path}: {lidar}")["xyz"]
+            for frame in by_scan[k]:
+                parts.setdefault(frame, {})["scan"] = xyz
+        while next_frame in parts and "rgb" in parts[next_frame] and (lidar is None or "scan" in parts[next_frame]):
+            done = parts.pop(next_frame)
+            yield next_frame, done["rgb"], done.get("scan")
+            next_frame += 1
+    if next_frame < len(image_index):
+        raise FilterError(f"{bag.path}: frame {next_frame} of {len(image_index)} lacks its scan or image "
+                          "in the message stream")
+
+
+def _ground_truth(args: argparse.Namespace, stamps_ns: Any, calib_path: Path) -> tuple[Any, Any]:
+    """(frame indices with ground truth, T_world_cam (M,4,4)) for the relocalized frames."""
+    from fusionloc.reloc.metrics import associate
+
+    gt = str(args.gt)
+    if Path(gt).is_file():
+        from fusionloc.dataset.tum import read_tum
+
+        gt_ns, T_gt = read_tum(gt)
+        match = associate(stamps_ns, gt_ns, int(round(args.gt_tolerance_ms * 1e6)), str(args.output), gt)
+        return match.index_a, T_gt[match.index_b]
+    # a pose topic: the ground truth build-dataset would store for these frames
+    from fusionloc.calib.formats import read_calibration
+    from fusionloc.dataset.build import BuildOptions, plan_bag
+
+    opts = BuildOptions(split="relocalize", lidar_topic=args.lidar_topic, image_topic=args.image_topic,
+                        pose_topic=gt, sync_tolerance_ns=None if args.sync_tolerance is None
+                        else int(round(args.sync_tolerance * 1e9)))
+    plan = plan_bag(args.bag, opts, read_calibration(calib_path), None, None)
+    gt_ns = plan.image_stamps_ns[plan.image_index]
+    match = associate(stamps_ns, gt_ns, 0, str(args.output), f"{args.bag}: {gt}")
+    return match.index_a, plan.T_world_cam[match.index_b]
+
+
 def run(args: argparse.Namespace) -> int:
-    raise FusionlocError("relocalize is not available in this version")
+    import numpy as np
+    from tqdm import tqdm
+
+    from fusionloc.calib.formats import read_calibration
+    from fusionloc.dataset.bagread import IMAGE_TYPES, POINTCLOUD2, Bag
+    from fusionloc.dataset.tum import write_tum
+    from fusionloc.errors import OutputExistsError
+    from fusionloc.reloc.particle_filter import FilterConfig, FilteredSequence
+    from fusionloc.reloc.relocalizer import Relocalizer
+
+    eval_dir = args.eval_dir or args.output.with_name(args.output.stem + "_eval")
+    for path in (args.output, *((eval_dir,) if args.gt else ())):
+        if path.exists() and not args.overwrite:
+            raise OutputExistsError(f"{path}: output exists (pass --overwrite to replace it)")
+    calib = read_calibration(args.calib)
+    config = FilterConfig(particles=args.particles, sigma=args.sigma, sigma_position_m=args.sigma_position,
+                          sigma_orientation=args.sigma_orientation, resample=args.resample)
+    reloc = Relocalizer(args.run, calib, config, use_pf=not args.no_pf, device=args.device, which=args.which,
+                        rng=args.seed)
+    sync_ns = None if args.sync_tolerance is None else int(round(args.sync_tolerance * 1e9))
+    with Bag(args.bag) as bag:
+        image = bag.resolve_topic(args.image_topic, IMAGE_TYPES, "image")
+        lidar = None
+        if reloc.needs_scan or args.lidar_topic:
+            if POINTCLOUD2 not in bag.topics.values():
+                raise FilterError(f"{args.bag}: the run {args.run} uses {reloc.channels} input but the bag has no "
+                                  "PointCloud2 topic (use an rgb run)")
+            lidar = bag.resolve_topic(args.lidar_topic, (POINTCLOUD2,), "lidar")
+        scan_index, image_index, stamps_ns = _pairs(bag, lidar, image, sync_ns)
+        if len(stamps_ns) < 2:
+            raise FilterError(f"{args.bag}: {len(stamps_ns)} scan/image pair(s) on {image}"
+                              f"{' and ' + lidar if lidar else ''}, need at least 2")
+        n = len(stamps_ns)
+        T_out, T_raw = np.empty((n, 4, 4)), np.empty((n, 4, 4))
+        cov, ess = np.full((n, 6, 6), np.nan), np.full(n, np.nan)
+        events: list[str] = []
+        frames = stream_frames(bag, lidar, image, scan_index, image_index)
+        for frame, rgb, points in tqdm(frames, total=n, unit="frame", disable=args.no_progress, desc="relocalize"):
+            T, c = reloc.step(rgb, points, int(stamps_ns[frame]))
+            assert reloc.last is not None
+            T_out[frame], T_raw[frame] = T, reloc.last.T_world_cam_raw
+            if c is not None:
+                cov[frame], ess[frame] = c, reloc.last.ess
+            events.append("+".join(reloc.last.events) or "raw")
+    source = "network poses" if args.no_pf else "particle filter"
+    write_tum(args.output, stamps_ns, T_out, f"relocalize {args.bag} with {args.run} ({source}), T_world_cam")
+    print(f"wrote {args.output}: {n} frames ({reloc.channels}, {source})")
+    if args.gt:
+        _evaluate(args, eval_dir, stamps_ns, T_raw, None if args.no_pf else
+                  FilteredSequence(T_out, cov, ess, events), config, reloc)
+    return 0
+
+
+def _evaluate(args: argparse.Namespace, eval_dir: Path, stamps_ns: Any, T_raw: Any, filtered: Any, config: Any,
+              reloc: Any) -> None:
+    from fusionloc.reloc.eval_io import write_evaluation
+    from fusionloc.reloc.evaluate import evaluation_of
+    from fusionloc.reloc.particle_filter import FilteredSequence
+
+    index, T_gt = _ground_truth(args, stamps_ns, args.calib)
+    if filtered is not None:
+        filtered = FilteredSequence(filtered.T_world_cam[index], filtered.covariance[index], filtered.ess[index],
+                                    [filtered.events[i] for i in index])
+    ev = evaluation_of(stamps_ns[index], T_raw[index], T_gt, filtered, None if filtered is None else config)
+    info = {"source": {"bag": str(args.bag), "run": str(args.run), "gt": str(args.gt), "channels": reloc.channels,
+                       "frames_relocalized": int(len(stamps_ns)), "frames_with_ground_truth": int(len(index))}}
+    write_evaluation(eval_dir, ev, train_positions_m=reloc.predictor.train_positions_m, info=info,
+                     title=f"{Path(args.bag).name} ({reloc.channels})", overwrite=args.overwrite)
+    for section, values in ev.metrics().items():
+        print(f"{section:>4}: {values['frames']} frames, translation median {values['translation_median_m']:.3f} m, "
+              f"rotation median {values['rotation_median_deg']:.2f} deg")
+    print(f"wrote {eval_dir}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

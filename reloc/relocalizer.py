@@ -1,0 +1,138 @@
+"""Streaming relocalization (Jo et al. 2019, Algorithm 1) for a robot's node.
+
+For each camera image and LiDAR scan: render the range channel exactly as ``build-dataset`` does
+(:func:`fusionloc.dataset.rangechannel.range_channel_mm` at the dataset's stored size, RGB resized
+with :func:`fusionloc.dataset.images.resize_rgb`), regress ``T_world_cam`` with the trained PoseNet,
+and update the particle filter::
+
+    reloc = Relocalizer("runs/rgbd", read_calibration("calib.yaml"), FilterConfig())
+    T_world_cam, covariance = reloc.step(rgb_uint8, points_lidar, stamp_ns)
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from fusionloc.calib.formats import Calibration
+from fusionloc.calib.transforms import check_shape
+from fusionloc.dataset.images import resize_rgb
+from fusionloc.dataset.rangechannel import range_channel_mm
+from fusionloc.errors import FilterError, InputError
+from fusionloc.reloc.particle_filter import FilterConfig, ParticleFilter
+from fusionloc.rng import RngLike
+
+Array = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """How the training dataset stored its frames: size (W, H) and range mode."""
+
+    size_wh: tuple[int, int]
+    range_mode: str
+    source: str
+
+
+def render_settings(run_dir: str | os.PathLike[str], fallback_size_wh: tuple[int, int]) -> RenderSettings:
+    """The stored size and range mode of the dataset a run was trained on (its ``dataset.yaml``).
+
+    When that dataset is not reachable the network's input size and Euclidean range are assumed.
+    """
+    from fusionloc.dataset.layout import read_dataset_yaml
+    from fusionloc.errors import DatasetError, TrainingError
+    from fusionloc.reloc.train import CONFIG_FILE, read_config
+
+    try:
+        dataset = read_config(Path(run_dir) / CONFIG_FILE).get("dataset")
+        data = read_dataset_yaml(str(dataset)) if dataset else None
+    except (DatasetError, TrainingError, OSError):
+        data = None
+    if data and isinstance(data.get("stored_size"), list) and len(data["stored_size"]) == 2:
+        range_info = data.get("range") if isinstance(data.get("range"), dict) else {}
+        mode = str(range_info.get("mode", "euclidean"))
+        width, height = (int(v) for v in data["stored_size"])
+        return RenderSettings((width, height), mode, f"{dataset}/dataset.yaml")
+    log.warning("%s: training dataset not found; assuming %dx%d frames with euclidean range", run_dir,
+                *fallback_size_wh)
+    return RenderSettings(tuple(fallback_size_wh), "euclidean", "network input size")  # type: ignore[arg-type]
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """One relocalized frame: the output pose (filtered unless the filter is off), its covariance
+    (6,6) over [position m, rotation vector rad] or None, the network's pose and the filter events."""
+
+    stamp_ns: int
+    T_world_cam: Array
+    covariance: Array | None
+    T_world_cam_raw: Array
+    events: tuple[str, ...]
+    ess: float = float("nan")
+
+
+class Relocalizer:
+    """A trained run, the LiDAR-camera calibration and (optionally) the particle filter."""
+
+    def __init__(self, run: str | os.PathLike[str] | Any, calib: Calibration, pf_config: FilterConfig | None = None,
+                 *, use_pf: bool = True, settings: RenderSettings | None = None, device: str = "cpu",
+                 which: str = "best", rng: RngLike = 0) -> None:
+        if isinstance(run, (str, os.PathLike)):
+            from fusionloc.reloc.inference import load_run
+
+            self.predictor = load_run(run, device=device, which=which)
+            self.settings = settings or render_settings(run, self.predictor.resize_wh)
+        else:  # an already loaded Predictor
+            self.predictor = run
+            self.settings = settings or RenderSettings(tuple(run.resize_wh), "euclidean", "network input size")
+        self.calib = calib
+        self.filter = ParticleFilter(pf_config or FilterConfig(), rng) if use_pf else None
+        self.last: FrameResult | None = None
+
+    @property
+    def channels(self) -> str:
+        return str(self.predictor.channels)
+
+    @property
+    def needs_scan(self) -> bool:
+        return self.channels == "rgbd"
+
+    def network_input(self, rgb_image: ArrayLike, scan_points_lidar: ArrayLike | None
+                      ) -> tuple[NDArray[np.uint8], NDArray[np.uint16] | None]:
+        """RGB (h,w,3) and range (h,w) mm at the stored size, as ``build-dataset`` writes them."""
+        rgb = np.asarray(rgb_image)
+        camera = self.calib.camera
+        if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise InputError(f"rgb_image: expected (H,W,3) uint8, got {rgb.dtype} {rgb.shape}")
+        if (rgb.shape[1], rgb.shape[0]) != camera.size:
+            raise InputError(f"rgb_image: image is {rgb.shape[1]}x{rgb.shape[0]} but the calibration's camera "
+                             f"is {camera.width}x{camera.height}")
+        rgb_stored = resize_rgb(rgb, self.settings.size_wh)
+        if not self.needs_scan:
+            return rgb_stored, None
+        if scan_points_lidar is None:
+            raise FilterError("scan_points_lidar: this run uses rgbd input, a LiDAR scan is needed for every frame")
+        points = check_shape(scan_points_lidar, (None, 3), "scan_points_lidar")
+        range_mm = range_channel_mm(points, self.calib.T_cam_lidar, camera, self.settings.size_wh,
+                                    self.settings.range_mode)  # type: ignore[arg-type]
+        return rgb_stored, range_mm
+
+    def step(self, rgb_image: ArrayLike, scan_points_lidar: ArrayLike | None,
+             stamp_ns: int) -> tuple[Array, Array | None]:
+        """(T_world_cam (4,4), covariance (6,6) or None without the filter) for one frame."""
+        rgb, range_mm = self.network_input(rgb_image, scan_points_lidar)
+        T_raw = self.predictor.predict(rgb, range_mm)
+        if self.filter is None:
+            self.last = FrameResult(int(stamp_ns), T_raw, None, T_raw, ())
+            return T_raw, None
+        result = self.filter.step(T_raw, int(stamp_ns))
+        self.last = FrameResult(int(stamp_ns), result.T_world_cam, result.covariance, T_raw, result.events,
+                                result.ess)
+        return result.T_world_cam, result.covariance

@@ -1,0 +1,126 @@
+"""`relocalize` and the streaming Relocalizer on a synthetic drive bag with a tiny trained run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from fusionloc.bench.synth_drive import write_calibration_yaml, write_drive_bag
+from fusionloc.calib.formats import read_calibration
+from fusionloc.dataset.bagread import Bag
+from fusionloc.dataset.layout import read_manifest
+from fusionloc.dataset.tum import read_tum
+from fusionloc.reloc.metrics import METRIC_KEYS
+from fusionloc.reloc.particle_filter import FilterConfig
+from fusionloc.reloc.relocalizer import Relocalizer
+from fusionloc.tools.build_dataset import main as build_main
+from fusionloc.tools.relocalize import _pairs, stream_frames
+from fusionloc.tools.relocalize import main as reloc_main
+from fusionloc.tools.train_reloc import main as train_main
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A drive bag, its calibration, the dataset built from it and an rgbd and an rgb run."""
+    root = tmp_path_factory.mktemp("reloc")
+    bag = root / "drive.bag"
+    truth = write_drive_bag(bag, "ros1", scans=8, size=(160, 120), camera_hz=20.0, points=3000, sweep_s=0.0)
+    calib = write_calibration_yaml(root / "calib.yaml", truth)
+    data = root / "data"
+    assert build_main([str(bag), "-o", str(data), "--split", "train", "--calib", str(calib), "--pose-topic", "/odom",
+                       "--size", "80x64", "--workers", "1", "--no-progress"]) == 0
+    out = {"bag": bag, "calib": calib, "data": data}
+    for channels in ("rgbd", "rgb"):
+        run = root / f"run_{channels}"
+        assert train_main([str(data), "-o", str(run), "--channels", channels, "--epochs", "1", "--batch-size", "8",
+                           "--resize", "80x64", "--crop", "64", "--workers", "0", "--no-progress",
+                           "--threads", "1"]) == 0
+        out[channels] = run
+    return out
+
+
+def test_range_channel_equals_the_dataset(drive: dict[str, Path]) -> None:
+    reloc = Relocalizer(drive["rgbd"], read_calibration(drive["calib"]), use_pf=False)
+    assert reloc.settings.size_wh == (80, 64)
+    manifest = read_manifest(drive["data"], "train")
+    stamps_ds, _ = read_tum(drive["data"] / "train" / "poses.tum")
+    by_stamp = dict(zip(stamps_ds.tolist(), manifest.rgb_paths, strict=True))
+    compared = 0
+    with Bag(drive["bag"]) as bag:
+        scan_index, image_index, stamps = _pairs(bag, "/velodyne_points", "/camera/image_raw", None)
+        for frame, rgb, points in stream_frames(bag, "/velodyne_points", "/camera/image_raw", scan_index,
+                                                image_index):
+            rgb_stored, range_mm = reloc.network_input(rgb, points)
+            rel = by_stamp[int(stamps[frame])]
+            stored_range = cv2.imread(str(drive["data"] / rel.replace("/rgb/", "/range/")), cv2.IMREAD_UNCHANGED)
+            stored_rgb = cv2.cvtColor(cv2.imread(str(drive["data"] / rel)), cv2.COLOR_BGR2RGB)
+            np.testing.assert_array_equal(range_mm, stored_range)
+            np.testing.assert_array_equal(rgb_stored, stored_rgb)
+            compared += 1
+    assert compared == len(manifest) and compared >= 6
+
+
+def test_relocalize_with_ground_truth_topic(drive: dict[str, Path], tmp_path: Path) -> None:
+    traj = tmp_path / "traj.tum"
+    assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]), "-o", str(traj),
+                       "--gt", "/odom", "--particles", "200", "--no-progress"]) == 0
+    stamps, T = read_tum(traj)
+    stamps_ds, T_ds = read_tum(drive["data"] / "train" / "poses.tum")
+    np.testing.assert_array_equal(np.sort(stamps), np.sort(stamps_ds))
+    metrics = yaml.safe_load((tmp_path / "traj_eval" / "metrics.yaml").read_text())
+    assert tuple(metrics["pf"]) == METRIC_KEYS and metrics["pf"]["frames"] == len(stamps)
+    gt_stamps, T_gt = read_tum(tmp_path / "traj_eval" / "gt.tum")
+    order = np.argsort(stamps_ds)
+    np.testing.assert_allclose(T_gt[:, :3, 3], T_ds[order, :3, 3], atol=1e-5)  # the dataset's own ground truth
+    # without the filter the output is the network's pose, the same as the evaluation's raw poses
+    raw = tmp_path / "raw.tum"
+    assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]), "-o", str(raw),
+                       "--no-pf", "--gt", str(tmp_path / "traj_eval" / "gt.tum"), "--no-progress"]) == 0
+    _, T_raw = read_tum(raw)
+    _, T_pred = read_tum(tmp_path / "traj_eval" / "pred.tum")
+    np.testing.assert_allclose(T_raw[:, :3, 3], T_pred[:, :3, 3], atol=1e-5)
+    assert not (tmp_path / "raw_eval" / "pf.tum").exists()
+    assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]),
+                       "-o", str(traj)]) == 1  # exists
+
+
+def test_streaming_api_and_bad_frames(drive: dict[str, Path]) -> None:
+    calib = read_calibration(drive["calib"])
+    reloc = Relocalizer(drive["rgbd"], calib, FilterConfig(particles=50), rng=1)
+    rgb = np.zeros((120, 160, 3), np.uint8)
+    points = np.array([[5.0, 0.0, 0.0], [6.0, 1.0, 0.5]])
+    T, cov = reloc.step(rgb, points, 1_000)
+    assert T.shape == (4, 4) and cov is not None and cov.shape == (6, 6)
+    assert reloc.last is not None and reloc.last.events == ("init",)
+    with pytest.raises(Exception, match="scan_points_lidar"):
+        reloc.step(rgb, None, 2_000)
+    with pytest.raises(Exception, match="160x120"):
+        reloc.step(np.zeros((60, 80, 3), np.uint8), points, 3_000)
+    rgb_only = Relocalizer(drive["rgb"], calib, use_pf=False)
+    T_rgb, cov_rgb = rgb_only.step(rgb, None, 1_000)
+    assert T_rgb.shape == (4, 4) and cov_rgb is None
+
+
+def test_rgbd_run_on_a_bag_without_lidar(drive: dict[str, Path], tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    from fusionloc.dataset.bagwrite import BagWriter
+
+    bag = tmp_path / "camera_only.bag"
+    calib = read_calibration(drive["calib"])
+    with BagWriter(bag, "ros1") as writer:
+        for k in range(3):
+            writer.add_image("/camera/image_raw", 10**9 + k * 10**8, "camera_optical",
+                             np.zeros((120, 160, 3), np.uint8), "rgb8")
+    assert calib.camera.size == (160, 120)
+    rc = reloc_main([str(bag), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]), "-o",
+                     str(tmp_path / "t.tum")])
+    assert rc == 1
+    assert "uses rgbd input but the bag has no PointCloud2 topic" in capsys.readouterr().err
+    # an rgb run relocalizes the same bag from images alone
+    assert reloc_main([str(bag), "--run", str(drive["rgb"]), "--calib", str(drive["calib"]), "-o",
+                       str(tmp_path / "t.tum"), "--no-progress"]) == 0
+    assert len(read_tum(tmp_path / "t.tum")[0]) == 3

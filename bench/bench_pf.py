@@ -1,9 +1,11 @@
-"""Particle filter: step time at 1k and 10k particles, systematic resampling against filterpy, and
-the filtered-over-raw median translation error on a synthetic drive with outliers."""
+"""Particle filter: step time at 1k and 10k particles, systematic resampling against filterpy, the
+filtered-over-raw median translation error on a synthetic drive with outliers, and the time of one
+relocalized frame (range channel + PoseNet + filter) at the paper's input size."""
 
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 
@@ -70,6 +72,60 @@ def error_ratio_row(quick: bool) -> BenchRow:
     return BenchRow("pf-error-ratio", filtered, raw, "m (median)", ratio, "<= 0.5", check(ratio, "<=", 0.5))
 
 
+def _frame_ms(reloc: Any, rgb: np.ndarray, points_lidar: np.ndarray, frames: int, cuda: bool) -> float:
+    """Median time (ms) of one Relocalizer step on the same frame at advancing stamps."""
+    import torch
+
+    stamp = [0]
+
+    def frame() -> None:
+        stamp[0] += 100_000_000
+        reloc.step(rgb, points_lidar, stamp[0])
+        if cuda:
+            torch.cuda.synchronize()
+
+    return median_seconds(frame, repeats=frames, warmup=2) * 1e3
+
+
+def relocalize_rows(quick: bool) -> list[BenchRow]:
+    """Per-frame time of :class:`Relocalizer.step`: 1280x720 image, VLP-16-like scan, 455x256 stored
+    frames, 224 px crop, rgbd GoogLeNet PoseNet (untrained weights: the time does not depend on them),
+    1000 particles; on the CPU and, where there is one, on the GPU."""
+    import torch
+
+    from fusionloc.bench.bench_projection import T_CAM_LIDAR, vlp16_like_scan
+    from fusionloc.calib.camera import pinhole
+    from fusionloc.calib.formats import Calibration
+    from fusionloc.reloc.data import Normalization
+    from fusionloc.reloc.inference import Predictor
+    from fusionloc.reloc.posenet import PoseNet
+    from fusionloc.reloc.relocalizer import Relocalizer, RenderSettings
+    from fusionloc.reloc.train import TrainConfig
+
+    rng = np.random.default_rng(8)
+    camera = pinhole(1280, 720, 700.0, 700.0, 640.0, 360.0)
+    calib = Calibration(T_CAM_LIDAR, camera)
+    points_lidar = vlp16_like_scan(rng)
+    rgb = rng.integers(0, 256, (720, 1280, 3), dtype=np.uint8)
+    torch.manual_seed(0)
+    checkpoint = {
+        "config": TrainConfig(dataset="bench").to_dict(),
+        "normalization": Normalization(np.full(4, 0.5, np.float32), np.full(4, 0.25, np.float32),
+                                       np.zeros(3)).to_state(),
+        "train_positions_m": torch.zeros((1, 3), dtype=torch.float64),
+        "model": PoseNet(4).state_dict(),
+    }
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    out = []
+    for device in devices:
+        reloc = Relocalizer(Predictor(checkpoint, device=device, source="bench"), calib, FilterConfig(),
+                            settings=RenderSettings((455, 256), "euclidean", "bench"), rng=0)
+        ms = _frame_ms(reloc, rgb, points_lidar, 5 if quick else 15, device == "cuda")
+        name = "relocalize-frame-ms" if device == "cpu" else "relocalize-frame-ms-gpu"
+        out.append(BenchRow(name, ms, None, "ms/frame", None, "", None))
+    return out
+
+
 def rows(quick: bool) -> list[BenchRow]:
     steps = 200 if quick else 1000
     ms_1k = step_ms(1000, steps)
@@ -79,4 +135,5 @@ def rows(quick: bool) -> list[BenchRow]:
         BenchRow("pf-update-10k-ms", ms_10k, None, "ms/step", None, "<= 5", check(ms_10k, "<=", 5.0)),
         resample_rows(quick),
         error_ratio_row(quick),
+        *relocalize_rows(quick),
     ]

@@ -14,7 +14,10 @@ from fusionloc.reloc.particle_filter import FilterConfig, ParticleFilter, filter
 from fusionloc.reloc.synthetic import noisy_measurements, vehicle_trajectory
 
 # The synthetic regressor: Gaussian noise of 1 m per axis and 3 deg per rotation axis, 5 % gross outliers
-# (30 m per axis). The filter's sigmas match that noise, as a user sets them from validation errors.
+# (30 m per axis). MATCHED sets the position sigma to that noise and widens the quaternion-distance sigma
+# to 0.06 (the noise gives 0.026): a flatter orientation likelihood leaves more effective particles for
+# the position. ``pf-error-ratio-val-sigmas`` instead estimates both sigmas from a held-out drive
+# (``noise_matched_config``, what ``eval-reloc --sigma-from`` does).
 POS_STD_M = 1.0
 ROT_STD_RAD = np.radians(3.0)
 OUTLIER_FRACTION = 0.05
@@ -126,6 +129,20 @@ def relocalize_rows(quick: bool) -> list[BenchRow]:
     return out
 
 
+def error_ratio_val_sigmas_row(quick: bool) -> BenchRow:
+    from fusionloc.reloc.evaluate import noise_matched_config
+
+    _, T_val = vehicle_trajectory(300, rng=11)
+    T_val_meas, _ = noisy_measurements(T_val, POS_STD_M, ROT_STD_RAD, OUTLIER_FRACTION, rng=12)
+    config = noise_matched_config(MATCHED, T_val_meas, T_val)
+    stamps, T_true = vehicle_trajectory(300 if quick else 1200, rng=5)
+    T_meas, _ = noisy_measurements(T_true, POS_STD_M, ROT_STD_RAD, OUTLIER_FRACTION, rng=6)
+    out = filter_sequence(stamps, T_meas, config, rng=7)
+    raw = float(np.median(np.linalg.norm(T_meas[:, :3, 3] - T_true[:, :3, 3], axis=1)))
+    filtered = float(np.median(np.linalg.norm(out.T_world_cam[:, :3, 3] - T_true[:, :3, 3], axis=1)))
+    return BenchRow("pf-error-ratio-val-sigmas", filtered, raw, "m (median)", filtered / raw, "", None)
+
+
 def rows(quick: bool) -> list[BenchRow]:
     steps = 200 if quick else 1000
     ms_1k = step_ms(1000, steps)
@@ -135,5 +152,6 @@ def rows(quick: bool) -> list[BenchRow]:
         BenchRow("pf-update-10k-ms", ms_10k, None, "ms/step", None, "<= 5", check(ms_10k, "<=", 5.0)),
         resample_rows(quick),
         error_ratio_row(quick),
+        error_ratio_val_sigmas_row(quick),
         *relocalize_rows(quick),
     ]

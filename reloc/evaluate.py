@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -68,3 +69,23 @@ def evaluation_of(stamps_ns: NDArray[np.int64], T_world_cam_pred: Array, T_world
         return Evaluation(stamps_ns, T_world_cam_gt, T_world_cam_pred, raw_t, raw_r)
     pf_t, pf_r = pose_errors(filtered.T_world_cam, T_world_cam_gt, "filtered poses", "ground-truth poses")
     return Evaluation(stamps_ns, T_world_cam_gt, T_world_cam_pred, raw_t, raw_r, filtered, pf_t, pf_r, pf_config)
+
+
+MEDIAN_CHI3 = 1.5382  # median of the norm of a 3-D standard normal vector
+GATE_SIGMAS = 4.0
+
+
+def noise_matched_config(base: FilterConfig, T_world_cam_pred: ArrayLike, T_world_cam_gt: ArrayLike) -> FilterConfig:
+    """``base`` with measurement sigmas and gates set from a regressor's errors on held-out frames (N,4,4).
+
+    Robust per-axis scales: σ_p = median ‖Δt‖ / 1.5382 and σ_q = median ‖q̂ - q‖ / 1.5382 (the median
+    of a 3-D Gaussian's norm is 1.5382 σ; ‖q̂ - q‖ = 2 sin(θ/4) on the nearer hemisphere, θ the
+    rotation error). Gates: 4 σ for position, the rotation whose quaternion distance is 4 σ_q.
+    """
+    trans_m, rot_deg = pose_errors(T_world_cam_pred, T_world_cam_gt, "held-out predictions", "held-out truth")
+    chord = 2.0 * np.sin(np.radians(rot_deg) / 4.0)
+    sigma_p = max(float(np.median(trans_m)) / MEDIAN_CHI3, 1e-3)
+    sigma_q = max(float(np.median(chord)) / MEDIAN_CHI3, 1e-4)
+    gate_deg = math.degrees(4.0 * math.asin(min(1.0, GATE_SIGMAS * sigma_q / 2.0)))
+    return replace(base, sigma_position_m=sigma_p, sigma_orientation=sigma_q,
+                   gate_position_m=GATE_SIGMAS * sigma_p, gate_orientation_deg=max(gate_deg, 1e-3))

@@ -44,6 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="position sigma in m (default --sigma)")
     parser.add_argument("--sigma-orientation", type=positive_float, metavar="S",
                         help="quaternion-distance sigma (default --sigma)")
+    parser.add_argument("--sigma-from", metavar="SPLIT", help="set the filter's sigmas and gates from the run's "
+                        "errors on this held-out split (e.g. val) instead of --sigma")
     parser.add_argument("--resample", choices=("always", "ess"), default="always",
                         help="resample every step (paper) or when ESS < N/2")
     parser.add_argument("--seed", type=int, default=0, help="filter random seed (default 0)")
@@ -76,6 +78,9 @@ def _mode(args: argparse.Namespace) -> str:
         raise FilterError("--pred and --gt go together")
     if mode == "table" and not args.splits:
         raise FilterError("--table needs --splits S1 [S2 ...]")
+    if args.sigma_from and mode == "pred":
+        raise FilterError("--sigma-from needs a run (RUN or --table); with --pred give --sigma-position and "
+                          "--sigma-orientation")
     return mode
 
 
@@ -105,14 +110,30 @@ def split_truth(dataset: Path, split: str) -> tuple[Any, Any]:
     return stamps_ns, manifest.T_world_cam
 
 
+def run_filter_config(predictor: Any, dataset: Path, args: argparse.Namespace) -> Any:
+    """The filter settings: from the flags, or matched to the run's errors on ``--sigma-from``."""
+    config = filter_config(args)
+    if not args.sigma_from:
+        return config
+    from fusionloc.dataset.layout import read_manifest
+    from fusionloc.reloc.evaluate import noise_matched_config
+
+    truth = read_manifest(dataset, args.sigma_from).T_world_cam
+    T_pred = predictor.predict_split(dataset, args.sigma_from, batch_size=args.batch_size)
+    config = noise_matched_config(config, T_pred, truth)
+    log.info("filter sigmas from split %r: position %.3f m, quaternion %.4f", args.sigma_from,
+             config.sigma_position_m, config.sigma_orientation)
+    return config
+
+
 def evaluate_run(predictor: Any, run_dir: str | Path, dataset: Path, split: str, args: argparse.Namespace,
-                 pf: bool) -> Any:
+                 pf_config: Any) -> Any:
     from fusionloc.reloc.evaluate import evaluate_sequence
 
     stamps_ns, T_gt = split_truth(dataset, split)
     log.info("predicting %d frames of split %r with %s", len(stamps_ns), split, run_dir)
     T_pred = predictor.predict_split(dataset, split, batch_size=args.batch_size)
-    return evaluate_sequence(stamps_ns, T_pred, T_gt, filter_config(args) if pf else None, args.seed)
+    return evaluate_sequence(stamps_ns, T_pred, T_gt, pf_config, args.seed)
 
 
 def _report(ev: Any, out: Path) -> None:
@@ -130,9 +151,10 @@ def _run_mode(args: argparse.Namespace) -> int:
 
     dataset = run_dataset(args.run, args.dataset)
     predictor = load_run(args.run, device=args.device, which=args.which)
-    ev = evaluate_run(predictor, args.run, dataset, args.split, args, args.pf)
+    ev = evaluate_run(predictor, args.run, dataset, args.split, args,
+                      run_filter_config(predictor, dataset, args) if args.pf else None)
     info = {"source": {"run": str(args.run), "dataset": str(dataset), "split": args.split,
-                       "channels": predictor.channels, "checkpoint": args.which}}
+                       "channels": predictor.channels, "checkpoint": args.which, "sigma_from": args.sigma_from}}
     write_evaluation(args.output, ev, train_positions_m=predictor.train_positions_m, info=info,
                      title=f"{args.split} ({predictor.channels})", overwrite=args.overwrite)
     _report(ev, args.output)
@@ -183,13 +205,14 @@ def _table_mode(args: argparse.Namespace) -> int:
             if predictor.channels != channels:
                 raise FilterError(f"{run_dir}: Table 2 needs a {channels} run here, this run is {predictor.channels}")
             dataset = run_dataset(run_dir, args.dataset)
+            config = run_filter_config(predictor, dataset, args)
             for split in args.splits:
-                ev = evaluate_run(predictor, run_dir, dataset, split, args, pf=True)
+                ev = evaluate_run(predictor, run_dir, dataset, split, args, config)
                 for system in SYSTEMS:
                     if system.channels == channels:
                         results[system.name][split] = ev.medians(system.pf)
                 info = {"source": {"run": str(run_dir), "dataset": str(dataset), "split": split,
-                                   "channels": channels, "checkpoint": args.which}}
+                                   "channels": channels, "checkpoint": args.which, "sigma_from": args.sigma_from}}
                 write_evaluation(tmp / f"{split}_{channels}", ev, train_positions_m=predictor.train_positions_m,
                                  info=info, title=f"{split} ({channels})", overwrite=True)
         table = format_table2(results, args.splits)

@@ -136,13 +136,16 @@ def test_table2_on_tiny_runs(tiny_runs: tuple[Path, Path, Path], tmp_path: Path,
     dataset, run_rgb, run_rgbd = tiny_runs
     out = tmp_path / "table"
     rc = eval_main(["--table", str(run_rgb), str(run_rgbd), "--splits", "test1", "test2", "--dataset", str(dataset),
-                    "--particles", "100", "-o", str(out)])
+                    "--particles", "100", "--sigma-from", "train", "-o", str(out)])
     assert rc == 0
     table = (out / "table2.md").read_text()
     assert table in capsys.readouterr().out
     rows = table.splitlines()
     assert [r.split(" | ")[0] for r in rows[2:]] == ["| PoseNet", "| PoseNet+Depth", "| PoseNet+PF", "| Proposed"]
     rgbd = yaml.safe_load((out / "test2_rgbd" / "metrics.yaml").read_text())
+    assert rgbd["source"]["sigma_from"] == "train"
+    used = rgbd["filter"]["config"]
+    assert used["sigma_position_m"] > 0 and used["gate_position_m"] == pytest.approx(4 * used["sigma_position_m"])
     proposed = rows[5].strip("| ").split(" | ")
     assert float(proposed[2]) == pytest.approx(rgbd["pf"]["translation_median_m"], abs=5e-4)
     assert float(proposed[4]) == pytest.approx(rgbd["pf"]["rotation_median_deg"], abs=5e-3)

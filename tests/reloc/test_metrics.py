@@ -10,7 +10,7 @@ import pytest
 from fusionloc.calib.transforms import from_rotvec
 from fusionloc.dataset.tum import read_tum, write_tum
 from fusionloc.errors import FilterError
-from fusionloc.reloc.evaluate import evaluate_sequence
+from fusionloc.reloc.evaluate import evaluate_sequence, noise_matched_config
 from fusionloc.reloc.metrics import (
     METRIC_KEYS,
     associate,
@@ -135,3 +135,14 @@ def test_table2_markdown() -> None:
         "| PoseNet", "| PoseNet+Depth", "| PoseNet+PF", "| Proposed"]
     with pytest.raises(FilterError, match="Proposed on split 'test3'"):
         format_table2({s.name: {"test3": (1.0, 1.0)} for s in SYSTEMS[:3]}, ["test3"])
+
+
+def test_noise_matched_config_recovers_the_noise_scales() -> None:
+    _, T_true = vehicle_trajectory(3000, rng=8)
+    T_meas, _ = noisy_measurements(T_true, 0.8, np.radians(2.0), 0.05, rng=9)
+    config = noise_matched_config(FilterConfig(particles=77), T_meas, T_true)
+    assert config.particles == 77
+    assert config.sigma_position_m == pytest.approx(0.8, rel=0.08)  # robust to the 5 % outliers
+    # per-axis rotation noise σ gives quaternion-distance components of σ/2
+    assert config.sigma_orientation == pytest.approx(np.radians(2.0) / 2, rel=0.08)
+    assert config.gate_position_m == pytest.approx(4 * config.sigma_position_m)

@@ -4,13 +4,15 @@ API: ``render_camera(world, T_map_cam, camera, rng, *, t_s=0.0, condition=None) 
 One ray per pixel centre through ``camera.unproject`` (so plumb_bob distortion is exact; rays are
 cached per camera), first hits from ``Scene.cast``, Lambert shading under the condition's sun with
 cast shadows (shadow rays only for lit-facing hit pixels), hemispherical ambient light, a sky
-gradient with a sun glow for misses, exposure, sRGB gamma and Gaussian sensor noise drawn from
-``rng``. ``depth_image(world, T_map_cam, camera)`` returns the ray-cast Euclidean range (H,W) in
-metres (inf = sky), the camera's view of the same surfaces the LiDAR measures.
+gradient with a sun glow for misses, exposure, sRGB gamma and Gaussian sensor noise (a window of
+a fixed bank of normal draws at an offset drawn from ``rng``). ``depth_image(world, T_map_cam,
+camera)`` returns the ray-cast Euclidean range (H,W) in metres (inf = sky), the camera's view of
+the same surfaces the LiDAR measures.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -43,8 +45,18 @@ def _world_rays(T_map_cam: NDArray[np.float64], camera: CameraModel) -> NDArray[
     rays_cam = camera_rays(camera)
     rays = np.empty((len(rays_cam), 6), dtype=np.float32)
     rays[:, :3] = T[:3, 3]
-    rays[:, 3:] = rays_cam @ T[:3, :3].T.astype(np.float32)
+    rays[:, 3:] = _rotate(rays_cam, T[:3, :3])
     return rays
+
+
+def _rotate(vectors: NDArray[np.float32], R: NDArray[np.float64]) -> NDArray[np.float32]:
+    """``vectors @ R.T`` for (N,3) float32 by OpenCV's per-row transform (no BLAS thread pool)."""
+    return cv2.transform(vectors.reshape(-1, 1, 3), np.asarray(R, dtype=np.float32)).reshape(-1, 3)
+
+
+def _dot(vectors: NDArray[np.float32], direction: NDArray[np.float32]) -> NDArray[np.float32]:
+    """Row-wise dot products (N,) of (N,3) float32 vectors with one direction (3,)."""
+    return cv2.transform(vectors.reshape(-1, 1, 3), direction.reshape(1, 3).astype(np.float32)).reshape(-1)
 
 
 def depth_image(world: World, T_map_cam: NDArray[np.float64], camera: CameraModel,
@@ -61,6 +73,22 @@ def _gamma_lut() -> NDArray[np.float32]:
 
 GAMMA_LUT_SIZE = 4096
 _GAMMA_LUT = _gamma_lut()
+
+
+NOISE_BANK_SLACK = 1 << 16
+_NOISE_BANKS: dict[int, NDArray[np.float32]] = {}
+
+
+def _sensor_noise(n: int, rng: np.random.Generator) -> NDArray[np.float32]:
+    """``n`` Gaussian noise values (sigma NOISE_DN): a window at a random offset into a fixed bank of
+    ``n + 65536`` normal draws, so each frame gets a fresh shift of the pattern at the cost of a slice."""
+    bank = _NOISE_BANKS.get(n)
+    if bank is None:
+        bank = as_generator(n).standard_normal(n + NOISE_BANK_SLACK, dtype=np.float32) * np.float32(NOISE_DN)
+        _NOISE_BANKS.clear()
+        _NOISE_BANKS[n] = bank
+    start = int(rng.integers(NOISE_BANK_SLACK))
+    return bank[start:start + n]
 
 
 def render_camera(world: World, T_map_cam: NDArray[np.float64], camera: CameraModel, rng: RngLike = None,
@@ -81,7 +109,7 @@ def render_camera(world: World, T_map_cam: NDArray[np.float64], camera: CameraMo
     points = rays[:, :3] + np.where(hit, hits.t, 0.0)[:, None] * d
     normal = hits.normal
     albedo, _ = scene.surface(np.where(hit, hits.tri, 0), points)
-    lambert = normal @ sun
+    lambert = _dot(normal, sun)
     facing = np.flatnonzero(hit & (lambert > 0))
     shadow_rays = np.empty((len(facing), 6), dtype=np.float32)
     shadow_rays[:, :3] = points[facing] + SHADOW_OFFSET_M * normal[facing]
@@ -95,10 +123,10 @@ def render_camera(world: World, T_map_cam: NDArray[np.float64], camera: CameraMo
         miss = np.flatnonzero(~hit)
         dm = d[miss]
         up = np.clip(dm[:, 2], 0.0, 1.0)[:, None] ** 0.6
-        glow = np.clip(dm @ sun, 0.0, 1.0) ** 64
+        glow = np.clip(_dot(dm, sun), 0.0, 1.0) ** 64
         radiance[miss] = (1 - up) * horizon + up * zenith + glow[:, None] * sun_rgb
     # exposure, gamma (lookup table), sensor noise
     level = np.clip(radiance * (cond.exposure * (GAMMA_LUT_SIZE - 1)), 0.0, GAMMA_LUT_SIZE - 1).astype(np.int32)
     value = _GAMMA_LUT[level]
-    value += gen.standard_normal(value.shape, dtype=np.float32) * NOISE_DN
+    value += _sensor_noise(value.size, gen).reshape(value.shape)
     return np.clip(value, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)

@@ -13,6 +13,7 @@ firing time, as a real sensor reports it). ``LidarSpec`` holds the sensor consta
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -56,8 +57,10 @@ class LidarSpec:
 VLP16 = LidarSpec()
 
 
+@functools.lru_cache(maxsize=4)
 def beam_directions(spec: LidarSpec = VLP16) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Unit beam directions (C,B,3) in the LiDAR frame and firing times (C,B) in seconds after the start."""
+    """Unit beam directions (C,B,3) in the LiDAR frame and firing times (C,B) in seconds after the start
+    (cached, read-only)."""
     el = np.radians(np.asarray(spec.elevations_deg))
     col = np.arange(spec.columns)
     az = -np.radians(spec.azimuth_step_deg) * col  # clockwise from +x seen from above
@@ -65,6 +68,8 @@ def beam_directions(spec: LidarSpec = VLP16) -> tuple[NDArray[np.float64], NDArr
     d = np.stack([np.cos(az)[:, None] * ce, np.sin(az)[:, None] * ce, np.broadcast_to(np.sin(el), (len(az), len(el)))],
                  axis=2)
     times = col[:, None] * (spec.period_s / spec.columns) + np.arange(len(el))[None, :] * spec.laser_spacing_s
+    d.setflags(write=False)
+    times.setflags(write=False)
     return d, times
 
 
@@ -74,16 +79,17 @@ def scan_lidar(world: World, T_map_lidar: PoseSource, rng: RngLike = None, *, t_
     gen = as_generator(rng)
     d_lidar, times = beam_directions(spec)
     C, B = times.shape
+    rays = np.empty((C, B, 6), dtype=np.float32)
     if callable(T_map_lidar):
-        col_times = times[:, 0]
-        poses = np.asarray(T_map_lidar(col_times), dtype=np.float64)
+        poses = np.asarray(T_map_lidar(times[:, 0]), dtype=np.float64)
         if poses.shape != (C, 4, 4) or not np.all(np.isfinite(poses)):
             raise SimulationError(f"T_map_lidar(times): expected finite poses ({C},4,4), got {poses.shape}")
+        rays[:, :, :3] = poses[:, None, :3, 3]
+        rays[:, :, 3:] = np.matmul(d_lidar, poses[:, :3, :3].transpose(0, 2, 1))
     else:
-        poses = np.broadcast_to(check_shape(T_map_lidar, (4, 4), "T_map_lidar"), (C, 4, 4))
-    rays = np.empty((C, B, 6), dtype=np.float32)
-    rays[:, :, :3] = poses[:, None, :3, 3]
-    rays[:, :, 3:] = np.einsum("cij,cbj->cbi", poses[:, :3, :3], d_lidar)
+        T = check_shape(T_map_lidar, (4, 4), "T_map_lidar")
+        rays[:, :, :3] = T[:3, 3]
+        rays[:, :, 3:] = d_lidar @ T[:3, :3].T
     rays = rays.reshape(-1, 6)
     scene = world.scene_at(t_s)
     hits = scene.cast(rays)

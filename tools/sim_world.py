@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+import cv2
 import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
@@ -216,6 +217,9 @@ class Scene:
             offsets.append(offsets[-1] + len(p.triangles))
         self.offsets = np.asarray(offsets, dtype=np.int64)
         self.albedo = np.concatenate([p.albedo for p in parts])
+        rows = np.zeros((len(self.albedo), 4), dtype=np.float32)
+        rows[:, :3] = self.albedo
+        self._albedo_rows = rows.view(np.complex128).reshape(-1)
         self.reflectivity = np.concatenate([p.reflectivity for p in parts])
         self.texture = np.concatenate([p.texture for p in parts])
         self.part_names = [p.name for p in parts]
@@ -242,10 +246,13 @@ class Scene:
 
     def surface(self, tri: NDArray[np.int64], points_world: F32) -> tuple[F32, F32]:
         """Textured albedo (N,3) and LiDAR reflectivity (N,) at hit points (N,3) on triangles ``tri``."""
-        albedo = self.albedo[tri].copy()
-        refl = self.reflectivity[tri].copy()
+        # one 16-byte row per triangle gathered as a single complex128 value (much faster than 2-D take)
+        albedo = self._albedo_rows[tri].view(np.float32).reshape(-1, 4)[:, :3]
+        refl = self.reflectivity[tri]
         kind = self.texture[tri]
         x, y = points_world[:, 0], points_world[:, 1]
+        factor = np.ones(len(tri), dtype=np.float32)
+        marks = np.zeros(0, dtype=np.int64)
         for tex in (TEX_GRASS, TEX_ASPHALT, TEX_PAVING, TEX_PLASTER):
             sel = np.flatnonzero(kind == tex)
             if len(sel) == 0:
@@ -255,36 +262,42 @@ class Scene:
                 f = 0.7 + 0.5 * _value_noise(xs, ys, 0.35, 11) + 0.2 * _value_noise(xs, ys, 2.0, 12)
             elif tex == TEX_ASPHALT:
                 f = 0.85 + 0.3 * _value_noise(xs, ys, 0.15, 21)
+                marks = sel[_lane_marking(xs, ys)]
             elif tex == TEX_PAVING:
                 # 0.5 m slabs with dark joints
                 gx, gy = np.abs(((xs + 0.25) % 0.5) - 0.25), np.abs(((ys + 0.25) % 0.5) - 0.25)
                 f = np.where(np.minimum(gx, gy) > 0.235, 0.9 + 0.2 * _value_noise(xs, ys, 0.5, 31), 0.55)
             else:
-                zs = points_world[sel, 2]
-                f = 0.9 + 0.2 * _value_noise(xs + ys, zs, 0.4, 41)
-            albedo[sel] *= f[:, None].astype(np.float32)
-            if tex == TEX_ASPHALT:
-                mark = _lane_marking(xs, ys)
-                albedo[sel[mark]] = 0.85
-                refl[sel[mark]] = 1.5  # retro-reflective paint
+                f = 0.9 + 0.2 * _value_noise(xs + ys, points_world[sel, 2], 0.4, 41)
+            factor[sel] = f
+        albedo *= factor[:, None]
+        albedo[marks] = 0.85
+        refl[marks] = 1.5  # retro-reflective paint
         return albedo, refl
 
 
+NOISE_TABLE_SIZE = 256       # value-noise lattice, repeats every 256 cells
+_REMAP_ROW = 1024             # cv2.remap maps must stay narrower than SHRT_MAX
+_NOISE_TABLES: dict[int, F32] = {}
+
+
 def _value_noise(x: F32, y: F32, cell_m: float, salt: int) -> F32:
-    """Bilinear value noise in [0, 1) on a ``cell_m`` grid, hashed from the cell index."""
-    gx, gy = x / cell_m, y / cell_m
-    ix, iy = np.floor(gx), np.floor(gy)
-    fx, fy = (gx - ix).astype(np.float32), (gy - iy).astype(np.float32)
-    ix, iy = ix.astype(np.int64), iy.astype(np.int64)
-
-    def h(a: NDArray[np.int64], b: NDArray[np.int64]) -> F32:
-        v = (a * 73856093) ^ (b * 19349663) ^ (salt * 83492791)
-        v = (v ^ (v >> 13)) * 1274126177
-        return ((v >> 8) & 0xFFFF).astype(np.float32) / 65536.0
-
-    top = h(ix, iy) * (1 - fx) + h(ix + 1, iy) * fx
-    bottom = h(ix, iy + 1) * (1 - fx) + h(ix + 1, iy + 1) * fx
-    return top * (1 - fy) + bottom * fy
+    """Bilinear value noise in [0, 1) on a ``cell_m`` grid: a fixed random lattice per ``salt``,
+    sampled with OpenCV's bilinear remap (wrapping at the lattice size)."""
+    table = _NOISE_TABLES.get(salt)
+    if table is None:
+        table = np.random.default_rng(salt).random((NOISE_TABLE_SIZE, NOISE_TABLE_SIZE), dtype=np.float32)
+        _NOISE_TABLES[salt] = table
+    n = len(x)
+    if n == 0:
+        return np.zeros(0, dtype=np.float32)
+    rows = -(-n // _REMAP_ROW)
+    maps = np.zeros((2, rows * _REMAP_ROW), dtype=np.float32)
+    maps[0, :n] = np.mod(np.asarray(x, dtype=np.float64) / cell_m, NOISE_TABLE_SIZE)
+    maps[1, :n] = np.mod(np.asarray(y, dtype=np.float64) / cell_m, NOISE_TABLE_SIZE)
+    out = cv2.remap(table, maps[0].reshape(rows, _REMAP_ROW), maps[1].reshape(rows, _REMAP_ROW),
+                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+    return out.reshape(-1)[:n]
 
 
 def _lane_marking(x: F32, y: F32) -> NDArray[np.bool_]:

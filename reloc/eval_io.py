@@ -49,7 +49,7 @@ def metrics_document(ev: Evaluation, info: dict[str, object] | None = None) -> d
 
 def write_evaluation(out_dir: str | os.PathLike[str], ev: Evaluation, *, train_positions_m: NDArray[np.float64]
                      | None = None, info: dict[str, object] | None = None, title: str = "",
-                     overwrite: bool = False) -> Path:
+                     raw_label: str = "PoseNet", overwrite: bool = False) -> Path:
     """Write every output of one evaluation into ``out_dir`` (replaced as a whole with ``overwrite``)."""
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         write_tum(tmp / "pred.tum", ev.stamps_ns, ev.T_world_cam_raw, "regressed poses T_world_cam")
@@ -61,11 +61,11 @@ def write_evaluation(out_dir: str | os.PathLike[str], ev: Evaluation, *, train_p
         (tmp / "metrics.yaml").write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
         filtered_m = None if ev.filtered is None else ev.filtered.T_world_cam[:, :3, 3]
         plot_trajectory(tmp / "trajectory.png", ev.T_world_cam_gt[:, :3, 3], ev.T_world_cam_raw[:, :3, 3],
-                        filtered_m, train_positions_m, title)
-        trans = {"PoseNet": ev.raw_translation_m}
-        rot = {"PoseNet": ev.raw_rotation_deg}
+                        filtered_m, train_positions_m, title, raw_label)
+        trans = {raw_label: ev.raw_translation_m}
+        rot = {raw_label: ev.raw_rotation_deg}
         if ev.pf_translation_m is not None and ev.pf_rotation_deg is not None:
-            trans["PoseNet + PF"] = ev.pf_translation_m
-            rot["PoseNet + PF"] = ev.pf_rotation_deg
+            trans[f"{raw_label} + PF"] = ev.pf_translation_m
+            rot[f"{raw_label} + PF"] = ev.pf_rotation_deg
         plot_error_cdf(tmp / "error_cdf.png", trans, rot)
     return Path(out_dir)

@@ -38,14 +38,13 @@ def plane_axes(positions_m: Array) -> tuple[int, int]:
 
 
 def plot_trajectory(path: str | os.PathLike[str], gt_m: Array, posenet_m: Array, filtered_m: Array | None = None,
-                    train_m: Array | None = None, title: str = "") -> None:
+                    train_m: Array | None = None, title: str = "", raw_label: str = "PoseNet") -> None:
     """Top view of positions (N,3): training trajectory, test ground truth, PoseNet, filtered (Fig. 5)."""
-    everything = [a for a in (gt_m, posenet_m, filtered_m, train_m) if a is not None and len(a)]
-    i, j = plane_axes(np.concatenate(everything))
+    i, j = plane_axes(gt_m if train_m is None or not len(train_m) else np.concatenate([gt_m, train_m]))
     plt, fig, (ax,) = _figure()
     if train_m is not None and len(train_m):
         ax.plot(train_m[:, i], train_m[:, j], ".", color="0.75", ms=2, label="training trajectory")
-    ax.plot(posenet_m[:, i], posenet_m[:, j], ".", color="tab:red", ms=3, label="PoseNet")
+    ax.plot(posenet_m[:, i], posenet_m[:, j], ".", color="tab:red", ms=3, label=raw_label)
     ax.plot(gt_m[:, i], gt_m[:, j], "-", color="black", lw=1.5, label="ground truth")
     if filtered_m is not None:
         ax.plot(filtered_m[:, i], filtered_m[:, j], "-", color="tab:blue", lw=1.2, label="particle filter")
@@ -66,9 +65,13 @@ def plot_error_cdf(path: str | os.PathLike[str], translation_m: Mapping[str, Arr
     plt, fig, (ax_t, ax_r) = _figure(ncols=2, size=(10.0, 4.2))
     for ax, series, unit in ((ax_t, translation_m, "translation error (m)"), (ax_r, rotation_deg,
                                                                                "rotation error (deg)")):
+        upper = 0.0
         for label, errors in series.items():
             e = np.sort(np.asarray(errors, dtype=np.float64))
             ax.step(e, np.arange(1, len(e) + 1) / len(e), where="post", label=label)
+            upper = max(upper, float(np.percentile(e, 90)))
+        # gross outliers would squeeze the curves: show up to 1.5 x the largest 90th percentile
+        ax.set_xlim(0, 1.5 * upper if upper > 0 else 1.0)
         ax.set_xlabel(unit)
         ax.set_ylabel("fraction of frames")
         ax.set_ylim(0, 1)

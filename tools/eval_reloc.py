@@ -187,7 +187,8 @@ def _pred_mode(args: argparse.Namespace) -> int:
             "unmatched_gt_stamps_ns": [int(s) for s in match.unmatched_b_ns[:100]],
         },
     }
-    write_evaluation(args.output, ev, info=info, title=args.pred.name, overwrite=args.overwrite)
+    write_evaluation(args.output, ev, info=info, title=args.pred.name, raw_label="measured",
+                     overwrite=args.overwrite)
     _report(ev, args.output)
     return 0
 

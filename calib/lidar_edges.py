@@ -1,0 +1,96 @@
+"""LiDAR edge weights along laser rings (Velas et al. 2014, eq. 1).
+
+Along each ring, ordered by azimuth, a point in front of its neighbours is an edge::
+
+    X_p = max(r_{p-1} - r_p, r_{p+1} - r_p, 0) ^ 0.5
+
+Rings come from the ``ring`` field, from the scan order (KITTI .bin: consecutive points are
+neighbours on a ring; a ring ends where the azimuth wraps or the elevation steps to the next
+laser, which in KITTI happens straight ahead), or from clustering elevation angles. Neighbours
+further apart in azimuth than ``max_gap_rad`` (missing returns) are not neighbours. Pure numpy;
+no I/O.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from fusionloc.calib.transforms import check_finite, check_shape
+from fusionloc.errors import InputError
+
+DEFAULT_MAX_GAP_RAD = np.radians(1.0)
+
+
+def azimuth_rad(points_lidar: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Azimuth atan2(y, x) in (-pi, pi] of LiDAR points (N,3)."""
+    return np.arctan2(points_lidar[:, 1], points_lidar[:, 0])
+
+
+def elevation_rad(points_lidar: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Elevation above the x-y plane (rad) of LiDAR points (N,3)."""
+    return np.arctan2(points_lidar[:, 2], np.hypot(points_lidar[:, 0], points_lidar[:, 1]))
+
+
+def rings_from_scan_order(points_lidar: ArrayLike, elevation_break_rad: float = np.radians(0.2)
+                          ) -> NDArray[np.int64]:
+    """Ring index (N,) of a scan stored in firing order: a new ring starts where the azimuth wraps
+    or the elevation of consecutive points differs by more than ``elevation_break_rad``."""
+    P = check_shape(points_lidar, (None, 3), "points_lidar")
+    breaks = (np.diff(azimuth_rad(P)) < -np.pi) | (np.abs(np.diff(elevation_rad(P))) > elevation_break_rad)
+    return np.concatenate([[0], np.cumsum(breaks)]).astype(np.int64)
+
+
+def rings_from_elevation(points_lidar: ArrayLike, min_separation_rad: float = np.radians(0.25)
+                         ) -> NDArray[np.int64]:
+    """Ring index (N,) from elevation angles: sorted elevations split where consecutive ones differ
+    by more than ``min_separation_rad`` (beams of spinning LiDARs sit at fixed elevations)."""
+    P = check_shape(points_lidar, (None, 3), "points_lidar")
+    elevation = elevation_rad(P)
+    order = np.argsort(elevation, kind="stable")
+    breaks = np.diff(elevation[order]) > min_separation_rad
+    ring_sorted = np.concatenate([[0], np.cumsum(breaks)])
+    rings = np.empty(len(P), dtype=np.int64)
+    rings[order] = ring_sorted
+    return rings
+
+
+def ring_neighbours(points_lidar: NDArray[np.float64], rings: NDArray[np.int64], max_gap_rad: float
+                    ) -> tuple[NDArray[np.int64], NDArray[np.bool_]]:
+    """Azimuth order along rings: ``order`` (N,) sorting points by (ring, azimuth) and ``linked``
+    (N-1,) true where ``order[i+1]`` is the next neighbour of ``order[i]`` on the same ring."""
+    az = azimuth_rad(points_lidar)
+    order = np.lexsort((az, rings))
+    az_s, ring_s = az[order], rings[order]
+    linked = (ring_s[1:] == ring_s[:-1]) & (az_s[1:] - az_s[:-1] <= max_gap_rad)
+    return order, linked
+
+
+def edge_weights(points_lidar: ArrayLike, rings: ArrayLike, *, max_gap_rad: float = DEFAULT_MAX_GAP_RAD
+                 ) -> NDArray[np.float64]:
+    """Velas eq. 1: edge weight X_p (N,) of every point from its ring neighbours in azimuth order."""
+    P = check_finite(check_shape(points_lidar, (None, 3), "points_lidar"), "points_lidar")
+    ring = np.asarray(rings).astype(np.int64, copy=False)
+    if ring.shape != (len(P),):
+        raise InputError(f"rings: expected shape ({len(P)},), got {ring.shape}")
+    weights = np.zeros(len(P))
+    if len(P) < 2:
+        return weights
+    order, linked = ring_neighbours(P, ring, max_gap_rad)
+    r_s = np.linalg.norm(P, axis=1)[order]
+    jump_next = np.zeros(len(P))
+    jump_prev = np.zeros(len(P))
+    # r_{p+1} - r_p and r_{p-1} - r_p where the neighbour exists on the same ring
+    jump_next[:-1] = np.where(linked, r_s[1:] - r_s[:-1], 0.0)
+    jump_prev[1:] = np.where(linked, r_s[:-1] - r_s[1:], 0.0)
+    weights[order] = np.sqrt(np.maximum(np.maximum(jump_prev, jump_next), 0.0))
+    return weights
+
+
+def scan_edges(points_lidar: ArrayLike, rings: ArrayLike | None = None, *, scan_ordered: bool = False,
+               max_gap_rad: float = DEFAULT_MAX_GAP_RAD) -> NDArray[np.float64]:
+    """Edge weights (N,) with rings from ``rings``, else the scan order, else the elevation angles."""
+    P = check_finite(check_shape(points_lidar, (None, 3), "points_lidar"), "points_lidar")
+    if rings is None:
+        rings = rings_from_scan_order(P) if scan_ordered else rings_from_elevation(P)
+    return edge_weights(P, rings, max_gap_rad=max_gap_rad)

@@ -180,13 +180,13 @@ class ParticleFilter:
         the exact integral of a velocity ramping linearly from v to v + δv; likewise for rotation.
         """
         s = self.state
-        dv = self.rng.standard_normal((6, s.shape[1]))
-        dv *= self._process_std * math.sqrt(dt_s)
-        s[POS] += (s[VEL] + 0.5 * dv[0:3]) * dt_s
-        rotvec = (s[ANG] + 0.5 * dv[3:6]) * dt_s
-        s[VEL] += dv[0:3]
-        s[ANG] += dv[3:6]
-        q = quat.multiply(quat.exp_rotvec(rotvec.T), s[QUAT].T)
+        dv = self.rng.standard_normal((6, s.shape[1]), dtype=np.float32) * (self._process_std * math.sqrt(dt_s))
+        velocities = s[VEL.start:ANG.stop]  # linear and angular rows, (6, N)
+        step = velocities + 0.5 * dv
+        step *= dt_s
+        s[POS] += step[0:3]
+        velocities += dv
+        q = quat.multiply(quat.exp_rotvec(step[3:6].T), s[QUAT].T)
         q_rows = q.T
         q_rows /= np.sqrt(np.einsum("ij,ij->j", q_rows, q_rows))
         s[QUAT] = q_rows
@@ -213,11 +213,11 @@ class ParticleFilter:
         """Weighted mean pose (4,4) and covariance (6,6) of [position, rotation vector]."""
         s, w = self.state, self.weights
         mean_p = s[POS] @ w
-        q = s[QUAT].T
-        mean_q = quat.average(q, w)
+        mean_q = quat.average(s[QUAT].T, w)
         dev = np.empty((6, s.shape[1]))
         dev[0:3] = s[POS] - mean_p[:, None]
-        dev[3:6] = quat.log_rotvec(quat.multiply(q, quat.conjugate(mean_q))).T
+        # rotation of each particle relative to the mean, qᵢ ⊗ q̄⁻¹, as one 4x4 product
+        dev[3:6] = quat.log_rotvec((quat.right_matrix(quat.conjugate(mean_q)) @ s[QUAT]).T).T
         cov = (dev * w) @ dev.T
         T = np.eye(4)
         T[:3, :3] = quat.to_matrix(mean_q)

@@ -40,6 +40,8 @@ def hemisphere(quat_xyzw: Array, ref_xyzw: Array | None = None) -> Array:
 
 def _quat_out(*leading: int) -> Array:
     """Uninitialised quaternions (..., 4) stored component-major, so each component is contiguous."""
+    if len(leading) == 1:
+        return np.empty((4, leading[0])).T
     return np.moveaxis(np.empty((4, *leading)), 0, -1)
 
 
@@ -53,6 +55,12 @@ def multiply(a_xyzw: Array, b_xyzw: Array) -> Array:
     out[..., 2] = aw * bz + ax * by - ay * bx + az * bw
     out[..., 3] = aw * bw - ax * bx - ay * by - az * bz
     return out
+
+
+def right_matrix(b_xyzw: Array) -> Array:
+    """4x4 matrix M(b) with ``multiply(a, b) == (M(b) @ a.T).T``: right multiplication by one quaternion."""
+    bx, by, bz, bw = b_xyzw
+    return np.array([[bw, bz, -by, bx], [-bz, bw, bx, by], [by, -bx, bw, bz], [-bx, -by, -bz, bw]])
 
 
 def conjugate(quat_xyzw: Array) -> Array:
@@ -132,7 +140,7 @@ def average(quat_xyzw: Array, weights: Array | None = None) -> Array:
     it minimises Σ wᵢ ‖R(q) - R(qᵢ)‖_F² and is immune to the sign of each qᵢ.
     """
     q = np.asarray(quat_xyzw, dtype=np.float64)
-    M = q.T @ q if weights is None else (q * weights[:, None]).T @ q
+    M = q.T @ q if weights is None else (q.T * weights) @ q
     _, vecs = np.linalg.eigh(M)
     mean = vecs[:, -1]
     return -mean if mean[3] < 0 else mean

@@ -253,7 +253,7 @@ class ParticleFilter:
             self.initialised = True
             self.last_stamp_ns = stamp_ns
             self.log_weights[:] = 0.0
-            return self._finish(("init",), position, quat_xyzw)
+            return self._finish(("init",))
 
         assert self.last_stamp_ns is not None
         if stamp_ns <= self.last_stamp_ns:
@@ -262,7 +262,7 @@ class ParticleFilter:
         self.last_stamp_ns = stamp_ns
         if not have:
             self._normalise()
-            return self._finish(("predict",), None, None)
+            return self._finish(("predict",))
         return self._update(position, quat_xyzw)
 
     def _update(self, position: Array, quat_xyzw: Array) -> StepResult:
@@ -276,7 +276,7 @@ class ParticleFilter:
             self.inconsistent_run += 1
             if self.inconsistent_run < self.config.recovery_after:
                 self._normalise()
-                return self._finish(tuple(events), None, None)
+                return self._finish(tuple(events))
             self._reseed(position, quat_xyzw)
             events.append("reseed")
             loglik, _ = self._log_likelihood(position, quat_xyzw)
@@ -285,7 +285,7 @@ class ParticleFilter:
         self.inconsistent_run = 0
         self.log_weights += loglik  # Algorithm 1, line 7, in log space
         self._normalise()
-        return self._finish(tuple(events), position, quat_xyzw)
+        return self._finish(tuple(events))
 
     def _reseed(self, position: Array, quat_xyzw: Array) -> None:
         """Replace the lowest-weight fraction of particles by draws around the measurement."""
@@ -297,7 +297,7 @@ class ParticleFilter:
         self._seed(rows, position, quat_xyzw, velocity, angular)
         self.log_weights[rows] = self.log_weights.max()
 
-    def _finish(self, events: tuple[str, ...], position: Array | None, quat_xyzw: Array | None) -> StepResult:
+    def _finish(self, events: tuple[str, ...]) -> StepResult:
         if events[0] == "init":
             self._normalise()
         T, cov = self._estimate()

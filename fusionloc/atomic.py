@@ -12,6 +12,17 @@ from pathlib import Path
 from fusionloc.errors import OutputExistsError
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _chmod_default(path: Path, *, directory: bool) -> None:
+    """Give a mkstemp/mkdtemp path (0600/0700) the permissions a plain open/mkdir would have."""
+    os.chmod(path, (0o777 if directory else 0o666) & ~_umask())
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary file path in the target's folder; rename it onto ``path`` on success.
@@ -23,6 +34,7 @@ def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     os.close(fd)
     tmp = Path(tmp_name)
+    _chmod_default(tmp, directory=False)
     try:
         yield tmp
         os.replace(tmp, target)
@@ -55,6 +67,7 @@ def atomic_dir(path: str | os.PathLike[str], *, overwrite: bool = False) -> Iter
         raise OutputExistsError(f"{target}: output exists (pass --overwrite to replace it)")
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
+    _chmod_default(tmp, directory=True)
     try:
         yield tmp
         if target.exists():

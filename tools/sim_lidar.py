@@ -96,8 +96,9 @@ def scan_lidar(world: World, T_map_lidar: PoseSource, rng: RngLike = None, *, t_
     rng_m = hits.t.astype(np.float64)
     valid = hits.hit & (rng_m >= spec.min_range_m) & (rng_m <= spec.max_range_m)
     idx = np.flatnonzero(valid)
-    cos_inc = np.abs(np.einsum("ij,ij->i", hits.normal[idx], rays[idx, 3:]))
-    points_map = rays[idx, :3] + hits.t[idx, None] * rays[idx, 3:]
+    rays_hit = np.take(rays, idx, axis=0)
+    cos_inc = np.abs(np.einsum("ij,ij->i", np.take(hits.normal, idx, axis=0), rays_hit[:, 3:]))
+    points_map = rays_hit[:, :3] + hits.t[idx, None] * rays_hit[:, 3:]
     _, refl = scene.surface(hits.tri[idx], points_map)
     # dropouts: grazing incidence, dark (low reflectivity) surfaces, and a small random rate
     p_return = np.clip(refl / spec.dark_reflectivity, 0.0, 1.0) * (1.0 - spec.random_dropout)
@@ -105,7 +106,7 @@ def scan_lidar(world: World, T_map_lidar: PoseSource, rng: RngLike = None, *, t_
     idx, cos_inc, refl = idx[keep], cos_inc[keep], refl[keep]
     noisy = rng_m[idx] + gen.normal(0.0, spec.range_sigma_m, len(idx))
     out = np.empty(len(idx), dtype=POINT_DTYPE)
-    d = d_lidar.reshape(-1, 3)[idx]
+    d = np.take(d_lidar.reshape(-1, 3), idx, axis=0)
     out["x"], out["y"], out["z"] = (d * noisy[:, None]).T
     # VLP-16 calibrated reflectivity: 0..100 diffuse (Lambertian return), 101..255 retro-reflectors
     intensity = np.where(refl > 1.0, 100.0 + 155.0 * np.clip(refl - 1.0, 0.0, 1.0), 100.0 * refl * cos_inc)

@@ -247,7 +247,7 @@ class Scene:
     def surface(self, tri: NDArray[np.int64], points_world: F32) -> tuple[F32, F32]:
         """Textured albedo (N,3) and LiDAR reflectivity (N,) at hit points (N,3) on triangles ``tri``."""
         # one 16-byte row per triangle gathered as a single complex128 value (much faster than 2-D take)
-        albedo = self._albedo_rows[tri].view(np.float32).reshape(-1, 4)[:, :3]
+        albedo = np.take(self._albedo_rows, tri).view(np.float32).reshape(-1, 4)[:, :3]
         refl = self.reflectivity[tri]
         kind = self.texture[tri]
         x, y = points_world[:, 0], points_world[:, 1]

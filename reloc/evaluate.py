@@ -76,16 +76,36 @@ GATE_SIGMAS = 4.0
 
 
 def noise_matched_config(base: FilterConfig, T_world_cam_pred: ArrayLike, T_world_cam_gt: ArrayLike) -> FilterConfig:
-    """``base`` with measurement sigmas and gates set from a regressor's errors on held-out frames (N,4,4).
+    """``base`` with measurement sigmas, gates and initial spread set from a regressor's errors on
+    held-out frames (N,4,4).
 
     Robust per-axis scales: σ_p = median ‖Δt‖ / 1.5382 and σ_q = median ‖q̂ - q‖ / 1.5382 (the median
     of a 3-D Gaussian's norm is 1.5382 σ; ‖q̂ - q‖ = 2 sin(θ/4) on the nearer hemisphere, θ the
-    rotation error). Gates: 4 σ for position, the rotation whose quaternion distance is 4 σ_q.
+    rotation error). The gates allow 4 σ of the innovation, whose scale is up to √2 σ while the
+    particles are as uncertain as one measurement (right after initialisation). The particles start
+    with the measurement's spread: σ_p in position, 2 σ_q rad per rotation axis.
     """
     trans_m, rot_deg = pose_errors(T_world_cam_pred, T_world_cam_gt, "held-out predictions", "held-out truth")
     chord = 2.0 * np.sin(np.radians(rot_deg) / 4.0)
     sigma_p = max(float(np.median(trans_m)) / MEDIAN_CHI3, 1e-3)
     sigma_q = max(float(np.median(chord)) / MEDIAN_CHI3, 1e-4)
-    gate_deg = math.degrees(4.0 * math.asin(min(1.0, GATE_SIGMAS * sigma_q / 2.0)))
-    return replace(base, sigma_position_m=sigma_p, sigma_orientation=sigma_q,
-                   gate_position_m=GATE_SIGMAS * sigma_p, gate_orientation_deg=max(gate_deg, 1e-3))
+    gate = GATE_SIGMAS * math.sqrt(2.0)
+    gate_deg = math.degrees(4.0 * math.asin(min(1.0, gate * sigma_q / 2.0)))
+    return replace(base, sigma_position_m=sigma_p, sigma_orientation=sigma_q, gate_position_m=gate * sigma_p,
+                   gate_orientation_deg=max(gate_deg, 1e-3), init_position_m=sigma_p,
+                   init_orientation_rad=2.0 * sigma_q)
+
+
+INCONSISTENT_WARN_FRACTION = 0.1
+
+
+def filter_warning(filtered: FilteredSequence, config: FilterConfig) -> str | None:
+    """A hint when many measurements were rejected as outliers or degenerate (sigma likely too small)."""
+    counts = filtered.event_counts()
+    rejected = counts.get("outlier", 0) + counts.get("degenerate", 0)
+    frames = len(filtered.events)
+    if frames == 0 or rejected <= INCONSISTENT_WARN_FRACTION * frames:
+        return None
+    return (f"{rejected} of {frames} measurements were inconsistent with the filter ({counts}); the measurement "
+            f"sigma ({config.sigma_p:g} m, {config.sigma_q:g}) may be too small for this regressor: set it from "
+            "held-out errors (eval-reloc --sigma-from SPLIT) or with --sigma-position/--sigma-orientation")

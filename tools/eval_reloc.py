@@ -141,7 +141,12 @@ def _report(ev: Any, out: Path) -> None:
         print(f"{section:>4}: {values['frames']} frames, translation median {values['translation_median_m']:.3f} m, "
               f"rotation median {values['rotation_median_deg']:.2f} deg")
     if ev.filtered is not None:
+        from fusionloc.reloc.evaluate import filter_warning
+
         print(f"filter events: {ev.filtered.event_counts()}")
+        warning = filter_warning(ev.filtered, ev.pf_config)
+        if warning:
+            log.warning("%s", warning)
     print(f"wrote {out}")
 
 

@@ -173,6 +173,12 @@ def run(args: argparse.Namespace) -> int:
             if c is not None:
                 cov[frame], ess[frame] = c, reloc.last.ess
             events.append("+".join(reloc.last.events) or "raw")
+    if not args.no_pf:
+        from fusionloc.reloc.evaluate import filter_warning
+
+        warning = filter_warning(FilteredSequence(T_out, cov, ess, events), config)
+        if warning:
+            log.warning("%s", warning)
     source = "network poses" if args.no_pf else "particle filter"
     write_tum(args.output, stamps_ns, T_out, f"relocalize {args.bag} with {args.run} ({source}), T_world_cam")
     print(f"wrote {args.output}: {n} frames ({reloc.channels}, {source})")

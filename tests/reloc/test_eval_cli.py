@@ -145,7 +145,8 @@ def test_table2_on_tiny_runs(tiny_runs: tuple[Path, Path, Path], tmp_path: Path,
     rgbd = yaml.safe_load((out / "test2_rgbd" / "metrics.yaml").read_text())
     assert rgbd["source"]["sigma_from"] == "train"
     used = rgbd["filter"]["config"]
-    assert used["sigma_position_m"] > 0 and used["gate_position_m"] == pytest.approx(4 * used["sigma_position_m"])
+    assert used["sigma_position_m"] > 0
+    assert used["gate_position_m"] == pytest.approx(4 * np.sqrt(2) * used["sigma_position_m"])
     proposed = rows[5].strip("| ").split(" | ")
     assert float(proposed[2]) == pytest.approx(rgbd["pf"]["translation_median_m"], abs=5e-4)
     assert float(proposed[4]) == pytest.approx(rgbd["pf"]["rotation_median_deg"], abs=5e-3)

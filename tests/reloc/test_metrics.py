@@ -10,7 +10,7 @@ import pytest
 from fusionloc.calib.transforms import from_rotvec
 from fusionloc.dataset.tum import read_tum, write_tum
 from fusionloc.errors import FilterError
-from fusionloc.reloc.evaluate import evaluate_sequence, noise_matched_config
+from fusionloc.reloc.evaluate import evaluate_sequence, filter_warning, noise_matched_config
 from fusionloc.reloc.metrics import (
     METRIC_KEYS,
     associate,
@@ -145,4 +145,15 @@ def test_noise_matched_config_recovers_the_noise_scales() -> None:
     assert config.sigma_position_m == pytest.approx(0.8, rel=0.08)  # robust to the 5 % outliers
     # per-axis rotation noise σ gives quaternion-distance components of σ/2
     assert config.sigma_orientation == pytest.approx(np.radians(2.0) / 2, rel=0.08)
-    assert config.gate_position_m == pytest.approx(4 * config.sigma_position_m)
+    assert config.gate_position_m == pytest.approx(4 * np.sqrt(2) * config.sigma_position_m)
+    assert config.init_position_m == config.sigma_position_m
+
+
+def test_filter_warning_when_sigma_is_too_small() -> None:
+    stamps, T_true = vehicle_trajectory(60, rng=10)
+    T_meas, _ = noisy_measurements(T_true, 3.0, 0.05, rng=11)
+    small = FilterConfig(particles=100, sigma=0.1, gate_position_m=5.0)
+    warning = filter_warning(filter_sequence(stamps, T_meas, small, rng=1), small)
+    assert warning is not None and "--sigma-from" in warning
+    matched = noise_matched_config(FilterConfig(particles=100), T_meas, T_true)
+    assert filter_warning(filter_sequence(stamps, T_meas, matched, rng=1), matched) is None

@@ -243,13 +243,13 @@ class ParticleFilter:
     def step_tq(self, position: Array | None, quat_xyzw: Array | None, stamp_ns: int) -> StepResult:
         """:meth:`step` with the measurement as position (3,) and unit quaternion (4,) x y z w."""
         stamp_ns = int(stamp_ns)
-        have = position is not None and quat_xyzw is not None
+        measured = None if position is None or quat_xyzw is None else (position, quat_xyzw)
         if not self.initialised:
-            if not have:
+            if measured is None:
                 nan = np.full((4, 4), np.nan)
                 return StepResult(nan, np.full((6, 6), np.nan), 0.0, "waiting", ("waiting",))
             zero = np.zeros(3)
-            self._seed(slice(None), position, quat_xyzw, zero, zero)
+            self._seed(slice(None), *measured, zero, zero)
             self.initialised = True
             self.last_stamp_ns = stamp_ns
             self.log_weights[:] = 0.0
@@ -260,10 +260,10 @@ class ParticleFilter:
             raise FilterError(f"stamp_ns: stamps must increase, got {stamp_ns} after {self.last_stamp_ns}")
         self._predict((stamp_ns - self.last_stamp_ns) * 1e-9)
         self.last_stamp_ns = stamp_ns
-        if not have:
+        if measured is None:
             self._normalise()
             return self._finish(("predict",))
-        return self._update(position, quat_xyzw)
+        return self._update(*measured)
 
     def _update(self, position: Array, quat_xyzw: Array) -> StepResult:
         events: list[str] = []

@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fusionloc.calib.formats import Calibration
+from fusionloc.calib.projection import RangeMode
 from fusionloc.calib.transforms import check_shape
 from fusionloc.dataset.images import resize_rgb
 from fusionloc.dataset.rangechannel import range_channel_mm
@@ -37,7 +38,7 @@ class RenderSettings:
     """How the training dataset stored its frames: size (W, H) and range mode."""
 
     size_wh: tuple[int, int]
-    range_mode: str
+    range_mode: RangeMode
     source: str
 
 
@@ -57,12 +58,14 @@ def render_settings(run_dir: str | os.PathLike[str], fallback_size_wh: tuple[int
         data = None
     if data and isinstance(data.get("stored_size"), list) and len(data["stored_size"]) == 2:
         range_info = data.get("range") if isinstance(data.get("range"), dict) else {}
-        mode = str(range_info.get("mode", "euclidean"))
+        mode = range_info.get("mode", "euclidean")
+        if mode not in ("euclidean", "z"):
+            raise DatasetError(f"{dataset}/dataset.yaml: range mode {mode!r}, expected 'euclidean' or 'z'")
         width, height = (int(v) for v in data["stored_size"])
         return RenderSettings((width, height), mode, f"{dataset}/dataset.yaml")
     log.warning("%s: training dataset not found; assuming %dx%d frames with euclidean range", run_dir,
                 *fallback_size_wh)
-    return RenderSettings(tuple(fallback_size_wh), "euclidean", "network input size")  # type: ignore[arg-type]
+    return RenderSettings((int(fallback_size_wh[0]), int(fallback_size_wh[1])), "euclidean", "network input size")
 
 
 @dataclass(frozen=True)
@@ -91,7 +94,8 @@ class Relocalizer:
             self.settings = settings or render_settings(run, self.predictor.resize_wh)
         else:  # an already loaded Predictor
             self.predictor = run
-            self.settings = settings or RenderSettings(tuple(run.resize_wh), "euclidean", "network input size")
+            size_wh = (int(run.resize_wh[0]), int(run.resize_wh[1]))
+            self.settings = settings or RenderSettings(size_wh, "euclidean", "network input size")
         self.calib = calib
         self.filter = ParticleFilter(pf_config or FilterConfig(), rng) if use_pf else None
         self.last: FrameResult | None = None
@@ -121,7 +125,7 @@ class Relocalizer:
             raise FilterError("scan_points_lidar: this run uses rgbd input, a LiDAR scan is needed for every frame")
         points = check_shape(scan_points_lidar, (None, 3), "scan_points_lidar")
         range_mm = range_channel_mm(points, self.calib.T_cam_lidar, camera, self.settings.size_wh,
-                                    self.settings.range_mode)  # type: ignore[arg-type]
+                                    self.settings.range_mode)
         return rgb_stored, range_mm
 
     def step(self, rgb_image: ArrayLike, scan_points_lidar: ArrayLike | None,

@@ -204,45 +204,84 @@ class Hits:
         return self.tri >= 0
 
 
-class Scene:
-    """A committed ``RaycastingScene`` and the material tables of its triangles."""
+class _Layer:
+    """One committed ``RaycastingScene`` over some parts; ``first_triangle`` is its parts' flat offset."""
 
-    def __init__(self, parts: list[Part]) -> None:
+    def __init__(self, parts: list[Part], first_triangle: int) -> None:
         self.raycaster = o3d.t.geometry.RaycastingScene()
-        offsets = [0]
+        offsets = [first_triangle]
         for p in parts:
             gid = self.raycaster.add_triangles(o3d.core.Tensor(p.vertices), o3d.core.Tensor(p.triangles))
             if gid != len(offsets) - 1:
                 raise SimulationError(f"unexpected geometry id {gid} for part {p.name!r}")
             offsets.append(offsets[-1] + len(p.triangles))
-        self.offsets = np.asarray(offsets, dtype=np.int64)
-        self.albedo = np.concatenate([p.albedo for p in parts])
-        rows = np.zeros((len(self.albedo), 4), dtype=np.float32)
-        rows[:, :3] = self.albedo
-        self._albedo_rows = rows.view(np.complex128).reshape(-1)
-        self.reflectivity = np.concatenate([p.reflectivity for p in parts])
-        self.texture = np.concatenate([p.texture for p in parts])
-        self.part_names = [p.name for p in parts]
-        self.triangle_count = int(self.offsets[-1])
+        self.end_triangle = offsets[-1]
+        self._offsets = np.asarray(offsets[:-1] + [-1], dtype=np.int64)  # a miss maps to the sentinel -1
 
     def cast(self, rays: F32) -> Hits:
-        """First hits of rays (N,6) float32 ``[ox oy oz dx dy dz]``."""
-        out = self.raycaster.cast_rays(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays, dtype=np.float32)))
+        out = self.raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays))
         t = out["t_hit"].numpy()
         gid = out["geometry_ids"].numpy()
         hit = gid != o3d.t.geometry.RaycastingScene.INVALID_ID
-        offsets = np.append(self.offsets[:-1], -1)  # a miss maps to the sentinel, plus primitive 0
-        tri = offsets[np.minimum(gid, len(offsets) - 1)] + np.where(hit, out["primitive_ids"].numpy(), 0)
-        normal = out["primitive_normals"].numpy()
+        tri = self._offsets[np.minimum(gid, len(self._offsets) - 1)] + np.where(hit, out["primitive_ids"].numpy(), 0)
+        return Hits(t, tri, out["primitive_normals"].numpy())
+
+    def occluded(self, rays: F32, tnear: float) -> NDArray[np.bool_]:
+        return self.raycaster.test_occlusions(o3d.core.Tensor.from_numpy(rays), tnear=tnear).numpy().astype(bool)
+
+
+class Scene:
+    """Committed ``RaycastingScene`` layers and the material tables of their triangles.
+
+    The static world is one layer, built once; ``base`` + dynamic ``parts`` (pedestrians, the board)
+    add a small second layer, so a moving crowd never rebuilds the static acceleration structure.
+    """
+
+    def __init__(self, parts: list[Part], base: Scene | None = None) -> None:
+        first = 0 if base is None else base.triangle_count
+        self.layers = ([] if base is None else list(base.layers)) + ([_Layer(parts, first)] if parts else [])
+        if not self.layers:
+            raise SimulationError("scene: no geometry")
+        own = [p.albedo for p in parts]
+        self.albedo = np.concatenate(([base.albedo] if base is not None else []) + own)
+        rows = np.zeros((len(self.albedo), 4), dtype=np.float32)
+        rows[:, :3] = self.albedo
+        self._albedo_rows = rows.view(np.complex128).reshape(-1)
+        self.reflectivity = np.concatenate(([base.reflectivity] if base is not None else [])
+                                           + [p.reflectivity for p in parts])
+        self.texture = np.concatenate(([base.texture] if base is not None else []) + [p.texture for p in parts])
+        self.part_names = ([] if base is None else list(base.part_names)) + [p.name for p in parts]
+        self.triangle_count = len(self.albedo)
+
+    @property
+    def raycaster(self) -> o3d.t.geometry.RaycastingScene:
+        """The first (static) layer's Open3D scene."""
+        return self.layers[0].raycaster
+
+    def cast(self, rays: F32) -> Hits:
+        """First hits of rays (N,6) float32 ``[ox oy oz dx dy dz]`` over all layers."""
+        rays = np.ascontiguousarray(rays, dtype=np.float32)
+        hits = self.layers[0].cast(rays)
+        t, tri, normal = hits.t, hits.tri, hits.normal
+        for layer in self.layers[1:]:
+            other = layer.cast(rays)
+            closer = np.flatnonzero(other.t < t)
+            t[closer], tri[closer] = other.t[closer], other.tri[closer]
+            normal[closer] = other.normal[closer]
         normal *= np.where(np.einsum("ij,ij->i", normal, rays[:, 3:]) > 0, -1.0, 1.0).astype(np.float32)[:, None]
         return Hits(t, tri, normal)
 
     def occluded(self, rays: F32, tnear: float = 0.0) -> NDArray[np.bool_]:
         """True where rays (N,6) float32 hit anything beyond ``tnear``."""
+        rays = np.ascontiguousarray(rays, dtype=np.float32)
         if len(rays) == 0:
             return np.zeros(0, dtype=bool)
-        out = self.raycaster.test_occlusions(o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays)), tnear=tnear)
-        return out.numpy().astype(bool)
+        occluded = self.layers[0].occluded(rays, tnear)
+        for layer in self.layers[1:]:
+            free = np.flatnonzero(~occluded)
+            if len(free):
+                occluded[free] = layer.occluded(np.ascontiguousarray(rays[free]), tnear)
+        return occluded
 
     def surface(self, tri: NDArray[np.int64], points_world: F32) -> tuple[F32, F32]:
         """Textured albedo (N,3) and LiDAR reflectivity (N,) at hit points (N,3) on triangles ``tri``."""
@@ -343,7 +382,8 @@ class World:
     def with_board(self, board: TargetBoard, T_map_board: NDArray[np.float64]) -> World:
         """This world with ``board`` placed at ``T_map_board`` (board frame: see calib.target)."""
         T = check_shape(T_map_board, (4, 4), "T_map_board")
-        return replace(self, board=board, T_map_board=T.copy(), _cache={})
+        cache = {"static": self._cache["static"]} if "static" in self._cache else {}
+        return replace(self, board=board, T_map_board=T.copy(), _cache=cache)
 
     def dynamic_parts(self, t_s: float) -> list[Part]:
         parts = []
@@ -358,9 +398,14 @@ class World:
 
     def scene_at(self, t_s: float = 0.0) -> Scene:
         """The scene at time ``t_s`` (seconds from the start of the recording); cached per time."""
+        if "static" not in self._cache:
+            self._cache["static"] = Scene(list(self.parts))
+        static = self._cache["static"]
+        if not self.walkers and self.board is None:
+            return static
         key = 0.0 if not self.walkers else float(t_s)
         if self._cache.get("t") != key:
-            self._cache["scene"] = Scene(list(self.parts) + self.dynamic_parts(key))
+            self._cache["scene"] = Scene(self.dynamic_parts(key), base=static)
             self._cache["t"] = key
         return self._cache["scene"]
 

@@ -14,7 +14,7 @@ Output folder: ``recording.bag`` (ros1) or ``recording/`` (rosbag2, sqlite3 or m
 ``truth.yaml`` (true ``T_cam_lidar`` and intrinsics in the project's calibration format; ``extra``
 holds seeds, condition, ``T_base_lidar``, ``T_base_cam``, target geometry and board poses),
 ``gt.tum`` (camera optical frame in ``map`` at every camera stamp) and ``config.yaml`` (the config,
-reloadable with ``DriveConfig.from_dict`` / ``SweepConfig.from_dict``). Everything is written into a
+reloaded by ``read_config(path)``). Everything is written into a
 temporary folder renamed onto ``out`` at the end. Topics: ``/velodyne_points`` (10 Hz, stamp = start
 of the revolution, ``time`` = offset after it), ``/camera/image_raw`` (rgb8) or
 ``/camera/image_raw/compressed`` (JPEG), ``/camera/camera_info``, ``/odom`` (base_link in map,
@@ -40,7 +40,7 @@ from fusionloc.atomic import atomic_dir
 from fusionloc.calib.camera import CameraModel, pinhole
 from fusionloc.calib.target import DEFAULT_TARGET, TargetBoard
 from fusionloc.calib.transforms import from_rotvec, invert, make_transform
-from fusionloc.errors import SimulationError
+from fusionloc.errors import FormatError, SimulationError
 from fusionloc.rng import as_generator
 from fusionloc.tools.sim_camera import render_camera
 from fusionloc.tools.sim_lidar import VLP16, scan_lidar
@@ -212,6 +212,23 @@ class SweepConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "sweep config") -> SweepConfig:
         return _from_dict(cls, data, source)
+
+
+def read_config(path: str | Path) -> DriveConfig | SweepConfig:
+    """The config a recording was made with, from its ``config.yaml``."""
+
+    p = Path(path)
+    try:
+        data = yaml.safe_load(p.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise FormatError(f"{p}: cannot read the recording config ({err.strerror})") from err
+    except yaml.YAMLError as err:
+        raise FormatError(f"{p}: not valid YAML ({str(err).splitlines()[0]})") from err
+    if not isinstance(data, dict) or len(data) != 1 or next(iter(data)) not in ("drive", "calib-sweep"):
+        raise FormatError(f"{p}: expected one top-level key 'drive' or 'calib-sweep'")
+    kind, values = next(iter(data.items()))
+    cls = DriveConfig if kind == "drive" else SweepConfig
+    return cls.from_dict(values, f"{p}: {kind}")
 
 
 @dataclass(frozen=True)

@@ -15,6 +15,7 @@ from fusionloc.dataset.tum import read_tum
 from fusionloc.tools.sim_record import (
     DriveConfig,
     SweepConfig,
+    read_config,
     record_calib_sweep,
     record_drive,
     rig_from_seed,
@@ -140,6 +141,7 @@ def test_truth_matches_tf_static(drive):
     assert truth.extra["seeds"] == {"seed": 4, "world_seed": 2, "extrinsic_seed": 9}
     assert truth.extra["target"]["hole_radius_m"] > 0
     assert DriveConfig.from_dict(truth.extra["simulation"]["config"]) == config
+    assert read_config(out / "config.yaml") == config
 
 
 def test_gt_tum_agrees_with_odom_and_tf_static(drive):
@@ -190,6 +192,7 @@ def test_calib_sweep_static_rig_and_board_truth(tmp_path):
     config = SweepConfig(poses=2, hold_scans=2, resolution=RES, seed=3, format="ros1")
     summary = record_calib_sweep(out, config)
     assert summary.counts["/velodyne_points"] == 4 and summary.counts["/camera/image_raw"] == 12
+    assert read_config(out / "config.yaml") == config
     truth = read_calibration(out / "truth.yaml")
     poses = truth.extra["board_poses"]
     assert len(poses) == 2 and all(1.5 <= p["placement"]["distance_m"] <= 4.0 for p in poses)

@@ -362,7 +362,8 @@ def record_drive(out: str | Path, config: DriveConfig, *, overwrite: bool = Fals
     drive = loop_drive(world.length_m, as_generator([config.seed, 100]))
     scans, cams, odom = _stamps(config.frames, config.camera_hz)
     plan = _Plan(lambda t: world, drive.poses, scans, cams, odom)
-    extra = {"drive": {"lateral_offset_m": drive.lateral_offset_m, "base_speed_mps": drive.base_speed_mps,
+    extra = {"pedestrians": len(world.walkers),
+             "drive": {"lateral_offset_m": drive.lateral_offset_m, "base_speed_mps": drive.base_speed_mps,
                        "start_arclength_m": drive.start_arclength_m},
              "target": DEFAULT_TARGET.to_dict()}
     return _record(out, config, rig, plan, "drive", extra, overwrite)
@@ -394,7 +395,7 @@ def record_calib_sweep(out: str | Path, config: SweepConfig, *, overwrite: bool 
                     "T_map_board": _nested_list(w.T_map_board),
                     "T_lidar_board": _nested_list(T_lidar_map @ w.T_map_board)}
                    for i, (p, w) in enumerate(zip(placements, worlds, strict=True))]
-    extra = {"target": board.to_dict(), "board_poses": board_poses}
+    extra = {"pedestrians": len(world.walkers), "target": board.to_dict(), "board_poses": board_poses}
     return _record(out, config, rig, plan, "calib-sweep", extra, overwrite)
 
 

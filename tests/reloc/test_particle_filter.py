@@ -230,3 +230,21 @@ def test_quaternion_checks_name_the_array() -> None:
         quat.check_unit_quat_xyzw(np.zeros((2, 4)), "q_test")
     with pytest.raises(FilterError, match="q_test.*not unit"):
         quat.check_unit_quat_xyzw(np.array([[0.0, 0.0, 0.0, 2.0]]), "q_test")
+
+
+def test_ess_resampling_keeps_weights_between_steps() -> None:
+    stamps, T_true = vehicle_trajectory(120, rng=12)
+    T_meas, _ = noisy_measurements(T_true, POS_STD_M, ROT_STD_RAD, rng=13)
+    config = FilterConfig(**{**MATCHED, "resample": "ess"})
+    pf = ParticleFilter(config, rng=14)
+    pf.step(T_meas[0], int(stamps[0]))
+    ess = []
+    for stamp, T in zip(stamps[1:], T_meas[1:], strict=True):
+        ess.append(pf.step(T, int(stamp)).ess)
+        # after an update the weights are uniform exactly when the set was resampled (ESS < N/2)
+        uniform = np.allclose(pf.weights, 1.0 / config.particles)
+        assert uniform == (ess[-1] < 0.5 * config.particles)
+    assert any(e >= 0.5 * config.particles for e in ess)  # some steps keep their weights
+    assert any(e < 0.5 * config.particles for e in ess)
+    out = filter_sequence(stamps, T_meas, config, rng=14)
+    assert _median_position_error(out.T_world_cam, T_true) < 0.8 * _median_position_error(T_meas, T_true)

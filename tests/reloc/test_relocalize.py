@@ -124,3 +124,20 @@ def test_rgbd_run_on_a_bag_without_lidar(drive: dict[str, Path], tmp_path: Path,
     assert reloc_main([str(bag), "--run", str(drive["rgb"]), "--calib", str(drive["calib"]), "-o",
                        str(tmp_path / "t.tum"), "--no-progress"]) == 0
     assert len(read_tum(tmp_path / "t.tum")[0]) == 3
+
+
+def test_missing_inputs_are_one_line_errors(drive: dict[str, Path], tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    out = str(tmp_path / "t.tum")
+    assert reloc_main([str(tmp_path / "nope.bag"), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]),
+                       "-o", out]) == 1
+    assert "nope.bag" in capsys.readouterr().err
+    assert reloc_main([str(drive["bag"]), "--run", str(tmp_path / "norun"), "--calib", str(drive["calib"]),
+                       "-o", out]) == 1
+    assert "norun" in capsys.readouterr().err
+    assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(tmp_path / "c.yaml"),
+                       "-o", out]) == 1
+    assert "c.yaml" in capsys.readouterr().err
+    assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]),
+                       "--lidar-topic", "/nope", "-o", out]) == 1
+    assert "/nope" in capsys.readouterr().err

@@ -16,6 +16,7 @@ from fusionloc.errors import FilterError
 Array = NDArray[np.float64]
 
 UNIT_TOL = 1e-3  # |‖q‖ - 1| accepted as unit
+TINY = 1e-300  # floor for vector norms in divisions
 
 
 def check_unit_quat_xyzw(quat_xyzw: ArrayLike, name: str, tol: float = UNIT_TOL) -> Array:
@@ -70,30 +71,23 @@ def conjugate(quat_xyzw: Array) -> Array:
 
 def exp_rotvec(rotvec: Array) -> Array:
     """Unit quaternions (N,4) of rotation vectors (N,3): [sin(θ/2) axis, cos(θ/2)]."""
-    rx, ry, rz = rotvec[:, 0], rotvec[:, 1], rotvec[:, 2]
-    theta = np.sqrt(rx * rx + ry * ry + rz * rz)
-    # sin(θ/2)/θ, with its Taylor series 1/2 - θ²/48 near 0
-    small = theta < 1e-6
-    scale = np.where(small, 0.5 - theta * theta / 48.0, np.sin(0.5 * theta) / np.where(small, 1.0, theta))
+    theta = np.sqrt(np.einsum("ij,ij->i", rotvec, rotvec))
+    # sin(θ/2)/θ has no cancellation near 0; the floor only avoids 0/0 (and gives the limit 1/2)
+    safe = np.maximum(theta, TINY)
+    scale = np.sin(0.5 * safe) / safe
     out = _quat_out(len(rotvec))
-    out[:, 0] = rx * scale
-    out[:, 1] = ry * scale
-    out[:, 2] = rz * scale
+    out[:, :3] = rotvec * scale[:, None]
     out[:, 3] = np.cos(0.5 * theta)
     return out
 
 
 def log_rotvec(quat_xyzw: Array) -> Array:
     """Rotation vectors (N,3), angle in [0, π], of unit quaternions (N,4)."""
-    x, y, z, w = quat_xyzw[:, 0], quat_xyzw[:, 1], quat_xyzw[:, 2], quat_xyzw[:, 3]
-    s = np.sqrt(x * x + y * y + z * z)
-    # θ = 2 atan2(|v|, |w|) on the w >= 0 hemisphere; θ / sin(θ/2) -> 2 as θ -> 0
-    tiny = s < 1e-12
-    scale = np.where(tiny, 2.0, 2.0 * np.arctan2(s, np.abs(w)) / np.where(tiny, 1.0, s))
-    scale = np.copysign(scale, w)
-    out = np.empty((3, len(quat_xyzw)))
-    out[0], out[1], out[2] = x * scale, y * scale, z * scale
-    return out.T
+    v, w = quat_xyzw[:, :3], quat_xyzw[:, 3]
+    # θ = 2 atan2(|v|, |w|) on the w >= 0 hemisphere; θ / |v| -> 2 / |w| as |v| -> 0 (floor avoids 0/0)
+    s = np.maximum(np.sqrt(np.einsum("ij,ij->i", v, v)), TINY)
+    scale = np.copysign(2.0 * np.arctan2(s, np.abs(w)) / s, w)
+    return v * scale[:, None]
 
 
 def to_matrix(quat_xyzw: Array) -> Array:

@@ -101,13 +101,15 @@ def split_truth(dataset: Path, split: str) -> tuple[Any, Any]:
     """(stamps_ns (N,), T_world_cam (N,4,4)) of a split, from its manifest and poses.tum."""
     from fusionloc.dataset.layout import read_manifest
     from fusionloc.dataset.tum import read_tum
+    from fusionloc.reloc.metrics import check_stamps
 
     manifest = read_manifest(dataset, split)
-    stamps_ns, _ = read_tum(dataset / split / "poses.tum")
+    path = dataset / split / "poses.tum"
+    stamps_ns, _ = read_tum(path)
     if len(stamps_ns) != len(manifest):
-        raise FilterError(f"{dataset / split / 'poses.tum'}: {len(stamps_ns)} poses but the manifest of split "
-                          f"{split!r} has {len(manifest)} frames")
-    return stamps_ns, manifest.T_world_cam
+        raise FilterError(f"{path}: {len(stamps_ns)} poses but the manifest of split {split!r} has "
+                          f"{len(manifest)} frames")
+    return check_stamps(stamps_ns, str(path)), manifest.T_world_cam
 
 
 def run_filter_config(predictor: Any, dataset: Path, args: argparse.Namespace) -> Any:

@@ -111,7 +111,7 @@ def render_camera(world: World, T_map_cam: NDArray[np.float64], camera: CameraMo
     points = d * np.where(hit, hits.t, np.float32(0.0))[:, None]
     points += rays[0, :3]
     normal = hits.normal
-    albedo, _ = scene.surface(np.where(hit, hits.tri, 0), points)
+    albedo = scene.albedo_at(np.where(hit, hits.tri, 0), points)
     lambert = _dot(normal, sun)
     facing = np.flatnonzero(hit & (lambert > 0))
     shadow_rays = np.empty((len(facing), 6), dtype=np.float32)

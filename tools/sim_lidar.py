@@ -99,7 +99,7 @@ def scan_lidar(world: World, T_map_lidar: PoseSource, rng: RngLike = None, *, t_
     rays_hit = np.take(rays, idx, axis=0)
     cos_inc = np.abs(np.einsum("ij,ij->i", np.take(hits.normal, idx, axis=0), rays_hit[:, 3:]))
     points_map = rays_hit[:, :3] + hits.t[idx, None] * rays_hit[:, 3:]
-    _, refl = scene.surface(hits.tri[idx], points_map)
+    refl = scene.reflectivity_at(hits.tri[idx], points_map)
     # dropouts: grazing incidence, dark (low reflectivity) surfaces, and a small random rate
     p_return = np.clip(refl / spec.dark_reflectivity, 0.0, 1.0) * (1.0 - spec.random_dropout)
     keep = (cos_inc >= spec.grazing_cos) & (gen.random(len(idx)) < p_return)

@@ -375,9 +375,9 @@ def record_calib_sweep(out: str | Path, config: SweepConfig, *, overwrite: bool 
     world = build_world(config.world_seed, config.condition, pedestrians=config.pedestrians)
     rig = rig_from_seed(config.extrinsic_seed, config.resolution)
     T_map_base = static_pose(*SWEEP_RIG_XY)
-    T_map_cam = T_map_base @ rig.T_base_cam
     placements = sweep_poses(config.poses, as_generator([config.seed, 200]))
-    worlds = [world.with_board(board, T_map_cam @ p.T_cam_board) for p in placements]
+    T_map_lidar = T_map_base @ rig.T_base_lidar
+    worlds = [world.with_board(board, T_map_lidar @ p.T_lidar_board) for p in placements]
     hold_s = config.hold_scans / VLP16.rate_hz
     scans, cams, odom = _stamps(config.poses * config.hold_scans, config.camera_hz)
 

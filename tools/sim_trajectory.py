@@ -8,7 +8,8 @@ API:
   (base speed with a slow sinusoidal variation, braking to a lateral-acceleration limit before
   each U-turn). ``LoopDrive.poses(times_s) -> (K,4,4) T_map_base``; base_link sits on the road.
 - ``SweepPose`` / ``sweep_poses(n, rng)``: board placements for a calibration sweep, each a
-  distance (1.5 .. 4 m), tilt, yaw and offset relative to the camera, ``SweepPose.T_cam_board``.
+  distance (1.5 .. 4 m), tilt, yaw and offset in front of the LiDAR, ``SweepPose.T_lidar_board``
+  (facing the rig, so the camera, looking the same way, sees it too).
 - ``static_pose(x_m, y_m, yaw_rad) -> T_map_base``.
 """
 
@@ -127,28 +128,37 @@ def loop_drive(length_m: float, rng: RngLike = None) -> LoopDrive:
         speed_period_s=float(gen.uniform(15.0, 40.0)), speed_phase_rad=float(gen.uniform(0.0, 2 * np.pi)))
 
 
+# board axes in the LiDAR frame when the board faces the rig: x right (-y), y down (-z), z away (+x)
+R_LIDAR_BOARD_FACING = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
 @dataclass(frozen=True)
 class SweepPose:
-    """One board placement relative to the camera optical frame (board axes = camera axes at zero)."""
+    """One board placement in front of the LiDAR; ``distance_m`` along the LiDAR's forward axis."""
 
     distance_m: float
     tilt_rad: float      # about the board's x axis (top towards / away from the rig)
     yaw_rad: float       # about the board's y axis
-    offset_x_m: float    # to the camera's right
+    offset_x_m: float    # to the rig's right
     offset_y_m: float    # downwards
 
     @property
-    def T_cam_board(self) -> Array:
-        R = Rotation.from_euler("xy", [self.tilt_rad, self.yaw_rad]).as_matrix()
-        return make_transform(R, (self.offset_x_m, self.offset_y_m, self.distance_m))
+    def T_lidar_board(self) -> Array:
+        R = R_LIDAR_BOARD_FACING @ Rotation.from_euler("xy", [self.tilt_rad, self.yaw_rad]).as_matrix()
+        return make_transform(R, R_LIDAR_BOARD_FACING @ np.array([self.offset_x_m, self.offset_y_m, 0.0])
+                              + np.array([self.distance_m, 0.0, 0.0]))
 
     def to_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in self.__dict__.items()}
 
 
 def sweep_poses(n: int, rng: RngLike = None, *, min_distance_m: float = 1.5, max_distance_m: float = 4.0,
-                max_tilt_deg: float = 20.0, max_yaw_deg: float = 30.0) -> list[SweepPose]:
-    """``n`` board placements: distances spread over the range, random tilt, yaw and offset."""
+                max_tilt_deg: float = 12.0, max_yaw_deg: float = 30.0) -> list[SweepPose]:
+    """``n`` board placements: distances spread over the range, random tilt, yaw and offset.
+
+    The default tilt keeps the holes of the default board at least 3 VLP-16 rings tall out to 4 m
+    (0.44 m * cos 12 deg > 3 * 4 m * tan 2 deg).
+    """
     if n < 1:
         raise SimulationError(f"poses: expected at least 1 board pose, got {n}")
     gen = as_generator(rng)

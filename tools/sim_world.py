@@ -9,11 +9,12 @@ API:
   bands, doors, ground-floor pillars under a canopy, balconies, parapets). Facade styles repeat
   along the avenue, so distant views look alike. The geometry depends only on ``world_seed``; the
   condition changes foliage (colour, crown density), ground colours, light and pedestrians.
-- ``World.scene_at(t_s) -> Scene``: an Open3D ``RaycastingScene`` of the world at time ``t_s``
+- ``World.scene_at(t_s) -> Scene``: Open3D ``RaycastingScene`` layers of the world at time ``t_s``
   (pedestrians walk along the sidewalks; the calibration board, if any, is placed by
   ``World.with_board``). ``Scene.cast(rays)`` returns hit distance, flat triangle index and unit
-  normals facing the ray; ``Scene.surface(tri, points_world)`` gives albedo (linear RGB) and LiDAR
-  reflectivity with procedural textures (grass, asphalt with lane markings, paving, plaster).
+  normals facing the ray; ``Scene.albedo_at(tri, points_world)`` (linear RGB) and
+  ``Scene.reflectivity_at(tri, points_world)`` (LiDAR) apply the procedural textures (grass,
+  asphalt with lane markings, paving, plaster).
 - ``CONDITIONS`` / ``get_condition(name)``: ``train`` (summer noon), ``test1`` (autumn afternoon),
   ``test2`` (winter morning).
 
@@ -45,6 +46,8 @@ SIDEWALK_HEIGHT_M = 0.12
 FACADE_Y_M = 12.0
 FLOOR_HEIGHT_M = 3.2
 
+PAINT_ALBEDO = 0.85
+PAINT_REFLECTIVITY = 1.5  # > 1: retro-reflective
 # texture kinds (per triangle)
 TEX_PLAIN, TEX_GRASS, TEX_ASPHALT, TEX_PAVING, TEX_PLASTER = range(5)
 
@@ -283,11 +286,10 @@ class Scene:
                 occluded[free] = layer.occluded(np.ascontiguousarray(rays[free]), tnear)
         return occluded
 
-    def surface(self, tri: NDArray[np.int64], points_world: F32) -> tuple[F32, F32]:
-        """Textured albedo (N,3) and LiDAR reflectivity (N,) at hit points (N,3) on triangles ``tri``."""
+    def albedo_at(self, tri: NDArray[np.int64], points_world: F32) -> F32:
+        """Textured albedo (N,3), linear RGB, at hit points (N,3) on triangles ``tri`` (N,)."""
         # one 16-byte row per triangle gathered as a single complex128 value (much faster than 2-D take)
         albedo = np.take(self._albedo_rows, tri).view(np.float32).reshape(-1, 4)[:, :3]
-        refl = self.reflectivity[tri]
         kind = self.texture[tri]
         x, y = points_world[:, 0], points_world[:, 1]
         factor = np.ones(len(tri), dtype=np.float32)
@@ -310,9 +312,15 @@ class Scene:
                 f = 0.9 + 0.2 * _value_noise(xs + ys, points_world[sel, 2], 0.4, 41)
             factor[sel] = f
         albedo *= factor[:, None]
-        albedo[marks] = 0.85
-        refl[marks] = 1.5  # retro-reflective paint
-        return albedo, refl
+        albedo[marks] = PAINT_ALBEDO
+        return albedo
+
+    def reflectivity_at(self, tri: NDArray[np.int64], points_world: F32) -> F32:
+        """LiDAR reflectivity (N,) at hit points (N,3) on triangles ``tri`` (N,); lane paint is retro-reflective."""
+        refl = self.reflectivity[tri]
+        sel = np.flatnonzero(self.texture[tri] == TEX_ASPHALT)
+        refl[sel[_lane_marking(points_world[sel, 0], points_world[sel, 1])]] = PAINT_REFLECTIVITY
+        return refl
 
 
 NOISE_TABLE_SIZE = 256       # value-noise lattice, repeats every 256 cells

@@ -189,13 +189,13 @@ def test_compressed_images(tmp_path):
 
 def test_calib_sweep_static_rig_and_board_truth(tmp_path):
     out = tmp_path / "sweep"
-    config = SweepConfig(poses=2, hold_scans=2, resolution=RES, seed=3, format="ros1")
+    config = SweepConfig(poses=3, hold_scans=1, resolution=RES, seed=3, format="ros1", extrinsic_seed=2)
     summary = record_calib_sweep(out, config)
-    assert summary.counts["/velodyne_points"] == 4 and summary.counts["/camera/image_raw"] == 12
+    assert summary.counts["/velodyne_points"] == 3 and summary.counts["/camera/image_raw"] == 9
     assert read_config(out / "config.yaml") == config
     truth = read_calibration(out / "truth.yaml")
     poses = truth.extra["board_poses"]
-    assert len(poses) == 2 and all(1.5 <= p["placement"]["distance_m"] <= 4.0 for p in poses)
+    assert len(poses) == 3 and all(1.5 <= p["placement"]["distance_m"] <= 4.0 for p in poses)
     messages = read_messages(out / "recording.bag", "ros1", {"/velodyne_points", "/odom"})
     odom = np.array([[o.pose.pose.position.x, o.pose.pose.position.y] for t, *_, o in messages if t == "/odom"])
     assert np.ptp(odom, axis=0).max() == 0.0                      # the rig stands still
@@ -213,3 +213,24 @@ def test_calib_sweep_static_rig_and_board_truth(tmp_path):
         # no return from inside a hole (a 2 cm margin for the range noise along grazing rays)
         shrunk = type(board)(**{**board.to_dict(), "hole_radius_m": board.hole_radius_m - 0.02})
         assert shrunk.contains_board_xy(in_board[near, :2]).mean() > 0.99
+        rings = data[:, 16:18].copy().view("<u2").ravel()
+        assert min(_rings_across_holes(in_board, rings, board)) >= 3
+
+
+def _rings_across_holes(points_board, rings, board):
+    """Per hole, the number of rings with board returns just left and just right of the hole."""
+    on_board = np.abs(points_board[:, 2]) < 0.06
+    counts = []
+    for cx, cy, _ in board.hole_centers_board():
+        n = 0
+        for ring in np.unique(rings):
+            row = on_board & (rings == ring) & (np.abs(points_board[:, 1] - cy) < board.hole_radius_m - 0.005)
+            if not row.any():
+                continue
+            x = points_board[row, 0]
+            half = np.sqrt(np.maximum(board.hole_radius_m**2 - (points_board[row, 1] - cy) ** 2, 0.0))
+            left = (x < cx - half + 0.01) & (x > cx - half - 0.15)
+            right = (x > cx + half - 0.01) & (x < cx + half + 0.15)
+            n += bool(left.any() and right.any())
+        counts.append(n)
+    return counts

@@ -31,7 +31,7 @@ def board_setup(world):
     rig = default_rig((160, 90))
     T_map_base = static_pose(*SWEEP_RIG_XY)
     placement = sweep_poses(1, 5, min_distance_m=2.5, max_distance_m=2.5)[0]
-    T_map_board = T_map_base @ rig.T_base_cam @ placement.T_cam_board
+    T_map_board = T_map_base @ rig.T_base_lidar @ placement.T_lidar_board
     return rig, T_map_base, world.with_board(DEFAULT_TARGET, T_map_board), T_map_board
 
 
@@ -219,7 +219,7 @@ def test_edge_score_peaks_at_the_true_extrinsic(world):
     T_map_base = static_pose(*SWEEP_RIG_XY)
     frames = []
     for placement in sweep_poses(4, 5):
-        scene = world.with_board(DEFAULT_TARGET, T_map_base @ rig.T_base_cam @ placement.T_cam_board)
+        scene = world.with_board(DEFAULT_TARGET, T_map_base @ rig.T_base_lidar @ placement.T_lidar_board)
         image = render_camera(scene, T_map_base @ rig.T_base_cam, rig.camera, 0)
         points = scan_lidar(scene, T_map_base @ rig.T_base_lidar, 0)
         weights = scan_edges(xyz(points), points["ring"])

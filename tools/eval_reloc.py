@@ -30,7 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("run", nargs="?", metavar="RUN", help="run folder written by train-reloc")
     parser.add_argument("--split", metavar="NAME", help="dataset split to evaluate (with RUN)")
     parser.add_argument("--dataset", type=Path, metavar="DIR", help="dataset folder (default: the run's own)")
-    parser.add_argument("--pred", type=Path, metavar="PRED.tum", help="regressed poses (TUM) of any regressor")
+    parser.add_argument("--pred", type=Path, metavar="PRED.tum", help="regressed poses (TUM) of any regressor; "
+                        "quaternions are normalised on reading, zero ones are an error")
     parser.add_argument("--gt", type=Path, metavar="GT.tum", help="ground-truth poses (TUM) for --pred")
     parser.add_argument("--tolerance-ms", type=positive_float, default=10.0,
                         help="stamp association tolerance for --pred/--gt (default 10 ms)")

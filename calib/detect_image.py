@@ -36,7 +36,9 @@ class ImageDetectConfig:
     depth_tol: float = 0.25
     max_hypotheses: int = 6
     material_std_max: float = 12.0
-    max_patterns: int = 20
+    max_patterns: int = 10
+    max_search_radius_px: float = 1e9
+    rim_band_m: float = 0.02
 
 
 @dataclass(frozen=True)
@@ -135,26 +137,33 @@ def _hole_rims_px(camera: CameraModel, T_cam_board: NDArray[np.float64], target:
     return camera.undistorted().project(transform_points(T_cam_board, rims)).reshape(4, samples, 2)
 
 
+def _board_xy(edge_xy: NDArray[np.float64], K: NDArray[np.float64], T_cam_board: NDArray[np.float64]
+              ) -> NDArray[np.float64]:
+    """Board-plane coordinates (N,2) of undistorted pixels (N,2) through the plane's homography."""
+    H = K @ np.column_stack([T_cam_board[:3, 0], T_cam_board[:3, 1], T_cam_board[:3, 3]])
+    q = np.column_stack([edge_xy, np.ones(len(edge_xy))]) @ np.linalg.inv(H).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return q[:, :2] / q[:, 2:3]
+
+
 def _refine_pose(edge_xy: NDArray[np.float64], camera: CameraModel, T_cam_board: NDArray[np.float64],
-                 target: TargetBoard, iterations: int = 3) -> NDArray[np.float64]:
-    """Refine the board pose: per hole, fit an ellipse to the edge pixels near the predicted rim,
-    shift its centre by the perspective offset between the projected circle's centre and the
-    centre of the ellipse through the predicted rim, and solve PnP again (holes whose rim shows
-    too few edge pixels are left out; at least three are needed)."""
+                 target: TargetBoard, band_m: float, iterations: int = 3) -> NDArray[np.float64]:
+    """Refine the board pose: per hole, fit an ellipse to the edge pixels that map (through the
+    board plane's homography) within ``band_m`` of the hole rim, shift its centre by the
+    perspective offset between the projected circle's centre and the centre of the ellipse
+    through the projected rim, and solve PnP again (holes with too few rim pixels are left out;
+    at least three are needed)."""
     holes_board = target.hole_centers_board()
     for _ in range(iterations):
         rims = _hole_rims_px(camera, T_cam_board, target)
         centres_px = camera.undistorted().project(transform_points(T_cam_board, holes_board))
         if not np.all(np.isfinite(rims)):
             return T_cam_board
+        xy = _board_xy(edge_xy, camera.K, T_cam_board)
         used, fitted = [], []
         for hole, (rim, centre) in enumerate(zip(rims, centres_px, strict=True)):
-            radius = float(np.linalg.norm(rim - centre, axis=1).mean())
-            band = max(2.0, 0.12 * radius)
-            pts = edge_xy[(np.abs(edge_xy - centre) < 1.3 * radius + band).all(axis=1)]
-            if len(pts) < 12:
-                continue
-            near = pts[np.linalg.norm(pts[:, None, :] - rim[None], axis=2).min(axis=1) < band]
+            off_rim = np.abs(np.linalg.norm(xy - holes_board[hole, :2], axis=1) - target.hole_radius_m)
+            near = edge_xy[off_rim < band_m]
             if len(near) < max(12, 0.3 * len(rim)):
                 continue
             (ex, ey), _, _ = cv2.fitEllipse(near.astype(np.float32))
@@ -239,17 +248,23 @@ def detect_board_image(image: NDArray[np.uint8], camera: CameraModel, target: Ta
         grey = cv2.normalize(grey, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
     grey = cv2.GaussianBlur(grey, (5, 5), 1.0)
     f = float(camera.K[0, 0])
-    r_min = max(int(f * target.hole_radius_m / cfg.max_distance_m), 4)
-    r_max = int(np.ceil(f * target.hole_radius_m / cfg.min_distance_m))
-    edges = cv2.Canny(grey, cfg.canny_high / 2, cfg.canny_high)
-    cand = _candidates(grey, edges, r_min, r_max, cfg)
+    r_max_full = f * target.hole_radius_m / cfg.min_distance_m
+    # search on a reduced image whose largest hole radius is max_search_radius_px, refine at full size
+    scale = min(1.0, cfg.max_search_radius_px / r_max_full)
+    small = grey if scale == 1.0 else cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    r_min = max(int(scale * f * target.hole_radius_m / cfg.max_distance_m), 4)
+    r_max = int(np.ceil(scale * r_max_full))
+    small_edges = cv2.Canny(small, cfg.canny_high / 2, cfg.canny_high)
+    cand = _candidates(small, small_edges, r_min, r_max, cfg)
     if len(cand) < 4:
-        raise CalibrationError(f"image: found {len(cand)} circles of radius {r_min}-{r_max} px, "
-                               "need the board's 4 holes")
-    patterns = _match_patterns(cand, edges, target, cfg)
+        raise CalibrationError(f"image: found {len(cand)} circles of radius {r_min / scale:.0f}-"
+                               f"{r_max / scale:.0f} px, need the board's 4 holes")
+    patterns = _match_patterns(cand, small_edges, target, cfg)
     if not patterns:
         raise CalibrationError(f"image: {len(cand)} circles but none form the board's 2x2 hole pattern "
                                f"within {cfg.pattern_tol:.0%}")
+    patterns = [(err, np.column_stack([(c[:, :2] + 0.5) / scale - 0.5, c[:, 2] / scale])) for err, c in patterns]
+    edges = cv2.Canny(grey, cfg.canny_high / 2, cfg.canny_high)
     holes_board = target.hole_centers_board()
     hypotheses: list[ImageDetection] = []
     depth_reason = ""
@@ -264,7 +279,7 @@ def detect_board_image(image: NDArray[np.uint8], camera: CameraModel, target: Ta
             screened.append((_material_std(grey, camera, T_cam_board, target), err, circles, T_cam_board))
     screened.sort(key=lambda item: item[0])
     for _, err, circles, T_initial in screened[: cfg.max_patterns]:
-        T_cam_board = _refine_pose(edge_xy, camera, T_initial, target)
+        T_cam_board = _refine_pose(edge_xy, camera, T_initial, target, cfg.rim_band_m)
         centres_cam = transform_points(T_cam_board, holes_board)
         if not np.all(centres_cam[:, 2] > 0):
             continue

@@ -3,20 +3,152 @@
 from __future__ import annotations
 
 import argparse
+import logging
 from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
 
-from fusionloc.errors import FusionlocError
-from fusionloc.tools.cli import add_verbose, run_main
+from fusionloc.errors import FormatError, InputError, OutputExistsError
+from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main
+
+log = logging.getLogger("calib-lidar-cam")
+EXPORT_SUFFIX = {"kitti": ".kitti_velo_to_cam.txt", "ros-tf": ".ros_static_tf.txt", "urdf": ".urdf.xml"}
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="calib-lidar-cam", description="Estimate the LiDAR-camera extrinsic (Velas target + edge alignment, or targetless).")
+    parser = argparse.ArgumentParser(
+        prog="calib-lidar-cam",
+        description="Estimate the LiDAR-camera extrinsic (Velas target + edge alignment, or targetless).")
+    parser.add_argument("input", type=Path,
+                        help="ROS1 .bag, rosbag2 folder, or KITTI folder (velodyne/, image_2/, calib/)")
+    parser.add_argument("-o", "--output", type=Path, required=True, help="calibration YAML to write")
+    parser.add_argument("--lidar-topic", help="PointCloud2 topic (default: the only one)")
+    parser.add_argument("--image-topic", help="Image or CompressedImage topic (default: the only one)")
+    parser.add_argument("--camera-info-topic", help="CameraInfo topic (default: the only one)")
+    parser.add_argument("--camera-info", type=Path, help="intrinsics file (ROS camera_info or OpenCV YAML)")
+    parser.add_argument("--target", type=Path, help="board geometry YAML (default: the toolkit's board)")
+    parser.add_argument("--targetless", action="store_true", help="skip the target stage; refine --init")
+    parser.add_argument("--init", type=Path, help="initial calibration (our YAML or a KITTI calib txt)")
+    parser.add_argument("--export", choices=sorted(EXPORT_SUFFIX), action="append", default=[],
+                        help="also write this format beside the output (repeatable)")
+    parser.add_argument("--overlay", type=Path, help="folder for overlay PNGs")
+    parser.add_argument("--search-deg", type=positive_float, default=None, help="fine search half-width, degrees")
+    parser.add_argument("--search-cm", type=positive_float, default=None, help="fine search half-width, cm")
+    parser.add_argument("--bootstrap", type=positive_int, default=None,
+                        help="uncertainty from this many frame resamples (default: score curvature)")
+    parser.add_argument("--gamma", type=positive_float, default=None, help="IDT decay per pixel (default 0.98)")
+    parser.add_argument("--max-frames", type=positive_int, default=None, help="read at most this many scans")
+    parser.add_argument("--kitti-frames", type=_frame_range, default=None, metavar="FIRST:LAST",
+                        help="KITTI folders: use the frames with these indices (inclusive), e.g. 1:5")
+    parser.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_verbose(parser)
     return parser
 
 
+def _frame_range(text: str) -> tuple[int, int]:
+    try:
+        first, last = (int(v) for v in text.split(":"))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected FIRST:LAST such as 1:5, got {text!r}") from err
+    if first < 0 or last < first:
+        raise argparse.ArgumentTypeError(f"expected 0 <= FIRST <= LAST, got {text!r}")
+    return first, last
+
+
+def _read_target(path: Path) -> Any:
+    import yaml
+
+    from fusionloc.calib.target import TargetBoard
+
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise FormatError(f"{path}: cannot read the target file ({err.strerror})") from err
+    except yaml.YAMLError as err:
+        raise FormatError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from err
+    if isinstance(data, dict) and isinstance(data.get("target"), dict):
+        data = data["target"]
+    return TargetBoard.from_dict(data, str(path))
+
+
+def _outputs(args: argparse.Namespace) -> list[Path]:
+    out = [args.output] + [args.output.with_name(args.output.stem + EXPORT_SUFFIX[e]) for e in args.export]
+    return out + ([args.overlay] if args.overlay else [])
+
+
 def run(args: argparse.Namespace) -> int:
-    raise FusionlocError("calib-lidar-cam is not available in this version")
+    import numpy as np
+    import yaml
+
+    from fusionloc.atomic import write_text_atomic
+    from fusionloc.calib import formats
+    from fusionloc.calib.fine import FineConfig
+    from fusionloc.calib.pipeline import CalibConfig, calibrate
+    from fusionloc.tools.calib_inputs import InputOptions, load_recording
+    from fusionloc.tools.calib_overlay import write_overlays
+
+    if not args.overwrite:
+        for path in _outputs(args):
+            if path.exists():
+                raise OutputExistsError(f"{path}: output exists (pass --overwrite to replace it)")
+    if args.targetless and args.init is None and not (args.input / "calib").is_dir():
+        raise InputError("--targetless needs --init FILE (or a KITTI folder with calib/*.txt)")
+    config = CalibConfig()
+    if args.target:
+        config = replace(config, target=_read_target(args.target))
+    fine = config.fine
+    if args.search_deg:
+        fine = replace(fine, search_deg=args.search_deg)
+    if args.search_cm:
+        fine = replace(fine, search_cm=args.search_cm)
+    if args.bootstrap:
+        fine = replace(fine, bootstrap=args.bootstrap)
+    config = replace(config, fine=FineConfig(**vars(fine)))
+    if args.gamma:
+        config = replace(config, edge_gamma=args.gamma)
+    options = InputOptions(args.lidar_topic, args.image_topic, args.camera_info_topic, args.camera_info,
+                           args.max_frames, args.kitti_frames)
+    progress = not args.no_progress
+    recording = load_recording(args.input, options, progress=progress)
+    T_init = None
+    if args.init is not None:
+        T_init = formats.read_calibration(args.init, recording.camera.size).T_cam_lidar
+    result = calibrate(recording, config, targetless=args.targetless, T_init=T_init, progress=progress)
+    unc = result.fine.uncertainty
+    extra: dict[str, Any] = {
+        "mode": "targetless" if args.targetless else "target",
+        "frame_scores": result.frame_scores(),
+        "start_score": float(result.fine.start_score),
+        "poorly_observed_axes": list(result.fine.poorly_observed),
+        "timings_s": {k: round(float(v), 3) for k, v in result.timings_s.items()},
+        "config": config.to_dict(),
+    }
+    if result.coarse is not None:
+        extra["coarse"] = {"T_cam_lidar": [[float(v) for v in row] for row in result.coarse.T_cam_lidar],
+                           "poses_used": result.coarse.used,
+                           "reprojection_rms_px": float(result.coarse.reprojection_rms_px),
+                           "kabsch_rms_m": float(result.coarse.kabsch_rms_m)}
+    if result.rejected:
+        extra["rejected_poses"] = dict(result.rejected)
+    provenance = formats.default_provenance([str(args.input)] + ([str(args.init)] if args.init else []))
+    provenance["tool"] = "calib-lidar-cam"
+    calib = formats.Calibration(np.asarray(result.T_cam_lidar), recording.camera, float(result.fine.score),
+                                {k: (None if not np.isfinite(v) else round(float(v), 4)) for k, v in unc.items()},
+                                provenance, extra)
+    text = yaml.safe_dump(formats.calibration_to_dict(calib), sort_keys=False, default_flow_style=None)
+    if args.overlay:
+        write_overlays(args.overlay, recording, result, config, overwrite=args.overwrite)
+    exporters = {"kitti": formats.format_kitti_velo_to_cam, "ros-tf": formats.format_ros_static_tf,
+                 "urdf": formats.format_urdf_joint}
+    for kind in args.export:
+        write_text_atomic(args.output.with_name(args.output.stem + EXPORT_SUFFIX[kind]), exporters[kind](calib))
+    write_text_atomic(args.output, text)
+    t = result.T_cam_lidar[:3, 3]
+    log.info("wrote %s: t = [%.4f %.4f %.4f] m, score %.4g, uncertainty %s", args.output, *t, result.fine.score,
+             ", ".join(f"{k} {v:.3g}" for k, v in unc.items()))
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,204 @@
+"""Orchestration of the calibration on an in-memory recording.
+
+Target mode: still intervals -> board detection per pose (image hypotheses and cloud) -> coarse
+6-DOF extrinsic -> fine edge alignment over all poses. Targetless mode: scan/image pairs ->
+fine edge alignment from the initial extrinsic. Stage timings are logged and returned; poses are
+processed with a progress bar.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from tqdm import tqdm
+
+from fusionloc.calib.coarse import CoarseConfig, CoarseResult, PoseObservation, estimate_coarse
+from fusionloc.calib.detect_cloud import CloudDetectConfig, detect_board_cloud
+from fusionloc.calib.detect_image import ImageDetectConfig, detect_board_image
+from fusionloc.calib.edge_score import EdgeFrame, EdgeScorer, make_edge_frame
+from fusionloc.calib.edges import DEFAULT_ALPHA, DEFAULT_GAMMA, edge_distance_image
+from fusionloc.calib.fine import FineConfig, FineResult, refine
+from fusionloc.calib.frames import Recording
+from fusionloc.calib.lidar_edges import edge_weights
+from fusionloc.calib.static_segments import StaticConfig, static_segments
+from fusionloc.calib.target import DEFAULT_TARGET, TargetBoard
+from fusionloc.calib.transforms import validate_transform
+from fusionloc.errors import CalibrationError, InputError
+from fusionloc.rng import RngLike, as_generator
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CalibConfig:
+    """Every setting of one calibration run (saved with the result)."""
+
+    target: TargetBoard = DEFAULT_TARGET
+    static: StaticConfig = field(default_factory=StaticConfig)
+    image: ImageDetectConfig = field(default_factory=ImageDetectConfig)
+    cloud: CloudDetectConfig = field(default_factory=CloudDetectConfig)
+    coarse: CoarseConfig = field(default_factory=CoarseConfig)
+    fine: FineConfig = field(default_factory=FineConfig)
+    edge_alpha: float = DEFAULT_ALPHA
+    edge_gamma: float = DEFAULT_GAMMA
+    min_edge_weight: float = 0.3
+    centre_distance: bool = True
+    fine_scans_per_pose: int = 2
+    max_targetless_frames: int = 40
+    max_pair_gap_s: float = 0.06
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain Python values (YAML-safe)."""
+        return _plain(asdict(self))
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+@dataclass(frozen=True)
+class EdgeView:
+    """What the fine stage saw in one frame, for reports: its name, image and scan indices."""
+
+    name: str
+    image: int
+    scans: tuple[int, ...]
+
+
+@dataclass
+class CalibrationRun:
+    """Result of :func:`calibrate`: the extrinsic after each stage, the stage results and timings."""
+
+    T_cam_lidar: NDArray[np.float64]
+    fine: FineResult
+    T_initial: NDArray[np.float64] | None = None
+    coarse: CoarseResult | None = None
+    views: list[EdgeView] = field(default_factory=list)
+    rejected: dict[str, str] = field(default_factory=dict)
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+    def frame_scores(self) -> dict[str, float]:
+        return {v.name: float(s) for v, s in zip(self.views, self.fine.frame_scores, strict=True)}
+
+
+class _Stage:
+    """Context manager that logs and records a stage's wall time."""
+
+    def __init__(self, timings: dict[str, float], name: str):
+        self.timings, self.name = timings, name
+
+    def __enter__(self) -> _Stage:
+        self.start = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.timings[self.name] = time.perf_counter() - self.start
+        log.info("stage %s: %.2f s", self.name, self.timings[self.name])
+
+
+def _edge_frames(recording: Recording, views: list[EdgeView], config: CalibConfig,
+                 progress: bool) -> list[EdgeFrame]:
+    frames = []
+    for view in tqdm(views, desc="edge images", unit="frame", disable=not progress, leave=False):
+        scans = [recording.scans[i] for i in view.scans]
+        points = np.concatenate([s.points_lidar for s in scans])
+        weights = np.concatenate([edge_weights(s.points_lidar, s.rings) for s in scans])
+        D = edge_distance_image(recording.images[view.image].image_rgb, config.edge_alpha, config.edge_gamma)
+        frames.append(make_edge_frame(points, weights, D, recording.camera, min_weight=config.min_edge_weight,
+                                      centre=config.centre_distance))
+    return frames
+
+
+def _targetless_views(recording: Recording, config: CalibConfig) -> list[EdgeView]:
+    """Each scan with its nearest image (within ``max_pair_gap_s``), evenly thinned to the maximum."""
+    stamps = np.array([img.stamp_ns for img in recording.images], dtype=np.int64)
+    views = []
+    for k, scan in enumerate(recording.scans):
+        j = int(np.argmin(np.abs(stamps - scan.stamp_ns)))
+        if abs(int(stamps[j]) - scan.stamp_ns) <= config.max_pair_gap_s * 1e9:
+            views.append(EdgeView(f"scan {k}", j, (k,)))
+    if not views:
+        raise CalibrationError(f"{recording.source}: no scan has an image within {config.max_pair_gap_s * 1e3:.0f} ms")
+    if len(views) > config.max_targetless_frames:
+        pick = np.linspace(0, len(views) - 1, config.max_targetless_frames).round().astype(int)
+        views = [views[i] for i in pick]
+    return views
+
+
+def _detect_poses(recording: Recording, config: CalibConfig, progress: bool, rng: np.random.Generator,
+                  timings: dict[str, float]) -> tuple[list[PoseObservation], list[EdgeView], dict[str, str]]:
+    with _Stage(timings, "static segments"):
+        segments = static_segments(recording.scans, recording.images, config.static)
+    if not segments:
+        raise CalibrationError(f"{recording.source}: no still interval of at least {config.static.min_scans} scans")
+    log.info("%d still intervals", len(segments))
+    observations, views, rejected = [], [], {}
+    with _Stage(timings, "board detection"):
+        for k, seg in enumerate(tqdm(segments, desc="board poses", unit="pose", disable=not progress)):
+            name = f"pose {k} (scans {seg.start}-{seg.stop - 1})"
+            scans = [(s.points_lidar, s.rings) for s in recording.scans[seg.start:seg.stop]]
+            try:
+                cloud = detect_board_cloud(scans, config.target, config.cloud, rng=rng)
+                images = detect_board_image(recording.images[seg.image].image_rgb, recording.camera,
+                                            config.target, config.image)
+            except CalibrationError as err:
+                rejected[name] = str(err)
+                log.info("%s rejected: %s", name, err)
+                continue
+            observations.append(PoseObservation(name, cloud, images))
+            step = max(1, (seg.stop - seg.start) // config.fine_scans_per_pose)
+            picked = tuple(range(seg.start, seg.stop, step))[: config.fine_scans_per_pose]
+            views.append(EdgeView(name, seg.image, picked))
+    return observations, views, rejected
+
+
+def calibrate(recording: Recording, config: CalibConfig | None = None, *, targetless: bool = False,
+              T_init: NDArray[np.float64] | None = None, progress: bool = True, rng: RngLike = 0) -> CalibrationRun:
+    """Estimate ``T_cam_lidar`` from ``recording`` (target sweep, or targetless from ``T_init``)."""
+    cfg = config or CalibConfig()
+    gen = as_generator(rng)
+    recording.check()
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+    T0 = T_init if T_init is not None else recording.T_cam_lidar_init
+    coarse = None
+    rejected: dict[str, str] = {}
+    if targetless:
+        if T0 is None:
+            raise InputError(f"{recording.source}: targetless refinement needs an initial calibration (--init)")
+        T_start = validate_transform(T0, "initial T_cam_lidar", tol=1e-4)
+        views = _targetless_views(recording, cfg)
+    else:
+        observations, views, rejected = _detect_poses(recording, cfg, progress, gen, timings)
+        if not observations and rejected:
+            detail = "; ".join(f"{k}: {v}" for k, v in rejected.items())
+            raise CalibrationError(f"no board found in any of {len(rejected)} still poses ({detail})")
+        with _Stage(timings, "coarse"):
+            coarse = estimate_coarse(observations, recording.camera, cfg.coarse, rejected)
+        rejected = coarse.rejected
+        used = set(coarse.used)
+        views = [v for v in views if v.name in used]
+        T_start = coarse.T_cam_lidar
+        log.info("coarse: %d poses, Kabsch rms %.1f mm, reprojection rms %.2f px", len(coarse.used),
+                 coarse.kabsch_rms_m * 1e3, coarse.reprojection_rms_px)
+    with _Stage(timings, "edge images"):
+        frames = _edge_frames(recording, views, cfg, progress)
+    with _Stage(timings, "fine"):
+        scorer = EdgeScorer(frames, recording.camera)
+        fine = refine(scorer, T_start, cfg.fine, rng=gen)
+    timings["total"] = time.perf_counter() - start
+    log.info("fine: score %.4g (start %.4g), %d evaluations of %d edge points", fine.score, fine.start_score,
+             fine.evaluations, scorer.n_points)
+    return CalibrationRun(fine.T_cam_lidar, fine, None if T0 is None else np.asarray(T0, dtype=np.float64),
+                          coarse, views, rejected, timings)

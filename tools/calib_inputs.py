@@ -1,0 +1,154 @@
+"""Load a calibration recording: a ROS1 bag, a rosbag2 folder (sqlite3 or mcap), or a KITTI folder.
+
+Bags: topics by name or, when unambiguous, by type (PointCloud2, Image/CompressedImage,
+CameraInfo); header stamps; the ``ring`` field when present. Intrinsics from the CameraInfo topic
+or a ROS/OpenCV YAML. KITTI folders (``velodyne/*.bin``, ``image_2/*.png``, ``calib/*.txt``):
+scans in scan order, intrinsics and the initial extrinsic from the first frame's calib file
+(frames whose calib differs are refused). Every error is one line naming the file or topic.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from fusionloc.calib.camera import CameraModel
+from fusionloc.calib.frames import CameraImage, LidarScan, Recording
+from fusionloc.errors import BagError, DatasetError, FormatError, InputError
+
+log = logging.getLogger(__name__)
+
+KITTI_STEP_NS = 100_000_000  # KITTI frames carry no stamps: 10 Hz, each image with its scan
+
+
+@dataclass(frozen=True)
+class InputOptions:
+    """Topic names (None = detect), an intrinsics file, a cap on the frames read, and for KITTI
+    folders the range of frame numbers (inclusive) to read."""
+
+    lidar_topic: str | None = None
+    image_topic: str | None = None
+    camera_info_topic: str | None = None
+    camera_info_file: Path | None = None
+    max_frames: int | None = None
+    kitti_frames: tuple[int, int] | None = None
+
+
+def is_kitti_folder(path: Path) -> bool:
+    return path.is_dir() and (path / "velodyne").is_dir() and (path / "image_2").is_dir()
+
+
+def load_recording(path: Path, options: InputOptions | None = None, *, progress: bool = True) -> Recording:
+    """Read ``path`` (bag, rosbag2 folder or KITTI folder) into a :class:`Recording`."""
+    opts = options or InputOptions()
+    if not path.exists():
+        raise InputError(f"{path}: input not found")
+    if is_kitti_folder(path):
+        return load_kitti(path, opts, progress=progress)
+    return load_bag(path, opts, progress=progress)
+
+
+def _camera_from_file(path: Path) -> CameraModel:
+    from fusionloc.calib.formats import read_camera_yaml
+
+    return read_camera_yaml(path)
+
+
+def load_bag(path: Path, opts: InputOptions, *, progress: bool = True) -> Recording:
+    from fusionloc.dataset.bagread import CAMERA_INFO, IMAGE_TYPES, POINTCLOUD2, Bag
+    from fusionloc.dataset.images import camera_from_info, decode_image
+    from fusionloc.dataset.pointcloud import decode_pointcloud2
+
+    scans: list[LidarScan] = []
+    images: list[CameraImage] = []
+    with Bag(path) as bag:
+        lidar = bag.resolve_topic(opts.lidar_topic, (POINTCLOUD2,), "lidar")
+        image = bag.resolve_topic(opts.image_topic, IMAGE_TYPES, "image")
+        camera: CameraModel | None = _camera_from_file(opts.camera_info_file) if opts.camera_info_file else None
+        info = None
+        if camera is None:
+            try:
+                info = bag.resolve_topic(opts.camera_info_topic, (CAMERA_INFO,), "camera-info")
+            except BagError as err:
+                raise InputError(f"{bag.path}: missing intrinsics: no usable CameraInfo topic ({err}); "
+                                 "give --camera-info FILE") from err
+        topics = [lidar, image] + ([info] if info else [])
+        total = sum(bag.message_count(t) for t in topics)
+        has_ring: bool | None = None
+        for conn, _, raw in tqdm(bag.messages(topics), total=total, desc="reading bag", unit="msg",
+                                 disable=not progress):
+            if conn.topic == info:
+                if camera is None:
+                    camera = camera_from_info(bag.deserialize(raw, conn.msgtype, conn.topic), f"{bag.path}: {info}")
+                continue
+            if opts.max_frames and conn.topic == lidar and len(scans) >= opts.max_frames:
+                continue
+            if opts.max_frames and conn.topic == image and len(images) >= opts.max_frames:
+                continue
+            stamp = bag.stamp_ns(raw, conn.topic)
+            msg = bag.deserialize(raw, conn.msgtype, conn.topic)
+            if conn.topic == lidar:
+                if has_ring is None:
+                    has_ring = any(f.name == "ring" for f in msg.fields)
+                cloud = decode_pointcloud2(msg, ("ring",) if has_ring else (), source=f"{bag.path}: {lidar}")
+                scans.append(LidarScan.build(stamp, cloud["xyz"], cloud.get("ring"),
+                                             source=f"{bag.path}: {lidar} scan at {stamp} ns"))
+            else:
+                images.append(CameraImage(stamp, decode_image(msg, f"{bag.path}: {image}")))
+        if not scans:
+            raise BagError(f"{bag.path}: lidar topic {lidar} has no messages")
+        if not images:
+            raise BagError(f"{bag.path}: image topic {image} has no messages")
+        if camera is None:
+            raise InputError(f"{bag.path}: missing intrinsics: camera-info topic {info} has no messages; "
+                             "give --camera-info FILE")
+    scans.sort(key=lambda s: s.stamp_ns)
+    images.sort(key=lambda i: i.stamp_ns)
+    return Recording(scans, images, camera, None, str(path))
+
+
+def load_kitti(path: Path, opts: InputOptions, *, progress: bool = True) -> Recording:
+    import cv2
+
+    from fusionloc.calib.formats import read_kitti_object_calib
+
+    bins = sorted((path / "velodyne").glob("*.bin"))
+    if opts.kitti_frames is not None:
+        first, last = opts.kitti_frames
+        bins = [b for b in bins if b.stem.isdigit() and first <= int(b.stem) <= last]
+    if opts.max_frames:
+        bins = bins[: opts.max_frames]
+    if not bins:
+        raise DatasetError(f"{path / 'velodyne'}: no .bin scans")
+    scans, images = [], []
+    camera: CameraModel | None = _camera_from_file(opts.camera_info_file) if opts.camera_info_file else None
+    T_init = None
+    for k, scan_path in enumerate(tqdm(bins, desc="reading KITTI", unit="frame", disable=not progress)):
+        stem = scan_path.stem
+        image_path = path / "image_2" / f"{stem}.png"
+        bgr = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise DatasetError(f"{image_path}: missing or unreadable image for scan {scan_path.name}")
+        raw = np.fromfile(scan_path, dtype=np.float32)
+        if raw.size == 0 or raw.size % 4:
+            raise FormatError(f"{scan_path}: expected float32 x y z reflectance records, got {raw.size} values")
+        xyz = raw.reshape(-1, 4)[:, :3].astype(np.float64)
+        calib_path = path / "calib" / f"{stem}.txt"
+        if calib_path.is_file():
+            cam_k, T_k = read_kitti_object_calib(calib_path, bgr.shape[1], bgr.shape[0])
+            if T_init is None:
+                T_init = T_k
+                camera = camera or cam_k
+            elif np.abs(T_k - T_init).max() > 1e-9 or (camera is not None and np.abs(cam_k.K - camera.K).max() > 1e-9):
+                raise DatasetError(f"{calib_path}: calibration differs from the first frame's; "
+                                   "calibrate frames of one recording day together")
+        stamp = k * KITTI_STEP_NS
+        scans.append(LidarScan.build(stamp, xyz, scan_ordered=True, source=str(scan_path)))
+        images.append(CameraImage(stamp, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)))
+    if camera is None:
+        raise InputError(f"{path}: missing intrinsics: no calib/*.txt and no --camera-info FILE")
+    return Recording(scans, images, camera, T_init, str(path))

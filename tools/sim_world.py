@@ -9,7 +9,7 @@ API:
   bands, doors, ground-floor pillars under a canopy, balconies, parapets). Facade styles repeat
   along the avenue, so distant views look alike. The geometry depends only on ``world_seed``; the
   condition changes foliage (colour, crown density), ground colours, light and pedestrians.
-- ``World.scene_at(t_s) -> Scene``: Open3D ``RaycastingScene`` layers of the world at time ``t_s``
+- ``World.scene_at(t_s) -> Scene``: an Open3D ``RaycastingScene`` of the world at time ``t_s``
   (pedestrians walk along the sidewalks; the calibration board, if any, is placed by
   ``World.with_board``). ``Scene.cast(rays)`` returns hit distance, flat triangle index and unit
   normals facing the ray; ``Scene.albedo_at(tri, points_world)`` (linear RGB) and
@@ -207,84 +207,51 @@ class Hits:
         return self.tri >= 0
 
 
-class _Layer:
-    """One committed ``RaycastingScene`` over some parts; ``first_triangle`` is its parts' flat offset."""
+class Scene:
+    """A committed ``RaycastingScene`` and the material tables of its triangles.
 
-    def __init__(self, parts: list[Part], first_triangle: int) -> None:
+    Dynamic objects are merged into one acceleration structure with the static world (rebuilding it
+    takes a few milliseconds; a second, separate structure would cost a second full ray cast per image).
+    """
+
+    def __init__(self, parts: list[Part]) -> None:
+        if not parts:
+            raise SimulationError("scene: no geometry")
         self.raycaster = o3d.t.geometry.RaycastingScene()
-        offsets = [first_triangle]
+        offsets = [0]
         for p in parts:
             gid = self.raycaster.add_triangles(o3d.core.Tensor(p.vertices), o3d.core.Tensor(p.triangles))
             if gid != len(offsets) - 1:
                 raise SimulationError(f"unexpected geometry id {gid} for part {p.name!r}")
             offsets.append(offsets[-1] + len(p.triangles))
-        self.end_triangle = offsets[-1]
         self._offsets = np.asarray(offsets[:-1] + [-1], dtype=np.int64)  # a miss maps to the sentinel -1
+        self.albedo = np.concatenate([p.albedo for p in parts])
+        rows = np.zeros((len(self.albedo), 4), dtype=np.float32)
+        rows[:, :3] = self.albedo
+        self._albedo_rows = rows.view(np.complex128).reshape(-1)
+        self.reflectivity = np.concatenate([p.reflectivity for p in parts])
+        self.texture = np.concatenate([p.texture for p in parts])
+        self.part_names = [p.name for p in parts]
+        self.triangle_count = int(offsets[-1])
 
     def cast(self, rays: F32) -> Hits:
+        """First hits of rays (N,6) float32 ``[ox oy oz dx dy dz]``."""
+        rays = np.ascontiguousarray(rays, dtype=np.float32)
         out = self.raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays))
         t = out["t_hit"].numpy()
         gid = out["geometry_ids"].numpy()
         hit = gid != o3d.t.geometry.RaycastingScene.INVALID_ID
         tri = self._offsets[np.minimum(gid, len(self._offsets) - 1)] + np.where(hit, out["primitive_ids"].numpy(), 0)
-        return Hits(t, tri, out["primitive_normals"].numpy())
-
-    def occluded(self, rays: F32, tnear: float) -> NDArray[np.bool_]:
-        return self.raycaster.test_occlusions(o3d.core.Tensor.from_numpy(rays), tnear=tnear).numpy().astype(bool)
-
-
-class Scene:
-    """Committed ``RaycastingScene`` layers and the material tables of their triangles.
-
-    The static world is one layer, built once; ``base`` + dynamic ``parts`` (pedestrians, the board)
-    add a small second layer, so a moving crowd never rebuilds the static acceleration structure.
-    """
-
-    def __init__(self, parts: list[Part], base: Scene | None = None) -> None:
-        first = 0 if base is None else base.triangle_count
-        self.layers = ([] if base is None else list(base.layers)) + ([_Layer(parts, first)] if parts else [])
-        if not self.layers:
-            raise SimulationError("scene: no geometry")
-        own = [p.albedo for p in parts]
-        self.albedo = np.concatenate(([base.albedo] if base is not None else []) + own)
-        rows = np.zeros((len(self.albedo), 4), dtype=np.float32)
-        rows[:, :3] = self.albedo
-        self._albedo_rows = rows.view(np.complex128).reshape(-1)
-        self.reflectivity = np.concatenate(([base.reflectivity] if base is not None else [])
-                                           + [p.reflectivity for p in parts])
-        self.texture = np.concatenate(([base.texture] if base is not None else []) + [p.texture for p in parts])
-        self.part_names = ([] if base is None else list(base.part_names)) + [p.name for p in parts]
-        self.triangle_count = len(self.albedo)
-
-    @property
-    def raycaster(self) -> o3d.t.geometry.RaycastingScene:
-        """The first (static) layer's Open3D scene."""
-        return self.layers[0].raycaster
-
-    def cast(self, rays: F32) -> Hits:
-        """First hits of rays (N,6) float32 ``[ox oy oz dx dy dz]`` over all layers."""
-        rays = np.ascontiguousarray(rays, dtype=np.float32)
-        hits = self.layers[0].cast(rays)
-        t, tri, normal = hits.t, hits.tri, hits.normal
-        for layer in self.layers[1:]:
-            other = layer.cast(rays)
-            closer = np.flatnonzero(other.t < t)
-            t[closer], tri[closer] = other.t[closer], other.tri[closer]
-            normal[closer] = other.normal[closer]
+        normal = out["primitive_normals"].numpy()
         normal *= np.where(np.einsum("ij,ij->i", normal, rays[:, 3:]) > 0, -1.0, 1.0).astype(np.float32)[:, None]
         return Hits(t, tri, normal)
 
     def occluded(self, rays: F32, tnear: float = 0.0) -> NDArray[np.bool_]:
         """True where rays (N,6) float32 hit anything beyond ``tnear``."""
-        rays = np.ascontiguousarray(rays, dtype=np.float32)
         if len(rays) == 0:
             return np.zeros(0, dtype=bool)
-        occluded = self.layers[0].occluded(rays, tnear)
-        for layer in self.layers[1:]:
-            free = np.flatnonzero(~occluded)
-            if len(free):
-                occluded[free] = layer.occluded(np.ascontiguousarray(rays[free]), tnear)
-        return occluded
+        rays = np.ascontiguousarray(rays, dtype=np.float32)
+        return self.raycaster.test_occlusions(o3d.core.Tensor.from_numpy(rays), tnear=tnear).numpy().astype(bool)
 
     def albedo_at(self, tri: NDArray[np.int64], points_world: F32) -> F32:
         """Textured albedo (N,3), linear RGB, at hit points (N,3) on triangles ``tri`` (N,)."""
@@ -390,8 +357,7 @@ class World:
     def with_board(self, board: TargetBoard, T_map_board: NDArray[np.float64]) -> World:
         """This world with ``board`` placed at ``T_map_board`` (board frame: see calib.target)."""
         T = check_shape(T_map_board, (4, 4), "T_map_board")
-        cache = {"static": self._cache["static"]} if "static" in self._cache else {}
-        return replace(self, board=board, T_map_board=T.copy(), _cache=cache)
+        return replace(self, board=board, T_map_board=T.copy(), _cache={})
 
     def dynamic_parts(self, t_s: float) -> list[Part]:
         parts = []
@@ -406,14 +372,9 @@ class World:
 
     def scene_at(self, t_s: float = 0.0) -> Scene:
         """The scene at time ``t_s`` (seconds from the start of the recording); cached per time."""
-        if "static" not in self._cache:
-            self._cache["static"] = Scene(list(self.parts))
-        static = self._cache["static"]
-        if not self.walkers and self.board is None:
-            return static
         key = 0.0 if not self.walkers else float(t_s)
         if self._cache.get("t") != key:
-            self._cache["scene"] = Scene(self.dynamic_parts(key), base=static)
+            self._cache["scene"] = Scene(list(self.parts) + self.dynamic_parts(key))
             self._cache["t"] = key
         return self._cache["scene"]
 

@@ -125,16 +125,20 @@ class StepResult:
 
 
 def systematic_resample(weights: Array, rng: np.random.Generator) -> NDArray[np.intp]:
-    """Indices (N,) drawn by systematic resampling of normalised ``weights`` (N,).
+    """Indices (N,) drawn by systematic resampling of normalised ``weights`` (N,), in ascending order.
 
-    One uniform offset u ~ U[0,1): sample k takes the particle whose cumulative weight first
-    exceeds (u + k) / N, so particle i is drawn ⌊N wᵢ⌋ or ⌈N wᵢ⌉ times.
+    One uniform offset u ~ U[0,1): sample k takes the particle whose cumulative weight Cᵢ first
+    exceeds (u + k) / N. Particle i is therefore drawn ⌈N Cᵢ - u⌉ - ⌈N Cᵢ₋₁ - u⌉ times, which is
+    ⌊N wᵢ⌋ or ⌈N wᵢ⌉; counting instead of searching makes it O(N).
     """
     n = len(weights)
-    positions = (rng.random() + np.arange(n)) / n
-    cumulative = np.cumsum(weights)
-    cumulative[-1] = 1.0  # guard against rounding below the last position
-    return np.searchsorted(cumulative, positions, side="right")
+    edges = np.cumsum(weights)
+    edges *= n
+    edges -= rng.random()
+    np.ceil(edges, out=edges)
+    edges[-1] = n  # guard against rounding below the last position
+    counts = np.diff(edges, prepend=0.0).astype(np.intp)
+    return np.repeat(np.arange(n), counts)
 
 
 class ParticleFilter:

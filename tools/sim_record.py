@@ -268,16 +268,13 @@ class _Plan:
     odom_stamps: NDArray[np.int64]
 
 
-def _events(plan: _Plan) -> Iterator[tuple[int, int, int]]:
-    """(stamp_ns, kind, index) in time order; kind 0 odom, 1 scan, 2 image."""
+def _events(plan: _Plan) -> Iterator[tuple[int, int]]:
+    """(stamp_ns, kind) in time order; kind 0 odom, 1 scan, 2 image (odom first at equal stamps)."""
     stamps = np.concatenate([plan.odom_stamps, plan.scan_stamps, plan.camera_stamps])
     kinds = np.concatenate([np.zeros(len(plan.odom_stamps), int), np.ones(len(plan.scan_stamps), int),
                             np.full(len(plan.camera_stamps), 2)])
-    index = np.concatenate([np.arange(len(plan.odom_stamps)), np.arange(len(plan.scan_stamps)),
-                            np.arange(len(plan.camera_stamps))])
-    order = np.lexsort((kinds, stamps))
-    for i in order:
-        yield int(stamps[i]), int(kinds[i]), int(index[i])
+    for i in np.lexsort((kinds, stamps)):
+        yield int(stamps[i]), int(kinds[i])
 
 
 def _write_recording(tmp: Path, fmt: str, rig: Rig, plan: _Plan, seed: int, compressed: bool,
@@ -293,7 +290,7 @@ def _write_recording(tmp: Path, fmt: str, rig: Rig, plan: _Plan, seed: int, comp
         bag.add_tf_static(START_STAMP_NS, [(FRAME_BASE, FRAME_LIDAR, rig.T_base_lidar),
                                            (FRAME_BASE, FRAME_CAMERA, rig.T_base_cam)])
         counts["/tf_static"] = 1
-        for stamp, kind, _ in tqdm(events, desc=desc, unit="msg", smoothing=0.05, leave=False):
+        for stamp, kind in tqdm(events, desc=desc, unit="msg", smoothing=0.05, leave=False):
             t = _seconds(stamp)
             if kind == 0:
                 bag.add_odometry(TOPIC_ODOM, stamp, FRAME_MAP, FRAME_BASE, plan.T_map_base(np.array([t]))[0])
@@ -331,7 +328,6 @@ def _write_truth(tmp: Path, rig: Rig, plan: _Plan, config: DriveConfig | SweepCo
     T_map_cam = plan.T_map_base(t_cam) @ rig.T_base_cam if len(t_cam) else np.zeros((0, 4, 4))
     write_tum(tmp / "gt.tum", plan.camera_stamps, T_map_cam,
               comment=f"sim-rig {kind}: {FRAME_CAMERA} in {FRAME_MAP} at every camera stamp")
-    matrix = _nested_list
     info = {"simulation": {"kind": kind, "config": config.to_dict(),
                            "tf_frames": {"map": FRAME_MAP, "base": FRAME_BASE},
                            "start_stamp_ns": START_STAMP_NS, "scan_stamp": "start of revolution",
@@ -339,7 +335,7 @@ def _write_truth(tmp: Path, rig: Rig, plan: _Plan, config: DriveConfig | SweepCo
                                      "azimuth_step_deg": VLP16.azimuth_step_deg, "rate_hz": VLP16.rate_hz}},
             "condition": config.condition, "lighting": CONDITIONS[config.condition].to_dict(),
             "seeds": {"seed": config.seed, "world_seed": config.world_seed, "extrinsic_seed": config.extrinsic_seed},
-            "T_base_lidar": matrix(rig.T_base_lidar), "T_base_cam": matrix(rig.T_base_cam), **extra}
+            "T_base_lidar": _nested_list(rig.T_base_lidar), "T_base_cam": _nested_list(rig.T_base_cam), **extra}
     provenance = {"tool": "sim-rig", "version": __version__, "inputs": []}
     write_calibration(tmp / "truth.yaml", Calibration(rig.T_cam_lidar, rig.camera, provenance=provenance,
                                                       extra=info, lidar_frame=FRAME_LIDAR,

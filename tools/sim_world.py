@@ -307,8 +307,10 @@ def _value_noise(x: F32, y: F32, cell_m: float, salt: int) -> F32:
         return np.zeros(0, dtype=np.float32)
     rows = -(-n // _REMAP_ROW)
     maps = np.zeros((2, rows * _REMAP_ROW), dtype=np.float32)
-    maps[0, :n] = np.mod(np.asarray(x, dtype=np.float64) / cell_m, NOISE_TABLE_SIZE)
-    maps[1, :n] = np.mod(np.asarray(y, dtype=np.float64) / cell_m, NOISE_TABLE_SIZE)
+    # BORDER_WRAP wraps any lattice coordinate; remap's fixed-point maps hold |coordinate| < 32767 cells,
+    # far beyond the world (a few hundred metres at >= 0.15 m cells)
+    np.multiply(x, np.float32(1.0 / cell_m), out=maps[0, :n])
+    np.multiply(y, np.float32(1.0 / cell_m), out=maps[1, :n])
     out = cv2.remap(table, maps[0].reshape(rows, _REMAP_ROW), maps[1].reshape(rows, _REMAP_ROW),
                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
     return out.reshape(-1)[:n]

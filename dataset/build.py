@@ -1,10 +1,11 @@
 """Build one split of an RGB + range dataset from ROS bags (the engine behind ``build-dataset``).
 
-Two streaming passes per bag. Pass 1 reads only header stamps of scans and images (peeked from the
-raw bytes), the first CameraInfo, the pose track and ``/tf_static``; association and pose
-interpolation then decide every sample and its name before any pixel is decoded. Pass 2 streams
-scans and images again, pairs them in a bounded buffer and hands each sample to a worker process
-that writes ``rgb/<n>.png`` and ``range/<n>.png``. Memory does not grow with the bag.
+Each bag is read once, as a stream in bag order (after a look at the first messages of the sensor
+topics and all of ``/tf_static``). Scans and images are paired by header stamp as they arrive
+(:mod:`fusionloc.dataset.associate`); a pair waits until the pose track has passed its image
+stamp, then gets its pose (linear + SLERP at the image stamp), a name, and goes to a worker
+process that writes ``rgb/<n>.png`` and ``range/<n>.png``. Buffers hold about one association
+window and old poses are pruned, so memory does not grow with the bag.
 
 The split is written into ``OUT/.<split>.partial`` and renamed to ``OUT/<split>`` at the end, then
 the manifest and ``dataset.yaml`` are written; ``resume`` continues a partial folder.
@@ -15,6 +16,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import datetime as _dt
 import logging
+import multiprocessing
 import os
 import shutil
 from collections import Counter, deque
@@ -34,7 +36,7 @@ from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.formats import Calibration, calibration_to_dict
 from fusionloc.calib.projection import RangeMode
 from fusionloc.calib.transforms import invert, validate_transform
-from fusionloc.dataset.associate import SampleOn, associate, scan_period_ns
+from fusionloc.dataset.associate import MAX_PENDING, Pair, SampleOn, StreamAssociator
 from fusionloc.dataset.bagread import CAMERA_INFO, COMPRESSED_IMAGE, IMAGE_TYPES, POINTCLOUD2, Bag
 from fusionloc.dataset.deskew import TIME_FIELDS, deskew_points, point_times_ns
 from fusionloc.dataset.images import (
@@ -46,14 +48,14 @@ from fusionloc.dataset.images import (
 )
 from fusionloc.dataset.layout import manifest_path, read_dataset_yaml, rgb_relpath, write_dataset_yaml, write_manifest
 from fusionloc.dataset.pointcloud import decode_pointcloud2
-from fusionloc.dataset.poses import PoseTrack, StaticTransforms, read_pose_track, read_static_transforms
+from fusionloc.dataset.poses import GrowingTrack, PoseSource, PoseTrack, StaticTransforms, read_static_transforms
 from fusionloc.dataset.rangechannel import MAX_RANGE_MM, densify_mm, range_channel_mm
 from fusionloc.dataset.tum import write_tum
 from fusionloc.errors import DatasetError, OutputExistsError
 
 log = logging.getLogger(__name__)
 DEFAULT_SIZE_WH = (455, 256)  # the paper's resize before the 224 crop
-PENDING_LIMIT = 256  # half-paired samples held while streaming
+POSE_KEEP_NS = 5_000_000_000  # poses older than this before the latest sample are pruned
 COMPOSITION = "T_world_cam(t_image) = T_world_body(t_image) @ T_body_lidar @ inv(T_cam_lidar)"
 
 
@@ -70,7 +72,7 @@ class BuildOptions:
     pose_parent: str | None = None
     pose_child: str | None = None
     poses_tum: str | None = None
-    pose_frame: str | None = None  # the frame a TUM track gives (default: the LiDAR frame)
+    pose_frame: str | None = None  # the frame a TUM track or PoseStamped gives (default: the LiDAR frame)
     sample_on: SampleOn = "lidar"
     sync_tolerance_ns: int | None = None  # None = half the scan period
     pose_tolerance_ns: int = 50_000_000
@@ -82,47 +84,9 @@ class BuildOptions:
     workers: int = 1
 
 
-@dataclass
-class BagPlan:
-    """Pass-1 result for one bag: topics, stamps and the samples it contributes."""
-
-    path: Path
-    lidar_topic: str
-    image_topic: str
-    image_msgtype: str
-    camera_info_topic: str | None
-    scan_stamps_ns: NDArray[np.int64]
-    image_stamps_ns: NDArray[np.int64]
-    lidar_frame: str
-    body_frame: str
-    world_frame: str
-    T_body_lidar: NDArray[np.float64]
-    T_body_lidar_source: str
-    track: PoseTrack
-    scan_index: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
-    image_index: NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
-    T_world_cam: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 4, 4)))
-    names: list[str] = field(default_factory=list)
-    skipped: Counter[str] = field(default_factory=Counter)
-    camera: CameraModel | None = None
-    camera_source: str = ""
-
-    def describe(self) -> dict[str, Any]:
-        stamps = np.concatenate([self.scan_stamps_ns, self.image_stamps_ns])
-        return {
-            "path": str(self.path), "lidar_topic": self.lidar_topic, "image_topic": self.image_topic,
-            "image_type": self.image_msgtype, "camera_info_topic": self.camera_info_topic,
-            "time_range_ns": [int(stamps.min()), int(stamps.max())] if len(stamps) else [],
-            "scans": len(self.scan_stamps_ns), "images": len(self.image_stamps_ns),
-            "lidar_frame": self.lidar_frame, "body_frame": self.body_frame, "world_frame": self.world_frame,
-            "T_body_lidar": np.round(self.T_body_lidar, 12).tolist(), "T_body_lidar_source": self.T_body_lidar_source,
-            "samples_planned": len(self.names), "skipped": dict(self.skipped),
-        }
-
-
 @dataclass(frozen=True)
 class RenderContext:
-    """What every worker needs, sent once per bag."""
+    """What every worker needs, sent once."""
 
     folder: Path
     camera: CameraModel
@@ -131,10 +95,47 @@ class RenderContext:
     range_mode: RangeMode
     densify: bool
     png_compression: int
-    track: PoseTrack | None = None  # for deskew
-    T_body_lidar: NDArray[np.float64] | None = None
     pose_tolerance_ns: int = 0
     max_pose_gap_ns: int = 0
+
+
+@dataclass
+class BagReport:
+    """What one bag contributed, for ``dataset.yaml``."""
+
+    path: Path
+    lidar_topic: str
+    image_topic: str
+    image_msgtype: str
+    camera_info_topic: str | None
+    lidar_frame: str
+    body_frame: str
+    world_frame: str
+    T_body_lidar: NDArray[np.float64]
+    T_body_lidar_source: str
+    camera_source: str
+    scans: int = 0
+    images: int = 0
+    first_ns: int | None = None
+    last_ns: int | None = None
+    frames: int = 0
+    skipped: Counter[str] = field(default_factory=Counter)
+
+    def seen(self, stamp_ns: int) -> None:
+        self.first_ns = stamp_ns if self.first_ns is None else min(self.first_ns, stamp_ns)
+        self.last_ns = stamp_ns if self.last_ns is None else max(self.last_ns, stamp_ns)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "path": str(self.path), "lidar_topic": self.lidar_topic, "image_topic": self.image_topic,
+            "image_type": self.image_msgtype, "camera_info_topic": self.camera_info_topic,
+            "camera_source": self.camera_source,
+            "time_range_ns": [self.first_ns, self.last_ns] if self.first_ns is not None else [],
+            "scans": self.scans, "images": self.images,
+            "lidar_frame": self.lidar_frame, "body_frame": self.body_frame, "world_frame": self.world_frame,
+            "T_body_lidar": np.round(self.T_body_lidar, 12).tolist(), "T_body_lidar_source": self.T_body_lidar_source,
+            "frames": self.frames, "skipped": dict(self.skipped),
+        }
 
 
 @dataclass
@@ -145,18 +146,44 @@ class SplitResult:
     extent_m: tuple[float, float]
 
 
-# --- pass 1 ------------------------------------------------------------------------------------
+@dataclass
+class _Written:
+    """The samples of a split, in name order; names are never reused within a build."""
+
+    names: list[str] = field(default_factory=list)
+    stamps_ns: list[int] = field(default_factory=list)
+    T_world_cam: list[NDArray[np.float64]] = field(default_factory=list)
+    next_index: int = 0
+
+    def reserve(self, stamp_ns: int, T_world_cam: NDArray[np.float64]) -> str:
+        name = f"{self.next_index:06d}.png"
+        self.next_index += 1
+        self.names.append(name)
+        self.stamps_ns.append(stamp_ns)
+        self.T_world_cam.append(T_world_cam)
+        return name
+
+    def drop(self, name: str) -> None:
+        i = self.names.index(name)
+        for column in (self.names, self.stamps_ns, self.T_world_cam):
+            del column[i]
+
+
+def _settle(results: list[tuple[Any, str | None]], written: _Written, progress: Any) -> None:
+    """Book finished samples: a worker's skip reason removes the sample and counts it."""
+    for (name, report), reason in results:
+        if reason is not None:
+            written.drop(name)
+            report.frames -= 1
+            report.skipped[reason] += 1
+        progress.update(1)
+
+
+# --- the first look at a bag -------------------------------------------------------------------
 def _first(bag: Bag, topic: str) -> Any:
-    for _, _, msg in bag.read([topic]):
-        return msg
+    for conn, _, raw in bag.messages([topic]):
+        return bag.deserialize(raw, conn.msgtype, topic)
     raise DatasetError(f"{bag.path}: topic {topic} has no messages")
-
-
-def _stamps(bag: Bag, topics: Sequence[str]) -> dict[str, NDArray[np.int64]]:
-    out: dict[str, list[int]] = {t: [] for t in topics}
-    for conn, _, raw in bag.messages(topics):
-        out[conn.topic].append(bag.stamp_ns(raw, conn.topic))
-    return {t: np.asarray(v, dtype=np.int64) for t, v in out.items()}
 
 
 def _image_size(msg: Any, msgtype: str, source: str) -> tuple[int, int]:
@@ -180,58 +207,14 @@ def _body_to_lidar(body: str, lidar: str, image_frame: str, calib: Calibration, 
     return T, "/tf_static"
 
 
-def plan_bag(path: Path, opts: BuildOptions, calib: Calibration, camera_file: CameraModel | None,
-             tum_track: PoseTrack | None) -> BagPlan:
-    """Pass 1 over one bag: topics, stamps, intrinsics, pose track, association and poses."""
-    with Bag(path) as bag:
-        lidar = bag.resolve_topic(opts.lidar_topic, (POINTCLOUD2,), "lidar")
-        image = bag.resolve_topic(opts.image_topic, IMAGE_TYPES, "image")
-        info = None
-        if camera_file is None and (opts.camera_info_topic or CAMERA_INFO in bag.topics.values()):
-            info = bag.resolve_topic(opts.camera_info_topic, (CAMERA_INFO,), "camera_info")
-        stamps = _stamps(bag, [lidar, image])
-        scan_msg, image_msg = _first(bag, lidar), _first(bag, image)
-        lidar_frame = str(scan_msg.header.frame_id).lstrip("/")
-        image_frame = str(image_msg.header.frame_id).lstrip("/")
-        image_type = bag.topics[image]
-        if camera_file is not None:
-            camera, camera_source = camera_file, "--camera-info file"
-        elif info is not None:
-            camera, camera_source = camera_from_info(_first(bag, info), f"{path}: {info}"), f"{info} topic"
-        else:
-            camera, camera_source = calib.camera, "calibration file"
-        size = _image_size(image_msg, image_type, f"{path}: {image}")
-        if size != camera.size:
-            raise DatasetError(f"{path}: {image} images are {size[0]}x{size[1]} but the intrinsics from the "
-                               f"{camera_source} are {camera.width}x{camera.height}")
-        if tum_track is not None:
-            track, world = tum_track, "world"
-            body = (opts.pose_frame or lidar_frame).lstrip("/")
-        else:
-            if opts.pose_topic is None:
-                raise DatasetError(f"{path}: no pose source: give --pose-topic or --poses FILE.tum")
-            track = read_pose_track(bag, opts.pose_topic, opts.pose_parent, opts.pose_child)
-            world, body = track.parent or "world", (track.child or opts.pose_frame or lidar_frame)
-        static = read_static_transforms(bag)
-    T_body_lidar, how = _body_to_lidar(body, lidar_frame, image_frame, calib, static, str(path))
-    plan = BagPlan(path, lidar, image, image_type, info, stamps[lidar], stamps[image], lidar_frame, body, world,
-                   T_body_lidar, how, track, camera=camera, camera_source=camera_source)
-    if len(plan.scan_stamps_ns) < 2:
-        raise DatasetError(f"{path}: {lidar} has {len(plan.scan_stamps_ns)} scans, need at least 2")
-    tolerance = opts.sync_tolerance_ns
-    if tolerance is None:
-        tolerance = scan_period_ns(plan.scan_stamps_ns) // 2
-    pairs = associate(plan.scan_stamps_ns, plan.image_stamps_ns, tolerance, opts.sample_on)
-    plan.skipped.update(pairs.skipped)
-    T_world_body, ok = track.interpolate(plan.image_stamps_ns[pairs.image_index], opts.pose_tolerance_ns,
-                                         opts.max_pose_gap_ns)
-    plan.skipped["no_pose_within_tolerance"] += int((~ok).sum())
-    plan.scan_index, plan.image_index = pairs.scan_index[ok], pairs.image_index[ok]
-    # the stored pose: camera optical frame in the world
-    T_body_cam = T_body_lidar @ invert(calib.T_cam_lidar)
-    plan.T_world_cam = T_world_body[ok] @ T_body_cam
-    plan.skipped = Counter({k: v for k, v in plan.skipped.items() if v})
-    return plan
+def _camera(bag: Bag, opts: BuildOptions, calib: Calibration, camera_file: CameraModel | None
+            ) -> tuple[CameraModel, str, str | None]:
+    if camera_file is not None:
+        return camera_file, "--camera-info file", None
+    if opts.camera_info_topic or CAMERA_INFO in bag.topics.values():
+        info = bag.resolve_topic(opts.camera_info_topic, (CAMERA_INFO,), "camera_info")
+        return camera_from_info(_first(bag, info), f"{bag.path}: {info}"), f"{info} topic", info
+    return calib.camera, "calibration file", None
 
 
 # --- workers -----------------------------------------------------------------------------------
@@ -244,40 +227,60 @@ def _init_worker(context: RenderContext) -> None:
     cv2.setNumThreads(1)
 
 
+def _png_params(level: int, photo: bool) -> list[int]:
+    """zlib ``level``; level 1 on photos = the fast setting: SUB filter and Huffman-only coding."""
+    if photo and level == 1:
+        return [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
+                cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
+    return [cv2.IMWRITE_PNG_COMPRESSION, level]
+
+
 def _write_png(path: Path, image: NDArray[Any], level: int) -> None:
-    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, level])
+    ok, buf = cv2.imencode(".png", image, _png_params(level, image.ndim == 3))
     if not ok:
         raise DatasetError(f"{path}: PNG encoding failed")
     write_bytes_atomic(path, buf.tobytes())
 
 
-def render_sample(name: str, image: tuple[str, Any], points_lidar: NDArray[Any],
-                  point_times: NDArray[np.int64] | None, image_stamp_ns: int) -> str | None:
+@dataclass(frozen=True)
+class SampleJob:
+    """One sample for a worker: the image (resized RGB or compressed bytes) and the scan."""
+
+    name: str
+    image: tuple[str, Any]  # ("raw", rgb (H,W,3) at the stored size) | ("compressed", (format, bytes))
+    points_lidar: NDArray[np.float32]
+    image_stamp_ns: int
+    point_times_ns: NDArray[np.int64] | None = None  # with deskew
+    track: PoseTrack | None = None  # with deskew: the poses around the scan
+    T_body_lidar: NDArray[np.float64] | None = None
+
+
+def render_sample(job: SampleJob) -> str | None:
     """Write one sample's PNGs; returns a skip reason or None when written."""
     ctx = _CONTEXT
     assert ctx is not None, "worker not initialised"
-    kind, payload = image
+    kind, payload = job.image
     if kind == "compressed":
-        rgb = decode_compressed_bytes(payload[1], payload[0], f"sample {name}")
+        rgb = decode_compressed_bytes(payload[1], payload[0], f"sample {job.name}")
         if (rgb.shape[1], rgb.shape[0]) != ctx.camera.size:
-            raise DatasetError(f"sample {name}: image is {rgb.shape[1]}x{rgb.shape[0]}, intrinsics are "
+            raise DatasetError(f"sample {job.name}: image is {rgb.shape[1]}x{rgb.shape[0]}, intrinsics are "
                                f"{ctx.camera.width}x{ctx.camera.height}")
         rgb = resize_rgb(rgb, ctx.size_wh)
     else:
         rgb = payload
-    points = points_lidar
-    if point_times is not None:
-        assert ctx.track is not None and ctx.T_body_lidar is not None
-        moved = deskew_points(points, point_times, image_stamp_ns, ctx.track, ctx.T_body_lidar,
+    points = job.points_lidar
+    if job.point_times_ns is not None:
+        assert job.track is not None and job.T_body_lidar is not None
+        moved = deskew_points(points, job.point_times_ns, job.image_stamp_ns, job.track, job.T_body_lidar,
                               ctx.pose_tolerance_ns, ctx.max_pose_gap_ns)
         if moved is None:
             return "no_pose_for_deskew"
         points = moved
     range_mm = range_channel_mm(points, ctx.T_cam_lidar, ctx.camera, ctx.size_wh, ctx.range_mode)
-    _write_png(ctx.folder / "range" / name, range_mm, ctx.png_compression)
+    _write_png(ctx.folder / "range" / job.name, range_mm, ctx.png_compression)
     if ctx.densify:
-        _write_png(ctx.folder / "range_dense" / name, densify_mm(range_mm), ctx.png_compression)
-    _write_png(ctx.folder / "rgb" / name, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), ctx.png_compression)
+        _write_png(ctx.folder / "range_dense" / job.name, densify_mm(range_mm), ctx.png_compression)
+    _write_png(ctx.folder / "rgb" / job.name, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), ctx.png_compression)
     return None
 
 
@@ -286,127 +289,161 @@ class _Runner:
 
     def __init__(self, context: RenderContext, workers: int) -> None:
         self.pool: cf.ProcessPoolExecutor | None = None
-        self.inflight: deque[tuple[int, cf.Future[str | None]]] = deque()
+        self.inflight: deque[tuple[Any, cf.Future[str | None]]] = deque()
         self.limit = 2 * workers
         if workers > 1:
-            self.pool = cf.ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(context,))
+            # forkserver: workers never inherit OpenCV's or numba's thread state from this process
+            ctx = multiprocessing.get_context("forkserver")
+            ctx.set_forkserver_preload([__name__])
+            self.pool = cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
+                                               initargs=(context,))
         else:
             _init_worker(context)
 
-    def submit(self, pos: int, *args: Any) -> list[tuple[int, str | None]]:
+    def submit(self, key: Any, job: SampleJob) -> list[tuple[Any, str | None]]:
         if self.pool is None:
-            return [(pos, render_sample(*args))]
-        self.inflight.append((pos, self.pool.submit(render_sample, *args)))
+            return [(key, render_sample(job))]
+        self.inflight.append((key, self.pool.submit(render_sample, job)))
         done = []
         while len(self.inflight) >= self.limit:
             done.append(self._pop())
         return done
 
-    def _pop(self) -> tuple[int, str | None]:
-        pos, future = self.inflight.popleft()
-        return pos, future.result()
+    def _pop(self) -> tuple[Any, str | None]:
+        key, future = self.inflight.popleft()
+        return key, future.result()
 
-    def drain(self) -> list[tuple[int, str | None]]:
-        done = [self._pop() for _ in range(len(self.inflight))]
-        if self.pool is not None:
-            self.pool.shutdown()
-        return done
+    def drain(self) -> list[tuple[Any, str | None]]:
+        return [self._pop() for _ in range(len(self.inflight))]
 
-    def abort(self) -> None:
+    def close(self) -> None:
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
 
 
-# --- pass 2 ------------------------------------------------------------------------------------
+# --- one bag, one pass ---------------------------------------------------------------------------
 def _time_field(names: Sequence[str]) -> str | None:
     return next((n for n in TIME_FIELDS if n in names), None)
 
 
-def stream_bag(plan: BagPlan, opts: BuildOptions, context: RenderContext, done: set[str],
-               progress: Any) -> tuple[set[int], Counter[str]]:
-    """Pass 2 over one bag; returns the sample positions written and skips."""
-    skipped: Counter[str] = Counter()
-    written: set[int] = set()
-    todo = [i for i, n in enumerate(plan.names) if n not in done]
-    written.update(i for i, n in enumerate(plan.names) if n in done)
-    progress.update(len(plan.names) - len(todo))
-    scans: dict[int, list[int]] = {}
-    images: dict[int, int] = {}
-    for pos in todo:
-        scans.setdefault(int(plan.scan_index[pos]), []).append(pos)
-        images[int(plan.image_index[pos])] = pos
-    pending: dict[int, dict[str, Any]] = {}
-    counters = {plan.lidar_topic: 0, plan.image_topic: 0}
-    runner = _Runner(context, opts.workers)
-    source = f"{plan.path}: {plan.lidar_topic}"
-    try:
-        with Bag(plan.path) as bag:
-            for conn, _, raw in bag.messages([plan.lidar_topic, plan.image_topic]):
-                i = counters[conn.topic]
-                counters[conn.topic] = i + 1
-                if conn.topic == plan.lidar_topic:
-                    if i not in scans:
-                        continue
-                    msg = bag.deserialize(raw, conn.msgtype, conn.topic)
-                    tfield = _time_field([f.name for f in msg.fields]) if opts.deskew else None
-                    if opts.deskew and tfield is None:
-                        raise DatasetError(f"{source}: --deskew needs a per-point time field "
-                                           f"({', '.join(TIME_FIELDS)}); fields: "
-                                           f"{', '.join(f.name for f in msg.fields)}")
-                    cloud = decode_pointcloud2(msg, [tfield] if tfield else [], source=source)
-                    stamp = int(plan.scan_stamps_ns[i])
-                    times = point_times_ns(cloud[tfield], stamp) if tfield else None
-                    item: Any = ("scan", cloud["xyz"].astype(np.float32), times)
-                    targets = scans.pop(i)
-                else:
-                    if i not in images:
-                        continue
-                    msg = bag.deserialize(raw, conn.msgtype, conn.topic)
-                    if conn.msgtype == COMPRESSED_IMAGE:
-                        data = np.asarray(msg.data, dtype=np.uint8).tobytes()
-                        item = ("image", ("compressed", (str(msg.format), data)))
-                    else:
-                        rgb = decode_raw_image(msg, f"{plan.path}: {plan.image_topic}")
-                        if (rgb.shape[1], rgb.shape[0]) != context.camera.size:
-                            raise DatasetError(f"{plan.path}: {plan.image_topic} image {i} is "
-                                               f"{rgb.shape[1]}x{rgb.shape[0]}, intrinsics are "
-                                               f"{context.camera.width}x{context.camera.height}")
-                        item = ("image", ("raw", resize_rgb(rgb, context.size_wh)))
-                    targets = [images.pop(i)]
-                for pos in targets:
-                    entry = pending.setdefault(pos, {})
-                    entry[item[0]] = item[1:]
-                    if "scan" in entry and "image" in entry:
-                        del pending[pos]
-                        xyz, times = entry["scan"]
-                        if len(xyz) == 0:
-                            _finish(pos, "empty_scan", written, skipped, progress)
-                            continue
-                        for p, reason in runner.submit(pos, plan.names[pos], entry["image"][0], xyz, times,
-                                                       int(plan.image_stamps_ns[plan.image_index[pos]])):
-                            _finish(p, reason, written, skipped, progress)
-                while len(pending) > PENDING_LIMIT:
-                    oldest = min(pending)
-                    del pending[oldest]
-                    _finish(oldest, "partner_not_found_in_stream", written, skipped, progress)
-        for p, reason in runner.drain():
-            _finish(p, reason, written, skipped, progress)
-    except BaseException:
-        runner.abort()
-        raise
-    lost = len(todo) - (len(written) - (len(plan.names) - len(todo))) - sum(skipped.values())
-    if lost:
-        skipped["partner_not_found_in_stream"] += lost
-        progress.update(lost)
-    return written, skipped
+@dataclass
+class _Ready:
+    """A pair with its decoded scan, waiting for the pose track to pass its stamps."""
+
+    pair: Pair
+    points: NDArray[np.float32]
+    times: NDArray[np.int64] | None
+    need_ns: int  # the latest stamp its pose interpolation needs
 
 
-def _finish(pos: int, reason: str | None, written: set[int], skipped: Counter[str], progress: Any) -> None:
-    if reason is None:
-        written.add(pos)
-    else:
-        skipped[reason] += 1
-    progress.update(1)
+class _BagStream:
+    """The single pass over one bag: pairing, pose gating, naming and dispatch."""
+
+    def __init__(self, bag: Bag, opts: BuildOptions, calib: Calibration, camera: CameraModel,
+                 size_wh: tuple[int, int], report: BagReport, track: PoseTrack | GrowingTrack,
+                 pose_source: PoseSource | None, runner: _Runner, written: _Written, done: set[str],
+                 progress: Any) -> None:
+        self.bag, self.opts, self.calib, self.camera, self.size_wh = bag, opts, calib, camera, size_wh
+        self.report, self.track, self.pose_source, self.runner = report, track, pose_source, runner
+        self.written, self.done, self.progress = written, done, progress
+        self.associator = StreamAssociator(opts.sample_on, opts.sync_tolerance_ns)
+        self.waiting: deque[_Ready] = deque()
+        self.T_body_cam = report.T_body_lidar @ invert(calib.T_cam_lidar)
+        self.source = f"{bag.path}: {report.lidar_topic}"
+
+    # pairing ----------------------------------------------------------------------------------
+    def run(self) -> None:
+        topics = [self.report.lidar_topic, self.report.image_topic]
+        if self.pose_source is not None:
+            topics.append(self.pose_source.topic)
+        for conn, _, raw in self.bag.messages(topics):
+            if conn.topic == self.report.lidar_topic:
+                stamp = self.bag.stamp_ns(raw, conn.topic)
+                self.report.scans += 1
+                self.report.seen(stamp)
+                self._gate(self.associator.add_scan(stamp, (raw, conn.msgtype)))
+            elif conn.topic == self.report.image_topic:
+                stamp = self.bag.stamp_ns(raw, conn.topic)
+                self.report.images += 1
+                self.report.seen(stamp)
+                self._gate(self.associator.add_image(stamp, (raw, conn.msgtype)))
+            else:
+                assert self.pose_source is not None and isinstance(self.track, GrowingTrack)
+                for stamp, T in self.pose_source.poses(raw):
+                    self.track.append(stamp, T)
+                self._release(final=False)
+        self._gate(self.associator.finish())
+        self._release(final=True)
+        if isinstance(self.track, GrowingTrack) and len(self.track) == 0 and self.pose_source is not None:
+            raise self.pose_source.nothing_found()
+        self.report.skipped.update(self.associator.skipped)
+
+    def _gate(self, pairs: list[Pair]) -> None:
+        for pair in pairs:
+            raw, msgtype = pair.scan
+            msg = self.bag.deserialize(raw, msgtype, self.report.lidar_topic)
+            tfield = _time_field([f.name for f in msg.fields]) if self.opts.deskew else None
+            if self.opts.deskew and tfield is None:
+                raise DatasetError(f"{self.source}: --deskew needs a per-point time field ({', '.join(TIME_FIELDS)});"
+                                   f" fields: {', '.join(f.name for f in msg.fields)}")
+            cloud = decode_pointcloud2(msg, [tfield] if tfield else [], source=self.source)
+            if len(cloud["xyz"]) == 0:
+                self._skip("empty_scan")
+                continue
+            times = point_times_ns(cloud[tfield], pair.scan_stamp_ns) if tfield else None
+            need = pair.image_stamp_ns if times is None else max(pair.image_stamp_ns, int(times.max()))
+            self.waiting.append(_Ready(pair, cloud["xyz"].astype(np.float32), times, need))
+        self._release(final=False)
+
+    # poses and dispatch -------------------------------------------------------------------------
+    def _release(self, final: bool) -> None:
+        latest = self.track.latest_ns if isinstance(self.track, GrowingTrack) else None
+        while self.waiting:
+            head = self.waiting[0]
+            complete = not isinstance(self.track, GrowingTrack) or final
+            if not complete and len(self.waiting) <= MAX_PENDING and (latest is None or latest < head.need_ns):
+                return
+            self.waiting.popleft()
+            self._emit(head)
+        if isinstance(self.track, GrowingTrack) and self.written.stamps_ns:
+            self.track.prune_before(self.written.stamps_ns[-1] - POSE_KEEP_NS)
+
+    def _skip(self, reason: str) -> None:
+        self.report.skipped[reason] += 1
+        self.progress.update(1)
+
+    def _emit(self, ready: _Ready) -> None:
+        pair, opts = ready.pair, self.opts
+        lo = pair.image_stamp_ns if ready.times is None else min(pair.image_stamp_ns, int(ready.times.min()))
+        window = self.track.window(lo, ready.need_ns)
+        if window is None:
+            self._skip("no_pose_within_tolerance")
+            return
+        T_world_body, ok = window.interpolate([pair.image_stamp_ns], opts.pose_tolerance_ns, opts.max_pose_gap_ns)
+        if not ok[0]:
+            self._skip("no_pose_within_tolerance")
+            return
+        name = self.written.reserve(pair.image_stamp_ns, T_world_body[0] @ self.T_body_cam)
+        self.report.frames += 1
+        if name in self.done:
+            self.progress.update(1)
+            return
+        raw, msgtype = pair.image
+        if msgtype == COMPRESSED_IMAGE:
+            msg = self.bag.deserialize(raw, msgtype, self.report.image_topic)
+            image: tuple[str, Any] = ("compressed", (str(msg.format), np.asarray(msg.data, np.uint8).tobytes()))
+        else:
+            rgb = decode_raw_image(self.bag.deserialize(raw, msgtype, self.report.image_topic),
+                                   f"{self.bag.path}: {self.report.image_topic}")
+            if (rgb.shape[1], rgb.shape[0]) != self.camera.size:
+                raise DatasetError(f"{self.bag.path}: {self.report.image_topic} image at {pair.image_stamp_ns} ns is "
+                                   f"{rgb.shape[1]}x{rgb.shape[0]}, intrinsics are "
+                                   f"{self.camera.width}x{self.camera.height}")
+            image = ("raw", resize_rgb(rgb, self.size_wh))
+        job = SampleJob(name, image, ready.points, pair.image_stamp_ns, ready.times,
+                        window if ready.times is not None else None,
+                        self.report.T_body_lidar if ready.times is not None else None)
+        _settle(self.runner.submit((name, self.report), job), self.written, self.progress)
 
 
 # --- the split ---------------------------------------------------------------------------------
@@ -460,6 +497,42 @@ def _options_record(opts: BuildOptions) -> dict[str, Any]:
     return data
 
 
+def _open_stream(bag: Bag, opts: BuildOptions, calib: Calibration, camera_file: CameraModel | None,
+                 tum_track: PoseTrack | None) -> tuple[BagReport, CameraModel, PoseTrack | GrowingTrack,
+                                                      PoseSource | None]:
+    """The first look at a bag: topics, frames, intrinsics, image size, /tf_static and the pose source."""
+    path = bag.path
+    lidar = bag.resolve_topic(opts.lidar_topic, (POINTCLOUD2,), "lidar")
+    image = bag.resolve_topic(opts.image_topic, IMAGE_TYPES, "image")
+    camera, camera_source, info = _camera(bag, opts, calib, camera_file)
+    scan_msg, image_msg = _first(bag, lidar), _first(bag, image)
+    lidar_frame = str(scan_msg.header.frame_id).lstrip("/")
+    image_frame = str(image_msg.header.frame_id).lstrip("/")
+    image_type = bag.topics[image]
+    size = _image_size(image_msg, image_type, f"{path}: {image}")
+    if size != camera.size:
+        raise DatasetError(f"{path}: {image} images are {size[0]}x{size[1]} but the intrinsics from the "
+                           f"{camera_source} are {camera.width}x{camera.height}")
+    source: PoseSource | None = None
+    track: PoseTrack | GrowingTrack
+    if tum_track is not None:
+        track, world, body = tum_track, "world", (opts.pose_frame or lidar_frame).lstrip("/")
+    else:
+        if opts.pose_topic is None:
+            raise DatasetError(f"{path}: no pose source: give --pose-topic or --poses FILE.tum")
+        source = PoseSource(bag, opts.pose_topic, opts.pose_parent, opts.pose_child)
+        for _, _, raw in bag.messages([source.topic]):
+            if source.poses(raw):
+                break
+        world, body = source.parent or "world", source.child or (opts.pose_frame or lidar_frame).lstrip("/")
+        track = GrowingTrack(world, body)
+    static = read_static_transforms(bag)
+    T_body_lidar, how = _body_to_lidar(body, lidar_frame, image_frame, calib, static, str(path))
+    report = BagReport(path, lidar, image, image_type, info, lidar_frame, body, world, T_body_lidar, how,
+                       camera_source)
+    return report, camera, track, source
+
+
 def build_split(bags: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str], opts: BuildOptions,
                 calib: Calibration, *, calibration_source: str = "", camera_file: CameraModel | None = None,
                 tum_track: PoseTrack | None = None, overwrite: bool = False, resume: bool = False,
@@ -475,20 +548,11 @@ def build_split(bags: Sequence[str | os.PathLike[str]], out: str | os.PathLike[s
         raise OutputExistsError(f"{final}: split {opts.split!r} exists (pass --overwrite to rebuild it)")
     validate_transform(calib.T_cam_lidar, "T_cam_lidar")
     existing = read_dataset_yaml(root) if (root / "dataset.yaml").is_file() else {}
-    plans: list[BagPlan] = []
-    for path in bags:
-        plans.append(plan_bag(Path(path), opts, calib, camera_file, tum_track))
-    camera = plans[0].camera
-    assert camera is not None
-    for plan in plans[1:]:
-        if plan.camera is None or plan.camera.size != camera.size or not np.allclose(plan.camera.K, camera.K):
-            raise DatasetError(f"{plan.path}: intrinsics differ from {plans[0].path} (one split, one camera)")
+    # intrinsics and stored size come from the first bag; the others must agree
+    with Bag(bags[0]) as bag:
+        camera = _camera(bag, opts, calib, camera_file)[0]
     size_wh = opts.size_wh or camera.size
     _check_compatible(existing, calib, camera, size_wh, root, opts.split)
-    count = 0
-    for plan in plans:
-        plan.names = [f"{count + k:06d}.png" for k in range(len(plan.scan_index))]
-        count += len(plan.names)
 
     partial = root / f".{opts.split}.partial"
     record = {"options": _options_record(opts), "bags": [str(Path(b).resolve()) for b in bags],
@@ -509,37 +573,42 @@ def build_split(bags: Sequence[str | os.PathLike[str]], out: str | os.PathLike[s
     write_text_atomic(partial / "build.yaml", yaml.safe_dump(record, sort_keys=False))
     done = _finished_names(partial, opts.densify)
 
+    context = RenderContext(partial, camera, calib.T_cam_lidar, size_wh, opts.range_mode, opts.densify,
+                            opts.png_compression, opts.pose_tolerance_ns, opts.max_pose_gap_ns)
+    written = _Written()
+    reports: list[BagReport] = []
+    runner = _Runner(context, opts.workers)
+    try:
+        with tqdm(unit="frame", desc=f"build {opts.split}", disable=not progress) as bar:
+            for path in bags:
+                with Bag(path) as bag:
+                    report, bag_camera, track, pose_source = _open_stream(bag, opts, calib, camera_file, tum_track)
+                    if bag_camera.size != camera.size or not np.allclose(bag_camera.K, camera.K):
+                        raise DatasetError(f"{bag.path}: intrinsics differ from {bags[0]} (one split, one camera)")
+                    primary = report.lidar_topic if opts.sample_on == "lidar" else report.image_topic
+                    bar.total = (bar.total or 0) + bag.message_count(primary)
+                    bar.refresh()
+                    _BagStream(bag, opts, calib, camera, size_wh, report, track, pose_source, runner, written,
+                               done, bar).run()
+                reports.append(report)
+            _settle(runner.drain(), written, bar)
+    finally:
+        runner.close()
     skipped: Counter[str] = Counter()
-    keep_stamps: list[NDArray[np.int64]] = []
-    keep_poses: list[NDArray[np.float64]] = []
-    keep_names: list[str] = []
-    with tqdm(total=count, unit="frame", desc=f"build {opts.split}", disable=not progress) as bar:
-        for plan in plans:
-            context = RenderContext(partial, camera, calib.T_cam_lidar, size_wh, opts.range_mode, opts.densify,
-                                    opts.png_compression, plan.track if opts.deskew else None,
-                                    plan.T_body_lidar if opts.deskew else None, opts.pose_tolerance_ns,
-                                    opts.max_pose_gap_ns)
-            written, bag_skips = stream_bag(plan, opts, context, done, bar)
-            skipped.update(plan.skipped)
-            skipped.update(bag_skips)
-            plan.skipped.update(bag_skips)
-            order = sorted(written)
-            keep_names.extend(plan.names[i] for i in order)
-            keep_stamps.append(plan.image_stamps_ns[plan.image_index[order]])
-            keep_poses.append(plan.T_world_cam[order])
-    stamps = np.concatenate(keep_stamps) if keep_stamps else np.zeros(0, np.int64)
-    poses = np.concatenate(keep_poses) if keep_poses else np.zeros((0, 4, 4))
-    if len(keep_names) == 0:
+    for report in reports:
+        skipped.update(report.skipped)
+    if not written.names:
         raise DatasetError(f"split {opts.split!r}: no sample was written (skipped: {dict(skipped) or 'none'})")
-    write_tum(partial / "poses.tum", stamps, poses,
+    poses = np.stack(written.T_world_cam)
+    write_tum(partial / "poses.tum", np.asarray(written.stamps_ns, dtype=np.int64), poses,
               comment=f"fusionloc {opts.split}: camera optical frame in the world at image header stamps")
     (partial / "build.yaml").unlink()
     _promote(partial, final)
-    write_manifest(root, opts.split, [rgb_relpath(opts.split, n) for n in keep_names], poses)
+    write_manifest(root, opts.split, [rgb_relpath(opts.split, n) for n in written.names], poses)
     span = extent_m(poses)
-    _update_dataset_yaml(root, existing, opts, calib, calibration_source, camera, plans, size_wh,
-                         len(keep_names), dict(skipped), span)
-    return SplitResult(final, len(keep_names), dict(skipped), span)
+    _update_dataset_yaml(root, existing, opts, calib, calibration_source, camera, reports, size_wh,
+                         len(written.names), dict(skipped), span)
+    return SplitResult(final, len(written.names), dict(skipped), span)
 
 
 def _finished_names(partial: Path, densify: bool) -> set[str]:
@@ -550,7 +619,7 @@ def _finished_names(partial: Path, densify: bool) -> set[str]:
 
 
 def _update_dataset_yaml(root: Path, existing: dict[str, Any], opts: BuildOptions, calib: Calibration,
-                         calibration_source: str, camera: CameraModel, plans: list[BagPlan],
+                         calibration_source: str, camera: CameraModel, plans: list[BagReport],
                          size_wh: tuple[int, int], frames: int, skipped: dict[str, int],
                          span: tuple[float, float]) -> None:
     stored = camera.scaled(*size_wh)
@@ -562,7 +631,8 @@ def _update_dataset_yaml(root: Path, existing: dict[str, Any], opts: BuildOption
                    "stored_intrinsics": _camera_dict(stored)},
         "stored_size": list(size_wh),
         "rgb": {"folder": "<split>/rgb", "format": "8-bit RGB PNG of the raw (distorted) image",
-                "resize": "cv2.resize, INTER_AREA when shrinking, INTER_LINEAR when enlarging"},
+                "resize": "fusionloc.dataset.images.resize_rgb: INTER_AREA by the largest integer factor, "
+                          "then INTER_LINEAR to the stored size"},
         "range": {"folder": "<split>/range", "format": "uint16 PNG", "unit": "mm", "empty": 0,
                   "mode": opts.range_mode, "max_m": MAX_RANGE_MM / 1000.0,
                   "projection": "full-resolution camera model with distortion and z-buffer, then the nearest "

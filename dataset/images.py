@@ -77,14 +77,24 @@ def decode_image(msg: Any, source: str = "") -> NDArray[np.uint8]:
 
 
 def resize_rgb(image_rgb: NDArray[np.uint8], size_wh: tuple[int, int]) -> NDArray[np.uint8]:
-    """The dataset's RGB resize to ``size_wh`` = (W, H): area averaging down, bilinear up."""
+    """The dataset's RGB resize to ``size_wh`` = (W, H).
+
+    Shrinking: area averaging by the largest integer factor that keeps the image at least the
+    target size, then bilinear to the target (a scale below 2, so bilinear does not alias);
+    enlarging: bilinear.
+    """
     if image_rgb.ndim != 3 or image_rgb.shape[2] != 3:
         raise InputError(f"image_rgb: expected (H,W,3), got {image_rgb.shape}")
     h, w = image_rgb.shape[:2]
-    if (w, h) == tuple(size_wh):
+    w_out, h_out = int(size_wh[0]), int(size_wh[1])
+    if (w, h) == (w_out, h_out):
         return image_rgb
-    shrink = size_wh[0] <= w and size_wh[1] <= h
-    return cv2.resize(image_rgb, tuple(size_wh), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    factor = min(w // w_out, h // h_out)
+    if factor >= 2:
+        image_rgb = cv2.resize(image_rgb, (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+        if image_rgb.shape[:2] == (h_out, w_out):
+            return image_rgb
+    return cv2.resize(image_rgb, (w_out, h_out), interpolation=cv2.INTER_LINEAR)
 
 
 def camera_from_info(msg: Any, source: str = "") -> CameraModel:

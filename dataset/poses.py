@@ -9,6 +9,7 @@ out, or inside a gap longer than ``max_gap_ns``, is invalid (never extrapolated 
 from __future__ import annotations
 
 import logging
+import struct
 from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -112,6 +113,76 @@ class PoseTrack:
         return out, valid
 
 
+    def window(self, lo_ns: int, hi_ns: int) -> PoseTrack:
+        """The poses needed to interpolate anywhere in [lo_ns, hi_ns]: the bracketing ones plus one
+        more on each side (for the end segments), as a track of its own."""
+        return _window_of(self.stamps_ns, self.T_parent_child, lo_ns, hi_ns, self.parent, self.child)
+
+
+class GrowingTrack:
+    """A pose track that grows as pose messages stream in; old poses can be pruned.
+
+    Poses arriving out of stamp order are inserted in place; a repeated stamp keeps the first pose.
+    """
+
+    def __init__(self, parent: str = "", child: str = "") -> None:
+        self.parent, self.child = parent, child
+        self._stamps = np.zeros(0, dtype=np.int64)
+        self._T = np.zeros((0, 4, 4))
+        self._new_stamps: list[int] = []
+        self._new_T: list[Array] = []
+
+    def append(self, stamp_ns: int, T_parent_child: Array) -> None:
+        self._new_stamps.append(int(stamp_ns))
+        self._new_T.append(T_parent_child)
+
+    def _flush(self) -> None:
+        if not self._new_stamps:
+            return
+        stamps = np.concatenate([self._stamps, np.asarray(self._new_stamps, dtype=np.int64)])
+        T = np.concatenate([self._T, np.stack(self._new_T)])
+        self._new_stamps, self._new_T = [], []
+        if np.any(np.diff(stamps) <= 0):
+            order = np.argsort(stamps, kind="stable")
+            stamps, T = stamps[order], T[order]
+            first = np.ones(len(stamps), dtype=bool)
+            first[1:] = stamps[1:] != stamps[:-1]
+            stamps, T = stamps[first], T[first]
+        self._stamps, self._T = stamps, T
+
+    @property
+    def latest_ns(self) -> int | None:
+        latest = max(self._new_stamps) if self._new_stamps else None
+        if len(self._stamps):
+            latest = int(self._stamps[-1]) if latest is None else max(latest, int(self._stamps[-1]))
+        return latest
+
+    def __len__(self) -> int:
+        self._flush()
+        return len(self._stamps)
+
+    def window(self, lo_ns: int, hi_ns: int) -> PoseTrack | None:
+        """As :meth:`PoseTrack.window`; None while there is no pose."""
+        self._flush()
+        if not len(self._stamps):
+            return None
+        return _window_of(self._stamps, self._T, lo_ns, hi_ns, self.parent, self.child)
+
+    def prune_before(self, stamp_ns: int) -> None:
+        """Forget poses no query at or after ``stamp_ns`` needs."""
+        self._flush()
+        keep = max(int(np.searchsorted(self._stamps, stamp_ns, side="right")) - 2, 0)
+        if keep:
+            self._stamps, self._T = self._stamps[keep:], self._T[keep:]
+
+
+def _window_of(stamps: NDArray[np.int64], T: Array, lo_ns: int, hi_ns: int, parent: str, child: str) -> PoseTrack:
+    first = max(int(np.searchsorted(stamps, lo_ns, side="right")) - 2, 0)
+    last = min(int(np.searchsorted(stamps, hi_ns, side="left")) + 2, len(stamps))
+    first = min(first, max(last - 2, 0))
+    return PoseTrack(stamps[first:last], T[first:last], parent, child)
+
+
 def _stamp_ns(stamp: Any) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
@@ -134,62 +205,108 @@ def _unit(q: Any) -> Array:
     return v / n
 
 
-def pose_from_msg(msg: Any, msgtype: str) -> tuple[int, str, str, Array]:
-    """``(stamp_ns, parent, child, T_parent_child)`` of an Odometry, PoseStamped,
-    PoseWithCovarianceStamped or TransformStamped message (child is "" where the type has none)."""
-    stamp, parent = _stamp_ns(msg.header.stamp), str(msg.header.frame_id)
-    if msgtype == ODOMETRY:
-        return stamp, parent, str(msg.child_frame_id), _pose_matrix(msg.pose.pose)
-    if msgtype == POSE_STAMPED:
-        return stamp, parent, "", _pose_matrix(msg.pose)
-    if msgtype == POSE_COV_STAMPED:
-        return stamp, parent, "", _pose_matrix(msg.pose.pose)
-    if msgtype == TRANSFORM_STAMPED:
-        return stamp, parent, str(msg.child_frame_id), _transform_matrix(msg.transform)
-    raise BagError(f"message type {msgtype} is not a pose (expected one of {', '.join(POSE_TYPES)})")
+_HAS_CHILD = {ODOMETRY: True, TRANSFORM_STAMPED: True, POSE_STAMPED: False, POSE_COV_STAMPED: False}
+
+
+def pose_from_raw(raw: bytes | memoryview, msgtype: str, is_ros2: bool) -> tuple[int, str, str, Array]:
+    """``(stamp_ns, parent, child, tq)`` parsed from a serialised Odometry, PoseStamped,
+    PoseWithCovarianceStamped or TransformStamped; ``tq`` (7,) is position then unit quaternion
+    xyzw (child is "" where the type has none).
+
+    All four start with a Header, then (Odometry, TransformStamped) the child frame string, then the
+    pose as 3 + 4 float64 (position or translation, quaternion xyzw), which is all that is read:
+    deserialising whole messages costs far more. ROS1 is packed little-endian (Header = seq, sec,
+    nsec, frame_id); CDR follows a 4-byte encapsulation header, with strings NUL-terminated and
+    values aligned to their size from the end of that header.
+    """
+    if msgtype not in _HAS_CHILD:
+        raise BagError(f"message type {msgtype} is not a pose (expected one of {', '.join(POSE_TYPES)})")
+    try:
+        if is_ros2:
+            body, order = memoryview(raw)[4:], "<" if raw[1] == 1 else ">"
+            sec, nsec = struct.unpack_from(order + "iI", body, 0)
+            offset = 8
+        else:
+            body, order = memoryview(raw), "<"
+            sec, nsec = struct.unpack_from("<II", body, 4)
+            offset = 12
+        names = []
+        for _ in range(2 if _HAS_CHILD[msgtype] else 1):
+            if is_ros2:
+                offset += -offset % 4
+            (length,) = struct.unpack_from(order + "I", body, offset)
+            text = bytes(body[offset + 4:offset + 4 + length])
+            names.append((text.rstrip(b"\0") if is_ros2 else text).decode("utf-8", "replace"))
+            offset += 4 + length
+        if is_ros2:
+            offset += -offset % 8
+        values = np.frombuffer(body, dtype=order + "f8", count=7, offset=offset)
+    except (struct.error, ValueError, IndexError) as err:
+        raise BagError(f"a {msgtype} message of {len(raw)} bytes is truncated ({err})") from err
+    q = values[3:]
+    norm = float(np.linalg.norm(q))
+    if not np.isfinite(values).all() or norm < 1e-9:
+        raise BagError(f"a {msgtype} message holds a non-finite pose or a zero quaternion: {values.tolist()}")
+    tq = np.concatenate([values[:3], q / norm])
+    return int(sec) * 1_000_000_000 + int(nsec), names[0], names[1] if len(names) > 1 else "", tq
 
 
 def _strip(frame: str) -> str:
     return frame.lstrip("/")
 
 
-def read_pose_track(bag: Bag, topic: str, parent: str | None = None, child: str | None = None) -> PoseTrack:
-    """The pose track of ``topic`` in ``bag``; a ``/tf``-type topic needs ``parent`` and ``child``.
+class PoseSource:
+    """Poses of one bag topic, extracted from raw messages; a tf topic gives one parent -> child edge
+    (stored either way round: child -> parent is inverted)."""
 
-    For tf, the edge may be stored either way round (child->parent is inverted).
-    """
-    msgtype = bag.topics[bag.resolve_topic(topic, POSE_TYPES, "pose")]
+    def __init__(self, bag: Bag, topic: str, parent: str | None = None, child: str | None = None) -> None:
+        self.bag, self.topic = bag, bag.resolve_topic(topic, POSE_TYPES, "pose")
+        self.msgtype = bag.topics[self.topic]
+        self.source = f"{bag.path}: {self.topic}"
+        if self.msgtype == TF_MESSAGE and (not parent or not child):
+            raise BagError(f"{self.source} is a tf topic: give the parent and child frames (--parent/--child)")
+        self.parent, self.child = _strip(parent or ""), _strip(child or "")
+        self._edges: set[tuple[str, str]] = set()
+
+    def poses(self, raw: bytes) -> list[tuple[int, Array]]:
+        """``(stamp_ns, T_parent_child)`` in one raw message (several or none for tf)."""
+        if self.msgtype != TF_MESSAGE:
+            try:
+                stamp, p, c, tq = pose_from_raw(raw, self.msgtype, self.bag.is_ros2)
+            except BagError as err:
+                raise BagError(f"{self.source}: {err}") from err
+            self.parent, self.child = _strip(p), _strip(c) or self.child
+            return [(stamp, poses_from_tq(tq[None, :3], tq[None, 3:])[0])]
+        out = []
+        for tf in self.bag.deserialize(raw, self.msgtype, self.topic).transforms:
+            edge = (_strip(tf.header.frame_id), _strip(tf.child_frame_id))
+            self._edges.add(edge)
+            if edge == (self.parent, self.child):
+                out.append((_stamp_ns(tf.header.stamp), _transform_matrix(tf.transform)))
+            elif edge == (self.child, self.parent):
+                out.append((_stamp_ns(tf.header.stamp), invert(_transform_matrix(tf.transform))))
+        return out
+
+    def nothing_found(self) -> BagError:
+        """The error for a topic that gave no pose."""
+        if self.msgtype == TF_MESSAGE:
+            listed = ", ".join(f"{a}->{b}" for a, b in sorted(self._edges)) or "none"
+            return BagError(f"{self.source}: no transform {self.parent}->{self.child} (transforms present: {listed})")
+        return BagError(f"{self.source}: topic has no messages")
+
+
+def read_pose_track(bag: Bag, topic: str, parent: str | None = None, child: str | None = None) -> PoseTrack:
+    """The whole pose track of ``topic`` in ``bag``; a tf topic needs ``parent`` and ``child``."""
+    source = PoseSource(bag, topic, parent, child)
     stamps: list[int] = []
     poses: list[Array] = []
-    frames = ("", "")
-    source = f"{bag.path}: {topic}"
-    if msgtype == TF_MESSAGE:
-        if not parent or not child:
-            raise BagError(f"{source} is a tf topic: give the parent and child frames (--parent/--child)")
-        want, edges = (_strip(parent), _strip(child)), set()
-        for _, _, msg in bag.read([topic]):
-            for tf in msg.transforms:
-                edge = (_strip(tf.header.frame_id), _strip(tf.child_frame_id))
-                edges.add(edge)
-                if edge == want:
-                    stamps.append(_stamp_ns(tf.header.stamp))
-                    poses.append(_transform_matrix(tf.transform))
-                elif edge == want[::-1]:
-                    stamps.append(_stamp_ns(tf.header.stamp))
-                    poses.append(invert(_transform_matrix(tf.transform)))
-        if not stamps:
-            listed = ", ".join(f"{a}->{b}" for a, b in sorted(edges)) or "none"
-            raise BagError(f"{source}: no transform {want[0]}->{want[1]} (transforms present: {listed})")
-        frames = want
-    else:
-        for _, _, msg in bag.read([topic]):
-            stamp, p, c, T = pose_from_msg(msg, msgtype)
+    for _, _, raw in bag.messages([source.topic]):
+        for stamp, T in source.poses(raw):
             stamps.append(stamp)
             poses.append(T)
-            frames = (_strip(p), _strip(c or (child or "")))
-        if not stamps:
-            raise BagError(f"{source}: topic has no messages")
-    return PoseTrack.from_unsorted(stamps, np.stack(poses), frames[0], frames[1], source)
+    if not stamps:
+        raise source.nothing_found()
+    return PoseTrack.from_unsorted(stamps, np.stack(poses), source.parent, source.child, source.source)
 
 
 class StaticTransforms:

@@ -1,47 +1,82 @@
 """The range channel: a LiDAR scan rendered into the camera as uint16 millimetres (0 = no return).
 
-The scan is projected at the camera's full resolution with its distortion and z-buffered
-(:func:`fusionloc.calib.projection.lidar_range_image`); then each non-empty full-resolution pixel
-(col, row) maps to the stored pixel ``floor((col + 0.5) * W_out / W)`` (same for rows) and the
-nearest return per stored pixel is kept: empty pixels are never averaged in. Pure numpy; no I/O.
-``densify_mm`` is the optional documented fill.
+Each point is projected with the camera model at full resolution (distortion included, pixel
+``(col, row) = floor(uv + 0.5)`` as in :mod:`fusionloc.calib.projection`); that full-resolution
+pixel maps to the stored pixel ``floor((col + 0.5) * W_out / W)`` (same for rows) and a z-buffer
+keeps the nearest return per stored pixel. This equals a full-resolution z-buffer followed by a
+min over each stored pixel's non-empty source pixels: empty pixels are never averaged in. One
+compiled pass per scan (transform, cull, project, map, z-buffer). ``densify_mm`` is the optional
+documented fill. No I/O.
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from fusionloc.calib.camera import CameraModel
-from fusionloc.calib.projection import RangeMode, lidar_range_image, zbuffer
+from fusionloc.calib.kernels import distort_point
+from fusionloc.calib.projection import DEFAULT_MIN_DEPTH_M, RangeMode
 from fusionloc.calib.transforms import check_shape
+from fusionloc.errors import InputError
 
 MAX_RANGE_MM = 65535  # uint16; farther returns are left out (0)
 DENSIFY_KERNEL_PX = 5
 
 
-def downsample_nearest_mm(range_m: NDArray[np.floating], size_wh: tuple[int, int]) -> NDArray[np.uint16]:
-    """Range image (H,W) metres (0 = empty) -> (H_out,W_out) uint16 mm keeping the nearest return."""
-    image = check_shape(range_m, (None, None), "range_m")
-    h, w = image.shape
-    w_out, h_out = int(size_wh[0]), int(size_wh[1])
-    row, col = np.nonzero(image)
-    range_mm = np.rint(image[row, col] * 1000.0)
-    keep = (range_mm >= 1) & (range_mm <= MAX_RANGE_MM)
-    # pixel centre (col + 0.5) scaled to the stored width, floored (integer arithmetic)
-    col_out = ((2 * col + 1) * w_out) // (2 * w)
-    row_out = ((2 * row + 1) * h_out) // (2 * h)
-    index = np.where(keep, row_out * w_out + col_out, -1)
-    out, _ = zbuffer(index, range_mm, (h_out, w_out))
-    return out.astype(np.uint16)
+@njit(cache=True)
+def _range_kernel(points: np.ndarray, T: np.ndarray, K: np.ndarray, model: int, d: np.ndarray, distorted: bool,
+                  width: int, height: int, min_depth: float, euclidean: bool, out: np.ndarray) -> None:
+    """Fill ``out`` (H_out,W_out) uint16 (zeros on entry) with the nearest range per stored pixel, in mm."""
+    h_out, w_out = out.shape
+    for i in range(points.shape[0]):
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        z = T[2, 0] * px + T[2, 1] * py + T[2, 2] * pz + T[2, 3]
+        if not z > min_depth:
+            continue
+        x = T[0, 0] * px + T[0, 1] * py + T[0, 2] * pz + T[0, 3]
+        y = T[1, 0] * px + T[1, 1] * py + T[1, 2] * pz + T[1, 3]
+        xn, yn = x / z, y / z
+        if distorted:
+            xn, yn = distort_point(xn, yn, model, d)
+        u = K[0, 0] * xn + K[0, 1] * yn + K[0, 2] + 0.5
+        v = K[1, 1] * yn + K[1, 2] + 0.5
+        if not (u >= 0.0 and v >= 0.0 and u < width and v < height):
+            continue
+        col, row = int(u), int(v)
+        # pixel centre (col + 0.5) scaled to the stored width, floored
+        col_out = ((2 * col + 1) * w_out) // (2 * width)
+        row_out = ((2 * row + 1) * h_out) // (2 * height)
+        rng = np.sqrt(x * x + y * y + z * z) if euclidean else z
+        mm = np.rint(rng * 1000.0)
+        if mm < 1.0 or mm > 65535.0:
+            continue
+        current = out[row_out, col_out]
+        if current == 0 or mm < current:
+            out[row_out, col_out] = np.uint16(mm)
 
 
 def range_channel_mm(points_lidar: ArrayLike, T_cam_lidar: ArrayLike, camera: CameraModel,
-                     size_wh: tuple[int, int], mode: RangeMode = "euclidean") -> NDArray[np.uint16]:
+                     size_wh: tuple[int, int], mode: RangeMode = "euclidean",
+                     min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> NDArray[np.uint16]:
     """Range image (H,W) uint16 in mm at ``size_wh`` = (W, H) of LiDAR points (N,3) seen by ``camera``."""
-    full_m = lidar_range_image(points_lidar, T_cam_lidar, camera, mode=mode)
-    return downsample_nearest_mm(full_m, size_wh)
+    P = np.asarray(points_lidar)
+    if P.ndim != 2 or P.shape[1] != 3:
+        raise InputError(f"points_lidar: expected shape (N,3), got {P.shape}")
+    if P.dtype not in (np.float32, np.float64):
+        P = P.astype(np.float64)
+    if mode not in ("euclidean", "z"):
+        raise InputError(f"range mode: expected 'euclidean' or 'z', got {mode!r}")
+    T = check_shape(T_cam_lidar, (4, 4), "T_cam_lidar")
+    w_out, h_out = int(size_wh[0]), int(size_wh[1])
+    if w_out <= 0 or h_out <= 0:
+        raise InputError(f"size_wh: expected positive width and height, got {size_wh}")
+    out = np.zeros((h_out, w_out), dtype=np.uint16)
+    _range_kernel(np.ascontiguousarray(P), T, camera.K, camera.model_code, camera.distortion, camera.has_distortion,
+                  camera.width, camera.height, float(min_depth_m), mode == "euclidean", out)
+    return out
 
 
 def densify_mm(range_mm: NDArray[np.uint16], kernel_px: int = DENSIFY_KERNEL_PX) -> NDArray[np.uint16]:

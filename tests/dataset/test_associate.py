@@ -1,52 +1,77 @@
-"""Scan-image association by header stamp."""
+"""Streaming scan-image association by header stamp, against brute force."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from fusionloc.dataset.associate import associate, scan_period_ns
+from fusionloc.dataset.associate import StreamAssociator
 from fusionloc.errors import InputError
 
 MS = 1_000_000
 
 
+def _stream(scans, images, **kwargs):
+    """Feed stamps in time order (a scan before an image at the same stamp); return pairs and skips."""
+    assoc = StreamAssociator(**kwargs)
+    events = sorted([(int(s), 0, k) for k, s in enumerate(scans)] + [(int(s), 1, k) for k, s in enumerate(images)])
+    pairs = []
+    for stamp, kind, k in events:
+        pairs += assoc.add_scan(stamp, ("scan", k)) if kind == 0 else assoc.add_image(stamp, ("image", k))
+    pairs += assoc.finish()
+    return pairs, dict(assoc.skipped), assoc
+
+
 def test_one_sample_per_scan_nearest_image():
-    scans = np.arange(10) * 100 * MS
-    images = np.arange(30) * 33 * MS + 5 * MS
-    pairs = associate(scans, images, 50 * MS)
-    assert len(pairs) == 10
-    dt = np.abs(images[pairs.image_index] - scans[pairs.scan_index])
-    brute = np.abs(images[None, :] - scans[:, None]).min(axis=1)
-    np.testing.assert_array_equal(dt, brute[pairs.scan_index])
-    assert pairs.skipped == {}
+    rng = np.random.default_rng(0)
+    scans = np.arange(40) * 100 * MS + rng.integers(-2 * MS, 2 * MS, 40)
+    images = np.arange(120) * 33 * MS + 5 * MS
+    pairs, skipped, assoc = _stream(scans, images)
+    assert assoc.tolerance_ns == int(np.median(np.diff(scans[:5]))) // 2
+    assert len(pairs) == 40 and skipped == {}
+    for p in pairs:
+        k = p.scan[1]
+        assert p.scan_stamp_ns == scans[k] and p.image_stamp_ns == images[p.image[1]]
+        assert abs(p.image_stamp_ns - scans[k]) == np.abs(images - scans[k]).min()  # brute-force nearest
+    assert len({p.image[1] for p in pairs}) == 40
 
 
-def test_tolerance_and_shared_images_are_counted():
-    scans = np.array([0, 100, 200, 300, 310]) * MS
-    images = np.array([2, 205, 306]) * MS
-    pairs = associate(scans, images, 20 * MS)
-    np.testing.assert_array_equal(pairs.scan_index, [0, 2, 4])
-    np.testing.assert_array_equal(pairs.image_index, [0, 1, 2])
-    assert pairs.skipped == {"no_image_within_tolerance": 1, "image_taken_by_nearer_scan": 1}
+def test_tolerance_and_images_used_once():
+    scans = np.array([0, 100, 200, 300, 310, 400]) * MS
+    images = np.array([2, 205, 306, 391]) * MS
+    pairs, skipped, _ = _stream(scans, images, tolerance_ns=20 * MS)
+    got = [(p.scan[1], p.image[1]) for p in pairs]
+    # scan 4 (310) is nearer to image 2 (306) than scan 3 is, but scan 3 decides first and takes it
+    assert got == [(0, 0), (2, 1), (3, 2), (5, 3)]
+    assert skipped == {"no_image_within_tolerance": 2}
 
 
-def test_sample_on_camera_and_unsorted_input():
-    scans = np.array([300, 0, 100, 200]) * MS
-    images = np.array([90, 10, 500, 210]) * MS
-    pairs = associate(scans, images, 30 * MS, sample_on="camera")
-    np.testing.assert_array_equal(pairs.image_index, [1, 0, 3])  # sorted by image stamp
-    np.testing.assert_array_equal(pairs.scan_index, [1, 2, 3])
-    assert pairs.skipped == {"no_scan_within_tolerance": 1}
+def test_sample_on_camera_reuses_scans():
+    scans = np.array([0, 100, 200, 300]) * MS
+    images = np.array([10, 40, 90, 160, 210, 500]) * MS
+    pairs, skipped, _ = _stream(scans, images, sample_on="camera", tolerance_ns=30 * MS)
+    assert [(p.image[1], p.scan[1]) for p in pairs] == [(0, 0), (2, 1), (4, 2)]
+    assert skipped == {"no_scan_within_tolerance": 3}
 
 
-def test_empty_and_bad_input():
-    pairs = associate(np.array([0, 100]), np.zeros(0), 10)
-    assert len(pairs) == 0 and pairs.skipped == {"no_image_within_tolerance": 2}
+def test_buffers_stay_bounded():
+    assoc = StreamAssociator(tolerance_ns=50 * MS)
+    for k in range(2000):
+        assoc.add_scan(k * 100 * MS, k)
+        for j in range(3):
+            assoc.add_image(k * 100 * MS + j * 33 * MS + 3 * MS, (k, j))
+    assert len(assoc._primary) <= 1 and len(assoc._partner) <= 4
+
+
+def test_bad_input():
     with pytest.raises(InputError, match="sample_on"):
-        associate([0], [0], 1, sample_on="both")  # type: ignore[arg-type]
-    assert scan_period_ns([0, 100, 200, 310]) == 100
+        StreamAssociator(sample_on="both")  # type: ignore[arg-type]
+    one = StreamAssociator()
+    one.add_scan(0, None)
     with pytest.raises(InputError, match="at least 2 scans"):
-        scan_period_ns([5])
+        one.finish()
+    same = StreamAssociator()
     with pytest.raises(InputError, match="repeated stamps"):
-        scan_period_ns([5, 5, 5])
+        for _ in range(5):
+            same.add_scan(7, None)
+    assert StreamAssociator().finish() == []

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from fusionloc.calib.transforms import from_rotvec, transform_error
 from fusionloc.dataset.bagread import Bag
 from fusionloc.dataset.deskew import deskew_points, point_times_ns
-from fusionloc.dataset.poses import PoseTrack, read_pose_track, read_static_transforms
+from fusionloc.dataset.poses import GrowingTrack, PoseTrack, read_pose_track, read_static_transforms
 from fusionloc.dataset.tum import read_tum
 from fusionloc.errors import InputError
 from fusionloc.tools import export_poses
@@ -121,3 +121,25 @@ def test_export_poses_errors_name_the_topic(shared_data, tmp_path, capsys):
     assert export_poses.main([bag, "--topic", "/tf", "-o", str(tmp_path / "x.tum")]) == 1
     assert "--parent/--child" in capsys.readouterr().err
     assert not (tmp_path / "x.tum").exists()
+
+
+def test_growing_track_windows_match_the_full_track():
+    stamps = np.arange(0, 3_000_000_000, 20_000_000, dtype=np.int64)
+    poses = _screw(stamps * 1e-9)
+    full = PoseTrack(stamps, poses)
+    growing = GrowingTrack("map", "base")
+    order = np.random.default_rng(6).permutation(len(stamps))  # out of stamp order
+    for i in order:
+        growing.append(int(stamps[i]), poses[i])
+    growing.append(int(stamps[3]), poses[7])  # a repeated stamp keeps the first pose
+    assert len(growing) == len(stamps) and growing.latest_ns == stamps[-1]
+    query = np.array([-30, 5, 1234, 2999, 3030], dtype=np.int64) * 1_000_000
+    for q in query:
+        window = growing.window(int(q), int(q))
+        assert len(window) <= 5
+        a, ok_a = window.interpolate([q], 50_000_000, 500_000_000)
+        b, ok_b = full.interpolate([q], 50_000_000, 500_000_000)
+        assert ok_a[0] == ok_b[0]
+        np.testing.assert_allclose(a[ok_a], b[ok_b], atol=1e-12)
+    growing.prune_before(2_000_000_000)
+    assert len(growing) < len(stamps) and growing.window(2_000_000_000, 2_000_000_000) is not None

@@ -7,8 +7,9 @@ import pytest
 from range_reference import brute_force_mm
 
 from fusionloc.calib.camera import CameraModel, pinhole
+from fusionloc.calib.projection import lidar_range_image
 from fusionloc.calib.transforms import from_rotvec
-from fusionloc.dataset.rangechannel import densify_mm, downsample_nearest_mm, range_channel_mm
+from fusionloc.dataset.rangechannel import densify_mm, range_channel_mm
 from fusionloc.errors import InputError
 
 R_CAM_LIDAR = np.array([[0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0, 0, 0, 1.0]])
@@ -34,13 +35,21 @@ def test_matches_brute_force(mode, model):
         assert np.abs(got.astype(np.int64) - want).max() <= 1  # float32 z-buffer rounding
 
 
-def test_downsampling_keeps_nearest_and_never_averages_empty():
-    full = np.zeros((4, 6), np.float32)
-    full[0, 0] = 5.0
-    full[1, 1] = 3.0  # same stored pixel as (0,0): the nearer one wins
-    full[3, 5] = 70.0  # beyond uint16 millimetres: left out
-    out = downsample_nearest_mm(full, (3, 2))
-    np.testing.assert_array_equal(out, [[3000, 0, 0], [0, 0, 0]])
+def test_full_resolution_equals_projection_module():
+    rng = np.random.default_rng(8)
+    camera = pinhole(64, 48, 50, 50, 31.5, 23.5, (-0.2, 0.05, 0.0, 0.0, 0.0))
+    points = np.c_[rng.uniform(0.5, 20, 3000), rng.uniform(-8, 8, 3000), rng.uniform(-4, 4, 3000)]
+    ours = range_channel_mm(points, R_CAM_LIDAR, camera, camera.size)
+    full_m = lidar_range_image(points, R_CAM_LIDAR, camera)
+    np.testing.assert_array_equal(ours, np.rint(full_m.astype(np.float64) * 1000).astype(np.uint16))
+
+
+def test_nearest_return_wins_and_far_returns_are_left_out():
+    camera = pinhole(6, 4, 10, 10, 2.5, 1.5)
+    # three points straight ahead (same stored pixel of a 3x2 image) and one beyond 65.535 m
+    points = np.array([[5.0, 0.0, 0.0], [3.0, 0.0, 0.0], [4.0, 0.0, 0.0], [70.0, 0.4, 0.0]])
+    out = range_channel_mm(points, R_CAM_LIDAR, camera, (3, 2))
+    assert out.max() == 3000 and (out > 0).sum() == 1
 
 
 def test_densify_fills_only_empty_pixels():

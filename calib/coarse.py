@@ -30,8 +30,9 @@ class CoarseConfig:
     """Minimum usable poses, hypothesis agreement threshold and degeneracy limits."""
 
     min_poses: int = 3
-    inlier_px: float = 10.0
-    inlier_radius_fraction: float = 0.5
+    inlier_px: float = 8.0
+    inlier_radius_fraction: float = 0.15
+    max_pose_rms_px: float = 3.0
     min_normal_spread_deg: float = 5.0
 
 
@@ -137,12 +138,29 @@ def estimate_coarse(observations: list[PoseObservation], camera: CameraModel,
     pixels = np.concatenate([h.centres_px for _, h in selected])
     T_kabsch = kabsch(lidar, cam)
     kabsch_rms = float(np.sqrt(np.mean(np.sum((transform_points(T_kabsch, lidar) - cam) ** 2, axis=1))))
-    rvec = cv2.Rodrigues(T_kabsch[:3, :3])[0]
-    tvec = T_kabsch[:3, 3].reshape(3, 1).copy()
-    ok, rvec, tvec = cv2.solvePnP(lidar, pixels.reshape(-1, 1, 2), K, None, rvec, tvec,
-                                  useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
-    T = make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel()) if ok else T_kabsch
+    T = _pnp(lidar, pixels, K, T_kabsch)
+    # drop poses whose centres reproject much worse than the rest (a wrong hole, a blurred rim), refit
+    pose_rms = np.array([_reprojection_rms(T, o.cloud, h, K) for o, h in selected])
+    limit = max(cfg.max_pose_rms_px, 3.0 * float(np.median(pose_rms)))
+    if np.any(pose_rms > limit) and int((pose_rms <= limit).sum()) >= cfg.min_poses:
+        for (o, _), e in zip(selected, pose_rms, strict=True):
+            if e > limit:
+                reasons[o.name] = f"hole centres reproject {e:.1f} px off (limit {limit:.1f} px)"
+        selected = [sel for sel, e in zip(selected, pose_rms, strict=True) if e <= limit]
+        lidar = np.concatenate([o.cloud.centres_lidar for o, _ in selected])
+        pixels = np.concatenate([h.centres_px for _, h in selected])
+        T = _pnp(lidar, pixels, K, T)
     P = transform_points(T, lidar)
     uv = (P[:, :2] / P[:, 2:3]) @ K[:2, :2].T + K[:2, 2]
     rms_px = float(np.sqrt(np.mean(np.sum((uv - pixels) ** 2, axis=1))))
     return CoarseResult(T, T_kabsch, [o.name for o, _ in selected], reasons, kabsch_rms, rms_px)
+
+
+def _pnp(points_lidar: NDArray[np.float64], pixels: NDArray[np.float64], K: NDArray[np.float64],
+         T_guess: NDArray[np.float64]) -> NDArray[np.float64]:
+    """PnP refinement (Levenberg--Marquardt from ``T_guess``) of LiDAR points onto undistorted pixels."""
+    rvec = cv2.Rodrigues(T_guess[:3, :3])[0]
+    tvec = T_guess[:3, 3].reshape(3, 1).copy()
+    ok, rvec, tvec = cv2.solvePnP(points_lidar, pixels.reshape(-1, 1, 2), K, None, rvec, tvec,
+                                  useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    return make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel()) if ok else T_guess

@@ -19,6 +19,7 @@ import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
 from skimage.measure import CircleModel, ransac
 
 from fusionloc.calib.lidar_edges import DEFAULT_MAX_GAP_RAD, ring_neighbours
@@ -35,7 +36,7 @@ class CloudDetectConfig:
     """Working range, plane/cluster and circle-fit settings (metres)."""
 
     min_distance_m: float = 1.0
-    max_distance_m: float = 10.0
+    max_distance_m: float = 6.0
     plane_threshold_m: float = 0.04
     max_planes: int = 10
     plane_iterations: int = 500
@@ -66,15 +67,16 @@ class CloudDetection:
     board_points: int
 
 
-def _board_cluster(points: NDArray[np.float64], target: TargetBoard, cfg: CloudDetectConfig
-                   ) -> tuple[NDArray[np.int64], str]:
-    """Indices of the board's points in ``points`` (the board-sized plane segment with the most
-    points) and, when none fits, the reason."""
+def _board_cluster(points: NDArray[np.float64], all_points: NDArray[np.float64], target: TargetBoard,
+                   cfg: CloudDetectConfig) -> tuple[NDArray[np.int64], str]:
+    """Indices into ``all_points`` of the board's points and, when none fits, the reason. Planes and
+    clusters are searched in ``points`` (one scan); the segment whose extent is closest to the
+    board's collects every point of ``all_points`` near its plane and next to its points."""
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
     remaining = np.arange(len(points))
     diag = float(np.hypot(target.width_m, target.height_m))
     reasons = []
-    candidates: list[NDArray[np.int64]] = []
+    candidates: list[tuple[float, NDArray[np.int64]]] = []
     for _ in range(cfg.max_planes):
         if len(remaining) < cfg.min_board_points:
             break
@@ -94,17 +96,18 @@ def _board_cluster(points: NDArray[np.float64], target: TargetBoard, cfg: CloudD
             extent = span.max(axis=0) - span.min(axis=0)
             low = (1.0 - cfg.extent_tol) * min(target.width_m, target.height_m)
             if extent[0] <= diag * (1.0 + cfg.extent_tol) and extent[1] >= low * 0.5 and extent[0] >= low:
-                # grow: every point near this segment's own plane fit and within the board's reach
+                # back to all points: those near this segment's plane fit and next to its voxels
                 centre = points[member].mean(axis=0)
-                offset = points - centre
-                grown = np.flatnonzero((np.abs(offset @ vt[2]) < cfg.plane_threshold_m)
-                                       & (np.linalg.norm(offset, axis=1) < 0.5 * diag * (1.0 + cfg.extent_tol)))
-                candidates.append(grown if len(grown) >= len(member) else member)
+                dist, _ = cKDTree(points[member]).query(all_points, k=1, distance_upper_bound=cfg.cluster_eps_m)
+                on_plane = np.abs((all_points - centre) @ vt[2]) < cfg.plane_threshold_m
+                mismatch = abs(extent[0] - max(target.width_m, target.height_m)) + abs(
+                    extent[1] - min(target.width_m, target.height_m))
+                candidates.append((mismatch, np.flatnonzero(np.isfinite(dist) & on_plane)))
                 continue
             reasons.append(f"{extent[0]:.2f}x{extent[1]:.2f} m")
         remaining = np.setdiff1d(remaining, inliers, assume_unique=True)
-    if candidates:  # the fullest board-sized segment
-        return max(candidates, key=len), ""
+    if candidates:  # the segment whose extent is closest to the board's
+        return min(candidates, key=lambda c: c[0])[1], ""
     seen = ", ".join(reasons[:4]) if reasons else "none"
     return np.zeros(0, dtype=np.int64), (f"no plane segment of the board's size {target.width_m}x{target.height_m} m "
                                          f"within {cfg.min_distance_m}-{cfg.max_distance_m} m (segments seen: {seen})")
@@ -162,21 +165,30 @@ def _rotate(holes_xy: NDArray[np.float64], angle: float) -> NDArray[np.float64]:
 def _place_pattern(xy: NDArray[np.float64], holes_xy: NDArray[np.float64], radius: float,
                    cfg: CloudDetectConfig) -> NDArray[np.float64]:
     """Hole centres (4,2) of the in-plane placement (offset, angle) of the 2x2 pattern that puts
-    the most edge points within ``circle_residual_m`` of a hole rim (grid search)."""
-    angles = np.radians(np.arange(-cfg.search_angle_deg, cfg.search_angle_deg + 1e-9, 2.0))
-    shifts = np.arange(-cfg.search_offset_m, cfg.search_offset_m + 1e-9, 0.02)
-    grid = np.stack(np.meshgrid(shifts, shifts, indexing="ij"), axis=-1).reshape(-1, 2)
-    best, best_count = holes_xy, -1
-    for angle in angles:
-        centres = _rotate(holes_xy, angle)
-        # (offsets, points, holes): distance of each point to each shifted rim
-        rel = xy[None, :, None, :] - grid[:, None, None, :] - centres[None, None, :, :]
-        off_rim = np.abs(np.linalg.norm(rel, axis=3) - radius).min(axis=2)
-        counts = (off_rim < cfg.circle_residual_m).sum(axis=1)
-        k = int(np.argmax(counts))
-        if counts[k] > best_count:
-            best, best_count = centres + grid[k], int(counts[k])
-    return best
+    the most edge points within ``circle_residual_m`` of a hole rim (grid search, coarse then fine)."""
+
+    def best_on(angles: NDArray[np.float64], shifts: NDArray[np.float64], around: NDArray[np.float64]
+                ) -> tuple[float, NDArray[np.float64], int]:
+        grid = around + np.stack(np.meshgrid(shifts, shifts, indexing="ij"), axis=-1).reshape(-1, 2)
+        best = (0.0, around, -1)
+        for angle in angles:
+            centres = _rotate(holes_xy, angle)
+            # (offsets, points, holes): distance of each point to each shifted rim
+            rel = xy[None, :, None, :] - grid[:, None, None, :] - centres[None, None, :, :]
+            off_rim = np.abs(np.sqrt(np.einsum("opkd,opkd->opk", rel, rel)) - radius).min(axis=2)
+            counts = (off_rim < cfg.circle_residual_m).sum(axis=1)
+            k = int(np.argmax(counts))
+            if counts[k] > best[2]:
+                best = (float(angle), grid[k], int(counts[k]))
+        return best
+
+    step_deg, step_m = 4.0, 0.04
+    angles = np.radians(np.arange(-cfg.search_angle_deg, cfg.search_angle_deg + 1e-9, step_deg))
+    shifts = np.arange(-cfg.search_offset_m, cfg.search_offset_m + 1e-9, step_m)
+    angle, offset, _ = best_on(angles, shifts, np.zeros(2))
+    fine_angles = angle + np.radians(np.arange(-step_deg, step_deg + 1e-9, 1.0))
+    angle, offset, _ = best_on(fine_angles, np.arange(-step_m, step_m + 1e-9, 0.01), offset)
+    return _rotate(holes_xy, angle) + offset
 
 
 def _fit_pattern(xy: NDArray[np.float64], labels: NDArray[np.int64], holes_xy: NDArray[np.float64],
@@ -215,7 +227,10 @@ def detect_board_cloud(scans: list[tuple[NDArray[np.float64], NDArray[np.int64]]
     allpts = np.concatenate([P for P, _ in checked])
     rng_m = np.linalg.norm(allpts, axis=1)
     window = np.flatnonzero((rng_m >= cfg.min_distance_m) & (rng_m <= cfg.max_distance_m))
-    member, reason = _board_cluster(allpts[window], target, cfg)
+    middle = checked[len(checked) // 2][0]
+    r_mid = np.linalg.norm(middle, axis=1)
+    search = middle[(r_mid >= cfg.min_distance_m) & (r_mid <= cfg.max_distance_m)]
+    member, reason = _board_cluster(search, allpts[window], target, cfg)
     if not len(member):
         raise CalibrationError(f"cloud: {reason}")
     board_idx = window[member]

@@ -1,10 +1,12 @@
 """Find the four holes of the calibration board in a camera image.
 
-Undistort, Hough circles on the grey image (OpenCV's gradient method runs its own edge
-detector), refine each centre by an ellipse fit to the Canny edges on the
-circle, keep the four circles that form the board's 2x2 pattern, and recover the board pose from
-the hole centres and the known board geometry (planar PnP, checked against the depth implied by
-the hole radius). Pure numpy/OpenCV; no I/O.
+Undistort; candidate holes are the holes of flat image regions (the board is uniform, whatever
+shows through a hole is not) and, when those do not give the board, Hough circles on the grey
+image (OpenCV's gradient method runs its own edge detector), each centre refined by an ellipse
+fit to the Canny edges on the circle. The four circles that form the board's 2x2 pattern give
+the board pose (planar PnP of the known board geometry, refined on the hole rims, checked against
+the depth implied by the hole radius and the uniformity of the board material). Pure
+numpy/OpenCV; no I/O.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ class ImageDetectConfig:
     """Distance range of the board (sets the radius range), Hough and pattern tolerances."""
 
     min_distance_m: float = 1.0
-    max_distance_m: float = 10.0
+    max_distance_m: float = 6.0
     canny_high: float = 60.0
     accumulator: float = 15.0
     max_candidates: int = 300
@@ -38,6 +40,8 @@ class ImageDetectConfig:
     material_std_max: float = 12.0
     max_patterns: int = 10
     max_search_radius_px: float = 1e9
+    flat_blur_px: float = 1.5
+    flat_gradient: float = 0.3
     rim_band_m: float = 0.02
 
 
@@ -73,16 +77,21 @@ def _refine_centre(edges: NDArray[np.uint8], x: float, y: float, r: float) -> tu
     return float(cx), float(cy), float((a + b) / 4.0)
 
 
-def _candidates(grey: NDArray[np.uint8], edges: NDArray[np.uint8], r_min: int, r_max: int,
+def _candidates(grey: NDArray[np.uint8], edges: NDArray[np.uint8], r_min: float, r_max: float,
                 cfg: ImageDetectConfig) -> NDArray[np.float64]:
     """Hough circles (M,3) x, y, r with a low vote threshold (the holes are rarely the strongest
-    circles in clutter), each refined twice by the ellipse fit, duplicates merged."""
-    circles = cv2.HoughCircles(grey, cv2.HOUGH_GRADIENT, dp=1, minDist=max(r_min / 2, 2), param1=cfg.canny_high,
-                               param2=cfg.accumulator, minRadius=r_min, maxRadius=r_max)
+    circles in clutter), found on an image reduced so that the largest hole radius is at most
+    ``max_search_radius_px``, each refined twice at full size by the ellipse fit, duplicates merged."""
+    scale = min(1.0, cfg.max_search_radius_px / r_max)
+    small = grey if scale == 1.0 else cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    lo, hi = max(int(r_min * scale), 3), int(np.ceil(r_max * scale))
+    circles = cv2.HoughCircles(small, cv2.HOUGH_GRADIENT, dp=1, minDist=max(lo / 2, 2), param1=cfg.canny_high,
+                               param2=cfg.accumulator, minRadius=lo, maxRadius=hi)
     if circles is None:
         return np.zeros((0, 3))
     refined = []
     for x, y, r in circles[0, : cfg.max_candidates].astype(np.float64):
+        x, y, r = (x + 0.5) / scale - 0.5, (y + 0.5) / scale - 0.5, r / scale
         for _ in range(2):
             x, y, r = _refine_centre(edges, x, y, r)
         refined.append((x, y, r))
@@ -91,6 +100,34 @@ def _candidates(grey: NDArray[np.uint8], edges: NDArray[np.uint8], r_min: int, r
         if all(np.hypot(x - kx, y - ky) > 0.25 * min(r, kr) for kx, ky, kr in kept):
             kept.append((x, y, r))
     return np.array(kept)
+
+
+def _region_holes(grey: NDArray[np.uint8], cfg: ImageDetectConfig, min_area_px: float
+                  ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Holes of flat image regions: the board is a large region of near-zero gradient, and each
+    hole, whatever shows through it (sky, a facade, textured asphalt of the same grey), is a hole
+    in that region. Returns ellipse circles (M,3) x, y, r and their contour pixels (K,2)."""
+    smooth = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), cfg.flat_blur_px)
+    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0)
+    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1)
+    flat = (cv2.magnitude(gx, gy) / 8.0 < cfg.flat_gradient).astype(np.uint8)
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(flat, connectivity=4)
+    circles, rims = [], []
+    for c in range(1, count):
+        if stats[c, cv2.CC_STAT_AREA] < min_area_px:
+            continue
+        x0, y0, w, h = (int(v) for v in stats[c, :4])
+        region = (labels[y0:y0 + h, x0:x0 + w] == c).astype(np.uint8)
+        contours, hierarchy = cv2.findContours(region, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+        for contour, link in zip(contours, hierarchy[0], strict=True):
+            if link[3] < 0 or len(contour) < 20:
+                continue
+            (x, y), (a, b), _ = cv2.fitEllipse(contour)
+            circles.append((x + x0, y + y0, (a + b) / 4.0))
+            rims.append(contour[:, 0, :].astype(np.float64) + (x0, y0))
+    if not circles:
+        return np.zeros((0, 3)), np.zeros((0, 2))
+    return np.array(circles), np.concatenate(rims)
 
 
 def _pattern_error(c: NDArray[np.float64], r: NDArray[np.float64], target: TargetBoard) -> float:
@@ -246,30 +283,40 @@ def detect_board_image(image: NDArray[np.uint8], camera: CameraModel, target: Ta
     grey = undistorted if undistorted.ndim == 2 else cv2.cvtColor(undistorted, cv2.COLOR_BGR2GRAY)
     if grey.dtype != np.uint8:
         grey = cv2.normalize(grey, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    regions, rim_xy = _region_holes(grey, cfg, 4.0 * np.pi * (camera.K[0, 0] * target.hole_radius_m
+                                                                / cfg.max_distance_m) ** 2)
     grey = cv2.GaussianBlur(grey, (5, 5), 1.0)
     f = float(camera.K[0, 0])
-    r_max_full = f * target.hole_radius_m / cfg.min_distance_m
-    # search on a reduced image whose largest hole radius is max_search_radius_px, refine at full size
-    scale = min(1.0, cfg.max_search_radius_px / r_max_full)
-    small = grey if scale == 1.0 else cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    r_min = max(int(scale * f * target.hole_radius_m / cfg.max_distance_m), 4)
-    r_max = int(np.ceil(scale * r_max_full))
-    small_edges = cv2.Canny(small, cfg.canny_high / 2, cfg.canny_high)
-    cand = _candidates(small, small_edges, r_min, r_max, cfg)
+    r_min = f * target.hole_radius_m / cfg.max_distance_m
+    r_max = f * target.hole_radius_m / cfg.min_distance_m
+    edges = cv2.Canny(grey, cfg.canny_high / 2, cfg.canny_high)
+    regions = regions[(regions[:, 2] >= r_min) & (regions[:, 2] <= r_max)]
+    hypotheses = _hypotheses(_match_patterns(regions, edges, target, cfg), grey, edges, rim_xy, camera, target, cfg)
+    if hypotheses:
+        return hypotheses
+    cand = _candidates(grey, edges, r_min, r_max, cfg)
     if len(cand) < 4:
-        raise CalibrationError(f"image: found {len(cand)} circles of radius {r_min / scale:.0f}-"
-                               f"{r_max / scale:.0f} px, need the board's 4 holes")
-    patterns = _match_patterns(cand, small_edges, target, cfg)
+        raise CalibrationError(f"image: found {len(regions)} holes in flat regions and {len(cand)} circles of "
+                               f"radius {r_min:.0f}-{r_max:.0f} px, need the board's 4 holes")
+    patterns = _match_patterns(cand, edges, target, cfg)
     if not patterns:
         raise CalibrationError(f"image: {len(cand)} circles but none form the board's 2x2 hole pattern "
                                f"within {cfg.pattern_tol:.0%}")
-    patterns = [(err, np.column_stack([(c[:, :2] + 0.5) / scale - 0.5, c[:, 2] / scale])) for err, c in patterns]
-    edges = cv2.Canny(grey, cfg.canny_high / 2, cfg.canny_high)
+    hypotheses = _hypotheses(patterns, grey, edges, rim_xy, camera, target, cfg)
+    if not hypotheses:
+        raise CalibrationError(f"image: {len(patterns)} 2x2 circle patterns, none with a consistent board pose "
+                               "(board material not uniform, or hole radii disagree with the pattern's depth)")
+    return hypotheses
+
+
+def _hypotheses(patterns: list[tuple[float, NDArray[np.float64]]], grey: NDArray[np.uint8],
+                edges: NDArray[np.uint8], rim_xy: NDArray[np.float64], camera: CameraModel, target: TargetBoard,
+                cfg: ImageDetectConfig) -> list[ImageDetection]:
+    """Board poses of the candidate patterns that pass the depth and material checks, best first."""
+    f = float(camera.K[0, 0])
     holes_board = target.hole_centers_board()
     hypotheses: list[ImageDetection] = []
-    depth_reason = ""
-    material_reason = ""
-    edge_xy = np.flip(np.argwhere(edges > 0), axis=1).astype(np.float64)
+    edge_xy = np.concatenate([np.flip(np.argwhere(edges > 0), axis=1).astype(np.float64), rim_xy])
     screened = []
     for err, circles in patterns:
         ok, rvec, tvec = cv2.solvePnP(holes_board, np.ascontiguousarray(circles[:, :2]).reshape(-1, 1, 2),
@@ -288,19 +335,12 @@ def detect_board_image(image: NDArray[np.uint8], camera: CameraModel, target: Ta
         depth_from_radius = f * target.hole_radius_m / radii
         rel = np.abs(centres_cam[:, 2] - depth_from_radius) / np.abs(centres_cam[:, 2])
         if rel.max() > cfg.depth_tol:
-            depth_reason = (f"hole radii imply depths {np.round(depth_from_radius, 2).tolist()} m but the "
-                            f"pattern implies {np.round(centres_cam[:, 2], 2).tolist()} m")
             continue
         spread = _material_std(grey, camera, T_cam_board, target)
         if spread > cfg.material_std_max:
-            material_reason = f"board material not uniform (grey std {spread:.0f} > {cfg.material_std_max:.0f})"
             continue
         if any(np.abs(h.centres_px - centres).max() < 2.0 for h in hypotheses):
             continue
         hypotheses.append(ImageDetection(centres, radii, T_cam_board, centres_cam, err, spread))
     hypotheses.sort(key=lambda h: h.material_std)
-    hypotheses = hypotheses[: cfg.max_hypotheses]
-    if not hypotheses:
-        raise CalibrationError(f"image: {len(patterns)} 2x2 circle patterns, none with a consistent board pose "
-                               f"({material_reason or depth_reason or 'planar PnP failed'})")
-    return hypotheses
+    return hypotheses[: cfg.max_hypotheses]

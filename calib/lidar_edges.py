@@ -66,9 +66,15 @@ def ring_neighbours(points_lidar: NDArray[np.float64], rings: NDArray[np.int64],
     return order, linked
 
 
-def edge_weights(points_lidar: ArrayLike, rings: ArrayLike, *, max_gap_rad: float = DEFAULT_MAX_GAP_RAD
-                 ) -> NDArray[np.float64]:
-    """Velas eq. 1: edge weight X_p (N,) of every point from its ring neighbours in azimuth order."""
+def edge_weights(points_lidar: ArrayLike, rings: ArrayLike, *, max_gap_rad: float = DEFAULT_MAX_GAP_RAD,
+                 compensate_slope: bool = False) -> NDArray[np.float64]:
+    """Velas eq. 1: edge weight X_p (N,) of every point from its ring neighbours in azimuth order.
+
+    On a surface seen at a grazing angle every point's far neighbour is farther by the range
+    slope, so eq. 1 marks whole facades as edges. With ``compensate_slope`` each jump is reduced by
+    the drop on the other side (``r_{p+1} - r_p + min(r_{p-1} - r_p, 0)`` and symmetrically):
+    zero on a plane, the full jump at a depth discontinuity.
+    """
     P = check_finite(check_shape(points_lidar, (None, 3), "points_lidar"), "points_lidar")
     ring = np.asarray(rings).astype(np.int64, copy=False)
     if ring.shape != (len(P),):
@@ -83,6 +89,8 @@ def edge_weights(points_lidar: ArrayLike, rings: ArrayLike, *, max_gap_rad: floa
     # r_{p+1} - r_p and r_{p-1} - r_p where the neighbour exists on the same ring
     jump_next[:-1] = np.where(linked, r_s[1:] - r_s[:-1], 0.0)
     jump_prev[1:] = np.where(linked, r_s[:-1] - r_s[1:], 0.0)
+    if compensate_slope:
+        jump_next, jump_prev = (jump_next + np.minimum(jump_prev, 0.0), jump_prev + np.minimum(jump_next, 0.0))
     weights[order] = np.sqrt(np.maximum(np.maximum(jump_prev, jump_next), 0.0))
     return weights
 

@@ -47,10 +47,13 @@ class CalibConfig:
     edge_alpha: float = DEFAULT_ALPHA
     edge_gamma: float = DEFAULT_GAMMA
     min_edge_weight: float = 0.3
+    compensate_slope: bool = False
     centre_distance: bool = True
     fine_scans_per_pose: int = 2
     max_targetless_frames: int = 40
     max_pair_gap_s: float = 0.06
+    board_edges_only: bool = True
+    workers: int = 2
 
     def to_dict(self) -> dict[str, Any]:
         """Plain Python values (YAML-safe)."""
@@ -69,11 +72,14 @@ def _plain(value: Any) -> Any:
 
 @dataclass(frozen=True)
 class EdgeView:
-    """What the fine stage saw in one frame, for reports: its name, image and scan indices."""
+    """What the fine stage saw in one frame: its name, image and scan indices, and in target mode
+    the board centre (LiDAR frame) and reach: only LiDAR edges on and around the board count."""
 
     name: str
     image: int
     scans: tuple[int, ...]
+    board_centre_lidar: tuple[float, float, float] | None = None
+    board_reach_m: float = 0.0
 
 
 @dataclass
@@ -113,7 +119,11 @@ def _edge_frames(recording: Recording, views: list[EdgeView], config: CalibConfi
     for view in tqdm(views, desc="edge images", unit="frame", disable=not progress, leave=False):
         scans = [recording.scans[i] for i in view.scans]
         points = np.concatenate([s.points_lidar for s in scans])
-        weights = np.concatenate([edge_weights(s.points_lidar, s.rings) for s in scans])
+        weights = np.concatenate([edge_weights(s.points_lidar, s.rings, compensate_slope=config.compensate_slope)
+                                  for s in scans])
+        if view.board_centre_lidar is not None:
+            near = np.linalg.norm(points - np.asarray(view.board_centre_lidar), axis=1) < view.board_reach_m
+            points, weights = points[near], weights[near]
         D = edge_distance_image(recording.images[view.image].image_rgb, config.edge_alpha, config.edge_gamma)
         frames.append(make_edge_frame(points, weights, D, recording.camera, min_weight=config.min_edge_weight,
                                       centre=config.centre_distance))
@@ -136,6 +146,18 @@ def _targetless_views(recording: Recording, config: CalibConfig) -> list[EdgeVie
     return views
 
 
+def _detect_one(task: tuple[list[tuple[NDArray[np.float64], NDArray[np.int64]]], NDArray[np.uint8], Any,
+                             CalibConfig, int]) -> tuple[Any, Any, str]:
+    """Board detection of one pose (cloud, image hypotheses), or the reason it failed."""
+    scans, image, camera, config, seed = task
+    try:
+        cloud = detect_board_cloud(scans, config.target, config.cloud, rng=seed)
+        images = detect_board_image(image, camera, config.target, config.image)
+    except CalibrationError as err:
+        return None, None, str(err)
+    return cloud, images, ""
+
+
 def _detect_poses(recording: Recording, config: CalibConfig, progress: bool, rng: np.random.Generator,
                   timings: dict[str, float]) -> tuple[list[PoseObservation], list[EdgeView], dict[str, str]]:
     with _Stage(timings, "static segments"):
@@ -144,22 +166,30 @@ def _detect_poses(recording: Recording, config: CalibConfig, progress: bool, rng
         raise CalibrationError(f"{recording.source}: no still interval of at least {config.static.min_scans} scans")
     log.info("%d still intervals", len(segments))
     observations, views, rejected = [], [], {}
+    tasks = [([(s.points_lidar, s.rings) for s in recording.scans[seg.start:seg.stop]],
+              recording.images[seg.image].image_rgb, recording.camera, config, int(rng.integers(0, 2**31 - 1)))
+             for seg in segments]
+    reach = 0.5 * float(np.hypot(config.target.width_m, config.target.height_m)) + 0.3
     with _Stage(timings, "board detection"):
-        for k, seg in enumerate(tqdm(segments, desc="board poses", unit="pose", disable=not progress)):
-            name = f"pose {k} (scans {seg.start}-{seg.stop - 1})"
-            scans = [(s.points_lidar, s.rings) for s in recording.scans[seg.start:seg.stop]]
-            try:
-                cloud = detect_board_cloud(scans, config.target, config.cloud, rng=rng)
-                images = detect_board_image(recording.images[seg.image].image_rgb, recording.camera,
-                                            config.target, config.image)
-            except CalibrationError as err:
-                rejected[name] = str(err)
-                log.info("%s rejected: %s", name, err)
-                continue
-            observations.append(PoseObservation(name, cloud, images))
-            step = max(1, (seg.stop - seg.start) // config.fine_scans_per_pose)
-            picked = tuple(range(seg.start, seg.stop, step))[: config.fine_scans_per_pose]
-            views.append(EdgeView(name, seg.image, picked))
+        if config.workers > 1 and len(tasks) > 1:
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(max_workers=config.workers) as pool:
+                results = list(tqdm(pool.map(_detect_one, tasks), total=len(tasks), desc="board poses",
+                                    unit="pose", disable=not progress))
+        else:
+            results = [_detect_one(t) for t in tqdm(tasks, desc="board poses", unit="pose", disable=not progress)]
+    for k, (seg, (cloud, images, reason)) in enumerate(zip(segments, results, strict=True)):
+        name = f"pose {k} (scans {seg.start}-{seg.stop - 1})"
+        if reason:
+            rejected[name] = reason
+            log.info("%s rejected: %s", name, reason)
+            continue
+        observations.append(PoseObservation(name, cloud, images))
+        step = max(1, (seg.stop - seg.start) // config.fine_scans_per_pose)
+        picked = tuple(range(seg.start, seg.stop, step))[: config.fine_scans_per_pose]
+        centre = tuple(float(v) for v in cloud.T_lidar_board[:3, 3]) if config.board_edges_only else None
+        views.append(EdgeView(name, seg.image, picked, centre, reach))
     return observations, views, rejected
 
 

@@ -81,7 +81,7 @@ class BuildOptions:
     deskew: bool = False
     densify: bool = False
     png_compression: int = 1
-    workers: int = 1
+    workers: int = 0  # render processes beside the reading one; 0 = render inline
 
 
 @dataclass(frozen=True)
@@ -225,14 +225,20 @@ def _init_worker(context: RenderContext) -> None:
     global _CONTEXT
     _CONTEXT = context
     cv2.setNumThreads(1)
+    range_channel_mm(np.zeros((1, 3)), np.eye(4), context.camera, (1, 1))  # load the compiled kernel now
 
 
 def _png_params(level: int, photo: bool) -> list[int]:
-    """zlib ``level``; level 1 on photos = the fast setting: SUB filter and Huffman-only coding."""
-    if photo and level == 1:
+    """zlib ``level``; level 1 is the fast setting: photos with the SUB filter and Huffman-only
+    coding, sparse range images unfiltered with run-length coding (both also smaller than zlib's
+    default strategy at level 1)."""
+    if level != 1:
+        return [cv2.IMWRITE_PNG_COMPRESSION, level]
+    if photo:
         return [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
                 cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
-    return [cv2.IMWRITE_PNG_COMPRESSION, level]
+    return [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
+            cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
 
 
 def _write_png(path: Path, image: NDArray[Any], level: int) -> None:
@@ -285,18 +291,19 @@ def render_sample(job: SampleJob) -> str | None:
 
 
 class _Runner:
-    """Runs :func:`render_sample` inline (1 worker) or in processes with a bounded queue."""
+    """Runs :func:`render_sample` in ``workers`` processes with a bounded queue, or inline (0 workers)."""
 
     def __init__(self, context: RenderContext, workers: int) -> None:
         self.pool: cf.ProcessPoolExecutor | None = None
         self.inflight: deque[tuple[Any, cf.Future[str | None]]] = deque()
         self.limit = 2 * workers
-        if workers > 1:
+        if workers > 0:
             # forkserver: workers never inherit OpenCV's or numba's thread state from this process
             ctx = multiprocessing.get_context("forkserver")
-            ctx.set_forkserver_preload([__name__])
             self.pool = cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
                                                initargs=(context,))
+            for _ in range(workers):  # start the workers while this process reads the first messages
+                self.pool.submit(int)
         else:
             _init_worker(context)
 
@@ -548,13 +555,59 @@ def build_split(bags: Sequence[str | os.PathLike[str]], out: str | os.PathLike[s
         raise OutputExistsError(f"{final}: split {opts.split!r} exists (pass --overwrite to rebuild it)")
     validate_transform(calib.T_cam_lidar, "T_cam_lidar")
     existing = read_dataset_yaml(root) if (root / "dataset.yaml").is_file() else {}
-    # intrinsics and stored size come from the first bag; the others must agree
-    with Bag(bags[0]) as bag:
-        camera = _camera(bag, opts, calib, camera_file)[0]
-    size_wh = opts.size_wh or camera.size
-    _check_compatible(existing, calib, camera, size_wh, root, opts.split)
-
     partial = root / f".{opts.split}.partial"
+    written = _Written()
+    reports: list[BagReport] = []
+    runner: _Runner | None = None
+    camera: CameraModel | None = None
+    size_wh = opts.size_wh
+    try:
+        with tqdm(unit="frame", desc=f"build {opts.split}", disable=not progress) as bar:
+            for path in bags:
+                with Bag(path) as bag:
+                    report, bag_camera, track, pose_source = _open_stream(bag, opts, calib, camera_file, tum_track)
+                    if camera is None:  # intrinsics and stored size come from the first bag
+                        camera, size_wh = bag_camera, opts.size_wh or bag_camera.size
+                        _check_compatible(existing, calib, camera, size_wh, root, opts.split)
+                        done = _prepare_partial(partial, opts, bags, calib, resume)
+                        runner = _Runner(RenderContext(partial, camera, calib.T_cam_lidar, size_wh, opts.range_mode,
+                                                       opts.densify, opts.png_compression, opts.pose_tolerance_ns,
+                                                       opts.max_pose_gap_ns), opts.workers)
+                    elif bag_camera.size != camera.size or not np.allclose(bag_camera.K, camera.K):
+                        raise DatasetError(f"{bag.path}: intrinsics differ from {bags[0]} (one split, one camera)")
+                    assert runner is not None and size_wh is not None
+                    primary = report.lidar_topic if opts.sample_on == "lidar" else report.image_topic
+                    bar.total = (bar.total or 0) + bag.message_count(primary)
+                    bar.refresh()
+                    _BagStream(bag, opts, calib, camera, size_wh, report, track, pose_source, runner, written,
+                               done, bar).run()
+                reports.append(report)
+            if runner is not None:
+                _settle(runner.drain(), written, bar)
+    finally:
+        if runner is not None:
+            runner.close()
+    assert camera is not None and size_wh is not None
+    skipped: Counter[str] = Counter()
+    for report in reports:
+        skipped.update(report.skipped)
+    if not written.names:
+        raise DatasetError(f"split {opts.split!r}: no sample was written (skipped: {dict(skipped) or 'none'})")
+    poses = np.stack(written.T_world_cam)
+    write_tum(partial / "poses.tum", np.asarray(written.stamps_ns, dtype=np.int64), poses,
+              comment=f"fusionloc {opts.split}: camera optical frame in the world at image header stamps")
+    (partial / "build.yaml").unlink()
+    _promote(partial, final)
+    write_manifest(root, opts.split, [rgb_relpath(opts.split, n) for n in written.names], poses)
+    span = extent_m(poses)
+    _update_dataset_yaml(root, existing, opts, calib, calibration_source, camera, reports, size_wh,
+                         len(written.names), dict(skipped), span)
+    return SplitResult(final, len(written.names), dict(skipped), span)
+
+
+def _prepare_partial(partial: Path, opts: BuildOptions, bags: Sequence[str | os.PathLike[str]],
+                     calib: Calibration, resume: bool) -> set[str]:
+    """Create (or, resuming, check) the partial split folder; returns the samples already written."""
     record = {"options": _options_record(opts), "bags": [str(Path(b).resolve()) for b in bags],
               "T_cam_lidar": np.round(calib.T_cam_lidar, 12).tolist()}
     if partial.exists() and resume:
@@ -571,44 +624,7 @@ def build_split(bags: Sequence[str | os.PathLike[str]], out: str | os.PathLike[s
     for sub in ("rgb", "range") + (("range_dense",) if opts.densify else ()):
         (partial / sub).mkdir(parents=True, exist_ok=True)
     write_text_atomic(partial / "build.yaml", yaml.safe_dump(record, sort_keys=False))
-    done = _finished_names(partial, opts.densify)
-
-    context = RenderContext(partial, camera, calib.T_cam_lidar, size_wh, opts.range_mode, opts.densify,
-                            opts.png_compression, opts.pose_tolerance_ns, opts.max_pose_gap_ns)
-    written = _Written()
-    reports: list[BagReport] = []
-    runner = _Runner(context, opts.workers)
-    try:
-        with tqdm(unit="frame", desc=f"build {opts.split}", disable=not progress) as bar:
-            for path in bags:
-                with Bag(path) as bag:
-                    report, bag_camera, track, pose_source = _open_stream(bag, opts, calib, camera_file, tum_track)
-                    if bag_camera.size != camera.size or not np.allclose(bag_camera.K, camera.K):
-                        raise DatasetError(f"{bag.path}: intrinsics differ from {bags[0]} (one split, one camera)")
-                    primary = report.lidar_topic if opts.sample_on == "lidar" else report.image_topic
-                    bar.total = (bar.total or 0) + bag.message_count(primary)
-                    bar.refresh()
-                    _BagStream(bag, opts, calib, camera, size_wh, report, track, pose_source, runner, written,
-                               done, bar).run()
-                reports.append(report)
-            _settle(runner.drain(), written, bar)
-    finally:
-        runner.close()
-    skipped: Counter[str] = Counter()
-    for report in reports:
-        skipped.update(report.skipped)
-    if not written.names:
-        raise DatasetError(f"split {opts.split!r}: no sample was written (skipped: {dict(skipped) or 'none'})")
-    poses = np.stack(written.T_world_cam)
-    write_tum(partial / "poses.tum", np.asarray(written.stamps_ns, dtype=np.int64), poses,
-              comment=f"fusionloc {opts.split}: camera optical frame in the world at image header stamps")
-    (partial / "build.yaml").unlink()
-    _promote(partial, final)
-    write_manifest(root, opts.split, [rgb_relpath(opts.split, n) for n in written.names], poses)
-    span = extent_m(poses)
-    _update_dataset_yaml(root, existing, opts, calib, calibration_source, camera, reports, size_wh,
-                         len(written.names), dict(skipped), span)
-    return SplitResult(final, len(written.names), dict(skipped), span)
+    return _finished_names(partial, opts.densify)
 
 
 def _finished_names(partial: Path, densify: bool) -> set[str]:

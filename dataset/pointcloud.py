@@ -64,52 +64,36 @@ def pointcloud2_view(msg: Any, source: str = "") -> NDArray[Any]:
     return view.reshape(-1) if h == 1 or int(msg.row_step) == w * int(msg.point_step) else view.ravel()
 
 
-def _xyz_view(msg: Any, dtype: np.dtype[Any], source: str) -> NDArray[Any]:
-    """(H*W,3) view of x, y, z: one strided view when they are consecutive, else a stacked copy."""
-    missing = [n for n in ("x", "y", "z") if n not in (dtype.names or ())]
-    if missing:
-        raise BagError(f"{_where(source)}PointCloud2 has no {'/'.join(missing)} field "
-                       f"(fields: {', '.join(dtype.names or ()) or 'none'})")
-    fx, fy, fz = (dtype.fields[n] for n in ("x", "y", "z"))  # type: ignore[index]
-    base = fx[0]
-    h, w = int(msg.height), int(msg.width)
-    size = base.itemsize
-    consecutive = fy[1] == fx[1] + size and fz[1] == fx[1] + 2 * size
-    if fy[0] == base and fz[0] == base and consecutive and not base.shape:
-        data = np.asarray(msg.data, dtype=np.uint8)
-        view = np.ndarray((h, w, 3), dtype=base, buffer=data, offset=fx[1],
-                          strides=(int(msg.row_step), int(msg.point_step), base.itemsize))
-        return view.reshape(-1, 3)
-    points = pointcloud2_view(msg, source)
-    return np.stack([points["x"], points["y"], points["z"]], axis=1)
-
-
 def decode_pointcloud2(msg: Any, fields: Collection[str] = (), *,
                        source: str = "") -> dict[str, NDArray[Any]]:
     """Finite points of ``msg``: ``{"xyz": (N,3) float64, "index": (N,) int64, <field>: (N,) ...}``.
 
     ``index`` is each kept point's row-major position in the (organized) cloud; every name in
-    ``fields`` is returned in its native dtype (native byte order). Raises :class:`BagError` when x,
-    y or z (or a requested field) is missing or the data is shorter than the header says.
+    ``fields`` is returned in its native dtype (native byte order). A point is kept when
+    ``x + y + z`` is finite (NaN and inf propagate through the sum). Columns are read through one
+    zero-copy strided view and copied once, with the mask. Raises :class:`BagError` when x, y or z
+    (or a requested field) is missing or the data is shorter than the header says.
     """
-    dtype = pointcloud2_dtype(msg, source)
-    _check_size(msg, source)
-    absent = [n for n in fields if n not in (dtype.names or ())]
+    points = pointcloud2_view(msg, source)
+    names = points.dtype.names or ()
+    missing = [n for n in ("x", "y", "z") if n not in names]
+    if missing:
+        raise BagError(f"{_where(source)}PointCloud2 has no {'/'.join(missing)} field "
+                       f"(fields: {', '.join(names) or 'none'})")
+    absent = [n for n in fields if n not in names]
     if absent:
-        raise BagError(f"{_where(source)}PointCloud2 has no {', '.join(absent)} field "
-                       f"(fields: {', '.join(dtype.names or ())})")
-    h, w = int(msg.height), int(msg.width)
-    if h * w == 0:
-        out: dict[str, NDArray[Any]] = {"xyz": np.zeros((0, 3)), "index": np.zeros(0, dtype=np.int64)}
-        out.update({n: np.zeros(0, dtype=dtype.fields[n][0].newbyteorder("=")) for n in fields})  # type: ignore[index]
-        return out
-    xyz = _xyz_view(msg, dtype, source)
-    finite = np.isfinite(xyz).all(axis=1)
-    index = np.flatnonzero(finite)
-    out = {"xyz": xyz[index].astype(np.float64), "index": index}
-    if fields:
-        points = pointcloud2_view(msg, source)
-        for n in fields:
-            column = points[n][index]
-            out[n] = column.astype(column.dtype.newbyteorder("="), copy=False)
+        raise BagError(f"{_where(source)}PointCloud2 has no {', '.join(absent)} field (fields: {', '.join(names)})")
+    columns = [points[n] for n in ("x", "y", "z")]
+    if any(c.ndim != 1 for c in columns):
+        raise BagError(f"{_where(source)}PointCloud2 x, y and z must be single values (count 1)")
+    with np.errstate(invalid="ignore", over="ignore"):
+        finite = np.isfinite(columns[0] + columns[1] + columns[2])
+    everything = bool(finite.all())
+    xyz = np.empty((int(np.count_nonzero(finite)), 3))
+    for i, column in enumerate(columns):
+        xyz[:, i] = column if everything else column[finite]
+    out: dict[str, NDArray[Any]] = {"xyz": xyz, "index": np.flatnonzero(finite)}
+    for n in fields:
+        column = points[n] if everything else points[n][finite]
+        out[n] = column.astype(column.dtype.newbyteorder("="), copy=everything or not column.dtype.isnative)
     return out

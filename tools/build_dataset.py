@@ -7,7 +7,18 @@ import os
 from collections.abc import Sequence
 
 from fusionloc.errors import FusionlocError
-from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main, size_wxh
+from fusionloc.tools.cli import add_verbose, positive_float, run_main, size_wxh
+
+
+def non_negative_int(text: str) -> int:
+    """argparse type: an integer >= 0."""
+    try:
+        value = int(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from err
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -55,8 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="PNG compression level (default 1)")
     out.add_argument("--overwrite", action="store_true", help="rebuild an existing split")
     out.add_argument("--resume", action="store_true", help="continue an interrupted build of this split")
-    out.add_argument("--workers", type=positive_int, default=min(4, len(os.sched_getaffinity(0))),
-                     help="worker processes (default: CPUs, at most 4)")
+    out.add_argument("--workers", type=non_negative_int, default=min(4, len(os.sched_getaffinity(0)) - 1),
+                     help="render processes beside the one reading the bags; 0 renders inline "
+                          "(default: CPUs - 1, at most 4)")
     out.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_verbose(parser)
     return parser

@@ -32,7 +32,7 @@ def drive(tmp_path_factory):
 
 def _build(bag, out, split="train", calib=None, *extra):
     args = [str(bag), "-o", str(out), "--split", split, "--calib", str(calib), "--size", f"{SIZE[0]}x{SIZE[1]}",
-            "--no-progress", "--workers", "1", *extra]
+            "--no-progress", "--workers", "0", *extra]
     if "--poses" not in extra and "--pose-topic" not in extra:
         args += ["--pose-topic", "/odom"]
     return build_dataset.main(args)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import random
+import shutil
 from typing import Any
 
 import numpy as np
@@ -26,6 +27,16 @@ def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> No
     """Write ``payload`` (tagged with the format name) atomically to ``path``."""
     with atomic_path(path) as tmp:
         torch.save({"format": FORMAT, **payload}, tmp)
+
+
+def copy_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:
+    """Make ``dst`` an atomic copy of ``src`` (a hard link where the file system allows)."""
+    with atomic_path(dst) as tmp:
+        tmp.unlink()
+        try:
+            os.link(src, tmp)
+        except OSError:
+            shutil.copyfile(src, tmp)
 
 
 def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:

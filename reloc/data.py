@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import torch
 from numpy.typing import NDArray
-from torch.utils.data import Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from fusionloc.calib.transforms import poses_from_tq, quat_wxyz_from_xyzw, quat_xyzw_from_wxyz, tq_from_poses
 from fusionloc.dataset.layout import Manifest, range_relpath_for, read_manifest
@@ -196,3 +196,17 @@ def compute_normalization(root: str | os.PathLike[str], split: str, channels: st
     std = np.where(std > 1e-6, std, 1.0)  # a constant channel (e.g. no returns) is only centred
     position_mean_m = reader.manifest.T_world_cam[:, :3, 3].mean(axis=0)
     return Normalization(mean.astype(np.float32), std.astype(np.float32), position_mean_m)
+
+
+def make_loader(dataset: Dataset, batch_size: int, workers: int, pin_memory: bool,
+                sampler: Sampler | None = None, drop_last: bool = False) -> DataLoader:
+    """DataLoader over ``dataset`` in ``sampler`` order (manifest order when None).
+
+    OpenCV's thread pool does not survive ``fork``: a worker that touches it can deadlock. With
+    worker processes, OpenCV threading is switched off in this process before they start (each
+    worker decodes its own images, so decoding stays parallel).
+    """
+    if workers > 0:
+        cv2.setNumThreads(0)
+    return DataLoader(dataset, batch_size=batch_size, sampler=sampler, shuffle=False, num_workers=workers,
+                      pin_memory=pin_memory, drop_last=drop_last)

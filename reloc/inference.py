@@ -21,6 +21,7 @@ from fusionloc.reloc.data import (
     PoseDataset,
     channel_count,
     crop_offsets,
+    make_loader,
     poses_from_labels,
     stack_channels,
     to_tensor,
@@ -72,11 +73,11 @@ class Predictor:
                                 "range/ folder (train with --channels rgb or build the dataset with range)")
 
     def predict_split(self, dataset_dir: str | os.PathLike[str], split: str,
-                      batch_size: int = 32) -> NDArray[np.float64]:
+                      batch_size: int = 32, workers: int = 0) -> NDArray[np.float64]:
         """T_world_cam (N,4,4) float64 for every frame of ``split``, in manifest order."""
         data = PoseDataset(dataset_dir, split, self.channels, self.resize_wh, self.crop, self.norm, train=False)
         self.check_dataset(dataset_dir, split)
-        loader = DataLoader(data, batch_size=batch_size, shuffle=False, pin_memory=self.device.type == "cuda")
+        loader = make_loader(data, batch_size, workers, self.device.type == "cuda")
         xyz, q, _, _ = predict_labels(self.net, loader, self.device)
         return poses_from_labels(xyz, q, self.norm.position_mean_m)
 

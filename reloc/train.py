@@ -28,13 +28,12 @@ from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 import torch.distributed as dist
 import yaml
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, DistributedSampler
+from torch.utils.data import DistributedSampler
 from tqdm import tqdm
 
 from fusionloc.atomic import write_text_atomic
@@ -44,13 +43,14 @@ from fusionloc.reloc.checkpoint import (
     BEST,
     LAST,
     capture_rng_state,
+    copy_checkpoint,
     load_checkpoint,
     restore_rng_state,
     save_checkpoint,
 )
-from fusionloc.reloc.data import PoseDataset, channel_count, compute_normalization
+from fusionloc.reloc.data import Normalization, PoseDataset, channel_count, compute_normalization, make_loader
 from fusionloc.reloc.googlenet import load_torchvision_weights, read_state_dict
-from fusionloc.reloc.inference import Predictor, pose_errors, predict_labels
+from fusionloc.reloc.inference import pose_errors, predict_labels
 from fusionloc.reloc.loss import PoseLoss
 from fusionloc.reloc.posenet import HEAD_NAMES, MIN_CROP_PX, PoseNet
 from fusionloc.rng import seed_everything
@@ -175,11 +175,6 @@ def default_threads(ctx: DistContext, workers: int) -> int:
     return max(1, cores // ctx.local_world_size - workers // 2)
 
 
-def _worker_init(_: int) -> None:
-    torch.set_num_threads(1)
-    cv2.setNumThreads(1)
-
-
 class TrainModule(nn.Module):
     """PoseNet and its loss in one module, so DDP also averages the learned loss weights."""
 
@@ -279,7 +274,7 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
     checkpoint = load_checkpoint(run_dir / LAST) if resume else None
     if checkpoint is not None:
         _check_resume(cfg, checkpoint["config"], run_dir / LAST)
-        norm = Predictor(checkpoint, source=str(run_dir / LAST)).norm
+        norm = Normalization.from_state(checkpoint["normalization"])
     else:
         norm = compute_normalization(cfg.dataset, cfg.train_split, cfg.channels, tuple(cfg.resize))
     resize_wh = (cfg.resize[0], cfg.resize[1])
@@ -287,15 +282,14 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
     val_set = (PoseDataset(cfg.dataset, cfg.val_split, cfg.channels, resize_wh, cfg.crop, norm, False)
                if cfg.val_split else None)
     positions_m = torch.from_numpy(train_set.reader.manifest.T_world_cam[:, :3, 3].copy())
-    if ctx.is_main:
-        _prepare_run_dir(cfg, resume, overwrite)
-    if ctx.world_size > 1:
-        dist.barrier()
-
     net = PoseNet(channel_count(cfg.channels), cfg.dropout_aux, cfg.dropout)
     if pretrained is not None:
         left = load_torchvision_weights(net, pretrained, source=str(cfg.pretrained))
         log.info("loaded %s; %d head tensors start from random init", cfg.pretrained, len(left))
+    if ctx.is_main:
+        _prepare_run_dir(cfg, resume, overwrite)
+    if ctx.world_size > 1:
+        dist.barrier()
     criterion = PoseLoss(cfg.beta, cfg.learn_weights)
     module = TrainModule(net, criterion).to(device)
     if ctx.world_size > 1 and device.type == "cuda":
@@ -321,11 +315,8 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
 
     sampler = DistributedSampler(train_set, num_replicas=ctx.world_size, rank=ctx.rank, shuffle=True, seed=cfg.seed)
     pin = device.type == "cuda"
-    loader = DataLoader(train_set, batch_size=cfg.batch_size // ctx.world_size, sampler=sampler,
-                        num_workers=cfg.workers, pin_memory=pin, worker_init_fn=_worker_init if cfg.workers else None)
-    val_loader = (DataLoader(val_set, batch_size=cfg.batch_size, shuffle=False, num_workers=cfg.workers,
-                             pin_memory=pin, worker_init_fn=_worker_init if cfg.workers else None)
-                  if val_set is not None else None)
+    loader = make_loader(train_set, cfg.batch_size // ctx.world_size, cfg.workers, pin, sampler)
+    val_loader = make_loader(val_set, cfg.batch_size, cfg.workers, pin) if val_set is not None else None
     autocast_dtype = torch.float16 if device.type == "cuda" else torch.bfloat16
 
     for epoch in range(start_epoch, cfg.epochs):
@@ -384,7 +375,7 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
                        "best_value": best_value, "rng": capture_rng_state()}
             save_checkpoint(run_dir / LAST, payload)
             if is_best:
-                save_checkpoint(run_dir / BEST, payload)
+                copy_checkpoint(run_dir / LAST, run_dir / BEST)
             write_text_atomic(run_dir / METRICS_FILE, _format_metrics(rows))
             log.info("epoch %d/%d: loss %.4f, val median %s m / %s deg, %.1f img/s", epoch + 1, cfg.epochs,
                      row["loss"], _fmt(row["val_median_m"]), _fmt(row["val_median_deg"]), row["images_per_s"])

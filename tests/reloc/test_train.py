@@ -37,14 +37,14 @@ def tiny_config(dataset: Path, run_dir: Path, **changes: object) -> TrainConfig:
 
 def test_cli_tiny_run_end_to_end(dataset: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
-    assert main([str(dataset), "-o", str(run), "--epochs", "1", "--val-split", "val", *TINY]) == 0
+    assert main([str(dataset), "-o", str(run), "--epochs", "1", "--val-split", "val", *TINY, "--workers", "1"]) == 0
     assert sorted(p.name for p in run.iterdir()) == ["checkpoint_best.pt", "checkpoint_last.pt", "config.yaml",
                                                      "metrics.csv"]
     lines = (run / "metrics.csv").read_text().splitlines()
     assert lines[0].startswith("epoch,loss,loss_aux1,loss_aux2,loss_final,") and len(lines) == 2
     assert float(lines[1].split(",")[7]) > 0  # val_median_m
     cfg = TrainConfig.from_dict(read_config(run / "config.yaml"))
-    assert cfg == tiny_config(dataset, run, val_split="val")
+    assert cfg == tiny_config(dataset, run, val_split="val", workers=1)
 
     predictor = load_run(run)
     assert predictor.channels == "rgbd"
@@ -76,7 +76,8 @@ def test_labels_round_trip_in_float64(dataset: Path) -> None:
 
 
 def test_overfit_drives_loss_down(dataset: Path, tmp_path: Path) -> None:
-    cfg = tiny_config(dataset, tmp_path / "run", channels="rgb", epochs=8, lr=1e-3, dropout=0.0, dropout_aux=0.0)
+    four = write_tiny_dataset(tmp_path / "four", {"train": 4}, size_wh=(80, 64))
+    cfg = tiny_config(four, tmp_path / "run", channels="rgb", epochs=8, lr=1e-3, dropout=0.0, dropout_aux=0.0)
     result = train(cfg)
     losses = [row["loss"] for row in result.metrics]
     assert losses[-1] < 0.5 * losses[0], losses
@@ -144,6 +145,10 @@ def test_bad_input_is_one_line_exit_1(dataset: Path, tmp_path: Path, capsys: pyt
 
     assert main([str(dataset), "-o", str(out), "--pretrained", str(tmp_path / "absent.pth"), *TINY]) == 1
     assert "absent.pth" in capsys.readouterr().err
+    other = tmp_path / "other.pth"
+    torch.save({"conv1.conv.weight": torch.zeros(32, 3, 7, 7)}, other)
+    assert main([str(dataset), "-o", str(out), "--pretrained", str(other), *TINY]) == 1
+    assert "conv1.conv.weight (32, 3, 7, 7) vs model (64, 4, 7, 7)" in capsys.readouterr().err
     assert not out.exists()
 
 

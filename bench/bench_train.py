@@ -1,0 +1,135 @@
+"""train-reloc speed: loader overhead, training images/s and inference latency on the CPU.
+
+* ``train-loader-overhead``: one training step (batch 32, crop 112, rgbd, Adam) fed by the real
+  loader (PNG decode, crop, normalise; default 2 workers) against the same step on a batch already
+  in memory. ``ratio`` = in-memory / real step time; the issue's target is overhead <= 1.10,
+  i.e. ratio >= 0.909.
+* ``train-images-per-s-cpu``: the same real-loader training at the paper's crop 224, batch 32.
+* ``infer-latency-cpu-ms``: one 4-channel 224x224 frame through the final head (eval, no grad);
+  the paper (Jo et al. 2019) reports 5.9 ms per frame on a GTX 1070 GPU.
+
+The dataset is synthetic: 455x256 textured RGB and range PNGs, stored at the training size.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import RandomSampler
+
+from fusionloc.bench.common import BenchRow, check, median_seconds
+from fusionloc.calib.transforms import from_rotvec
+from fusionloc.dataset.layout import rgb_relpath, write_manifest
+from fusionloc.reloc.data import PoseDataset, compute_normalization, make_loader
+from fusionloc.reloc.loss import PoseLoss
+from fusionloc.reloc.posenet import PoseNet
+from fusionloc.reloc.train import TrainModule
+
+SIZE_WH = (455, 256)
+BATCH = 32
+OVERHEAD_LIMIT = 1.10
+PAPER_GPU_MS = 5.9  # Jo et al. 2019, GTX 1070
+
+
+def _write_dataset(root: Path, n: int, rng: np.random.Generator) -> None:
+    width, height = SIZE_WH
+    (root / "train" / "rgb").mkdir(parents=True)
+    (root / "train" / "range").mkdir(parents=True)
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+    names, poses = [], []
+    for i in range(n):
+        phase = rng.uniform(0, 10)
+        base = 127 + 60 * np.sin(xx / 17 + phase) * np.cos(yy / 23) + rng.normal(0, 8, (height, width))
+        rgb = np.clip(np.stack([base, np.roll(base, 5, 1), base[::-1]], -1), 0, 255).astype(np.uint8)
+        range_mm = (3000 + 20 * yy + 500 * phase).astype(np.uint16)
+        range_mm[: height // 5] = 0
+        cv2.imwrite(str(root / "train" / "rgb" / f"{i:06d}.png"), rgb)
+        cv2.imwrite(str(root / "train" / "range" / f"{i:06d}.png"), range_mm)
+        names.append(rgb_relpath("train", f"{i:06d}.png"))
+        poses.append(from_rotvec([0, 0.1 * phase, 0], [phase, 0, 0]))
+    write_manifest(root, "train", names, np.stack(poses))
+
+
+def _trainer() -> tuple[TrainModule, torch.optim.Optimizer]:
+    torch.manual_seed(0)
+    module = TrainModule(PoseNet(4), PoseLoss()).train()
+    return module, torch.optim.Adam(module.parameters(), lr=1e-4)
+
+
+def _step(module: TrainModule, optimizer: torch.optim.Optimizer, batch: tuple[torch.Tensor, ...]) -> None:
+    total, _ = module(*batch)
+    optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    optimizer.step()
+
+
+def _real_loader_seconds(root: Path, crop: int, steps: int, workers: int) -> float:
+    """Mean seconds per step over ``steps`` steps after one warm-up step, loader included."""
+    norm = compute_normalization(root, "train", "rgbd", SIZE_WH)
+    data = PoseDataset(root, "train", "rgbd", SIZE_WH, crop, norm, train=True)
+    loader = make_loader(data, BATCH, workers, pin_memory=False, sampler=RandomSampler(data), drop_last=True)
+    module, optimizer = _trainer()
+    it = iter(loader)
+    _step(module, optimizer, next(it))
+    start = time.perf_counter()
+    for _ in range(steps):
+        _step(module, optimizer, next(it))
+    return (time.perf_counter() - start) / steps
+
+
+def _memory_seconds(crop: int, steps: int) -> float:
+    module, optimizer = _trainer()
+    batch = (torch.randn(BATCH, 4, crop, crop), torch.randn(BATCH, 3), torch.nn.functional.normalize(
+        torch.randn(BATCH, 4), dim=1))
+    _step(module, optimizer, batch)
+    start = time.perf_counter()
+    for _ in range(steps):
+        _step(module, optimizer, batch)
+    return (time.perf_counter() - start) / steps
+
+
+def _infer_ms(device: str) -> float:
+    net = PoseNet(4).eval().to(device)
+    x = torch.randn(1, 4, 224, 224, device=device)
+
+    def once() -> None:
+        with torch.no_grad():
+            net(x)
+        if device == "cuda":
+            torch.cuda.synchronize()
+
+    return 1000.0 * median_seconds(once, repeats=20, warmup=3)
+
+
+def rows(quick: bool) -> list[BenchRow]:
+    torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) - 1))
+    steps = 2 if quick else 4
+    workers = 2
+    rng = np.random.default_rng(0)
+    out: list[BenchRow] = []
+    with tempfile.TemporaryDirectory(prefix="bench-train-") as tmp:
+        root = Path(tmp)
+        _write_dataset(root, BATCH * (steps + 1), rng)
+        crop = 112
+        real_s = _real_loader_seconds(root, crop, steps, workers)
+        mem_s = _memory_seconds(crop, steps)
+        ratio = mem_s / real_s
+        out.append(BenchRow(f"train-loader-overhead (b{BATCH} crop{crop} w{workers})", real_s, mem_s, "s/step",
+                            ratio, f">= {1 / OVERHEAD_LIMIT:.3f}", check(ratio, ">=", 1 / OVERHEAD_LIMIT)))
+        full_s = _real_loader_seconds(root, 224, 1 if quick else 2, workers)
+        out.append(BenchRow("train-images-per-s-cpu (b32 crop224)", BATCH / full_s, None, "img/s", None))
+    cpu_ms = _infer_ms("cpu")
+    # reference: the paper's GPU figure, for scale only (no CPU figure is published)
+    out.append(BenchRow("infer-latency-cpu-ms (b1 224 rgbd)", cpu_ms, PAPER_GPU_MS, "ms", None, "paper: GTX 1070"))
+    if torch.cuda.is_available():
+        gpu_ms = _infer_ms("cuda")
+        ratio = PAPER_GPU_MS / gpu_ms
+        out.append(BenchRow("infer-latency-gpu-ms (b1 224 rgbd)", gpu_ms, PAPER_GPU_MS, "ms", ratio, ">= 1.0",
+                            check(ratio, ">=", 1.0)))
+    return out

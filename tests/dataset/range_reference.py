@@ -19,6 +19,8 @@ def brute_force_mm(points_lidar, T_cam_lidar, camera, size_wh, mode="euclidean")
             continue
         key = (int(np.floor((row + 0.5) * h_out / camera.height)), int(np.floor((col + 0.5) * w_out / camera.width)))
         r = float(np.linalg.norm(p)) if mode == "euclidean" else float(p[2])
+        if not 1 <= round(r * 1000) <= 65535:  # beyond uint16 millimetres: no return
+            continue
         best[key] = min(best.get(key, np.inf), r)
     out = np.zeros((h_out, w_out), np.int64)
     for (r, c), value in best.items():

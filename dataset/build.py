@@ -120,10 +120,16 @@ class BagReport:
     last_ns: int | None = None
     frames: int = 0
     skipped: Counter[str] = field(default_factory=Counter)
+    sync_tolerance_ns: int | None = None
+    out_of_order: Counter[str] = field(default_factory=Counter)  # stamps earlier than their topic's previous
+    _previous: dict[str, int] = field(default_factory=dict)
 
-    def seen(self, stamp_ns: int) -> None:
+    def seen(self, topic: str, stamp_ns: int) -> None:
         self.first_ns = stamp_ns if self.first_ns is None else min(self.first_ns, stamp_ns)
         self.last_ns = stamp_ns if self.last_ns is None else max(self.last_ns, stamp_ns)
+        if stamp_ns < self._previous.get(topic, stamp_ns):
+            self.out_of_order[topic] += 1
+        self._previous[topic] = stamp_ns
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -134,6 +140,8 @@ class BagReport:
             "scans": self.scans, "images": self.images,
             "lidar_frame": self.lidar_frame, "body_frame": self.body_frame, "world_frame": self.world_frame,
             "T_body_lidar": np.round(self.T_body_lidar, 12).tolist(), "T_body_lidar_source": self.T_body_lidar_source,
+            "sync_tolerance_s": None if self.sync_tolerance_ns is None else self.sync_tolerance_ns * 1e-9,
+            "stamps_out_of_order": dict(self.out_of_order),
             "frames": self.frames, "skipped": dict(self.skipped),
         }
 
@@ -367,12 +375,12 @@ class _BagStream:
             if conn.topic == self.report.lidar_topic:
                 stamp = self.bag.stamp_ns(raw, conn.topic)
                 self.report.scans += 1
-                self.report.seen(stamp)
+                self.report.seen(conn.topic, stamp)
                 self._gate(self.associator.add_scan(stamp, (raw, conn.msgtype)))
             elif conn.topic == self.report.image_topic:
                 stamp = self.bag.stamp_ns(raw, conn.topic)
                 self.report.images += 1
-                self.report.seen(stamp)
+                self.report.seen(conn.topic, stamp)
                 self._gate(self.associator.add_image(stamp, (raw, conn.msgtype)))
             else:
                 assert self.pose_source is not None and isinstance(self.track, GrowingTrack)
@@ -384,6 +392,9 @@ class _BagStream:
         if isinstance(self.track, GrowingTrack) and len(self.track) == 0 and self.pose_source is not None:
             raise self.pose_source.nothing_found()
         self.report.skipped.update(self.associator.skipped)
+        self.report.sync_tolerance_ns = self.associator.tolerance_ns
+        for topic, count in self.report.out_of_order.items():
+            log.warning("%s: %s: %d header stamps earlier than the previous one", self.bag.path, topic, count)
 
     def _gate(self, pairs: list[Pair]) -> None:
         for pair in pairs:
@@ -674,6 +685,10 @@ def _update_dataset_yaml(root: Path, existing: dict[str, Any], opts: BuildOption
         "created": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
         "options": split_options,
         "pose_tolerance_s": opts.pose_tolerance_ns * 1e-9, "max_pose_gap_s": opts.max_pose_gap_ns * 1e-9,
+        "association": {"sample_on": opts.sample_on,
+                         "rule": "lidar: one sample per scan with the nearest image within the tolerance, an image "
+                                 "serving at most one scan; camera: one sample per image with the nearest scan "
+                                 "within the tolerance (default: half the median scan period)"},
         "bags": [p.describe() for p in plans],
     }
     write_dataset_yaml(root, data)

@@ -35,7 +35,7 @@ def reference_decode(msg: Any, fields: list[str]) -> dict[str, np.ndarray]:
     dtype = np.dtype({"names": [f.name for f in msg.fields],
                       "formats": [order + POINTFIELD_NUMPY[f.datatype] for f in msg.fields],
                       "offsets": [f.offset for f in msg.fields], "itemsize": msg.point_step})
-    points = np.frombuffer(np.asarray(msg.data, dtype=np.uint8).tobytes(), dtype=dtype)
+    points = np.frombuffer(np.asarray(msg.data, dtype=np.uint8), dtype=dtype)
     x = points["x"].astype(np.float64)
     y = points["y"].astype(np.float64)
     z = points["z"].astype(np.float64)

@@ -157,10 +157,17 @@ def test_unsupported_and_broken_images(tmp_path):
         decode_image(comp, "/c")
 
 
-def test_resize_rgb_sizes():
+def test_resize_rgb_sizes_and_quality():
+    import cv2
+
     img = np.zeros((720, 1280, 3), np.uint8)
     assert resize_rgb(img, (455, 256)).shape == (256, 455, 3)
     assert resize_rgb(img, (1280, 720)) is img
+    assert resize_rgb(img[:100, :100], (160, 120)).shape == (120, 160, 3)
+    yy, xx = np.mgrid[0:720, 0:1280]
+    smooth = np.stack([xx * 255 // 1279, yy * 255 // 719, (xx + yy) * 255 // 1998], 2).astype(np.uint8)
+    area = cv2.resize(smooth, (455, 256), interpolation=cv2.INTER_AREA).astype(int)
+    assert np.abs(resize_rgb(smooth, (455, 256)).astype(int) - area).max() <= 2
 
 
 def test_pose_messages_and_tf_round_trip(bag_path):

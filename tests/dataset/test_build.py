@@ -287,3 +287,17 @@ def test_empty_nan_and_unsupported_scans(tmp_path, capsys):
                                str(tmp_path / "c.yaml"), "--pose-topic", "/odom", "--full-resolution",
                                "--no-progress", "--deskew"]) == 1
     assert "--deskew needs a per-point time field" in capsys.readouterr().err
+
+
+def test_several_bags_make_one_split(drive, tmp_path):
+    root, truth = drive
+    second = tmp_path / "second.bag"
+    write_drive_bag(second, "ros1", scans=5, sweep_s=0.0, rng=3)
+    out = tmp_path / "ds"
+    assert build_dataset.main([str(root / "drive.bag"), str(second), "-o", str(out), "--split", "train", "--calib",
+                               str(root / "calib.yaml"), "--pose-topic", "/odom", "--size", "80x60",
+                               "--workers", "0", "--no-progress"]) == 0
+    manifest = read_manifest(out, "train")
+    assert len(manifest) == 13 and len(set(manifest.rgb_paths)) == 13
+    bags = read_dataset_yaml(out)["splits"]["train"]["bags"]
+    assert [b["frames"] for b in bags] == [8, 5] and bags[1]["path"].endswith("second.bag")

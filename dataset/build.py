@@ -36,7 +36,7 @@ from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.formats import Calibration, calibration_to_dict
 from fusionloc.calib.projection import RangeMode
 from fusionloc.calib.transforms import invert, validate_transform
-from fusionloc.dataset.associate import MAX_PENDING, Pair, SampleOn, StreamAssociator
+from fusionloc.dataset.associate import Pair, SampleOn, StreamAssociator
 from fusionloc.dataset.bagread import CAMERA_INFO, COMPRESSED_IMAGE, IMAGE_TYPES, POINTCLOUD2, Bag
 from fusionloc.dataset.deskew import TIME_FIELDS, deskew_points, point_times_ns
 from fusionloc.dataset.images import (
@@ -56,6 +56,7 @@ from fusionloc.errors import DatasetError, OutputExistsError
 log = logging.getLogger(__name__)
 DEFAULT_SIZE_WH = (455, 256)  # the paper's resize before the 224 crop
 POSE_KEEP_NS = 5_000_000_000  # poses older than this before the latest sample are pruned
+GATE_LIMIT = 16  # samples (each holding a raw image) waiting for the pose track before it is read as is
 COMPOSITION = "T_world_cam(t_image) = T_world_body(t_image) @ T_body_lidar @ inv(T_cam_lidar)"
 
 
@@ -419,7 +420,7 @@ class _BagStream:
         while self.waiting:
             head = self.waiting[0]
             complete = not isinstance(self.track, GrowingTrack) or final
-            if not complete and len(self.waiting) <= MAX_PENDING and (latest is None or latest < head.need_ns):
+            if not complete and len(self.waiting) <= GATE_LIMIT and (latest is None or latest < head.need_ns):
                 return
             self.waiting.popleft()
             self._emit(head)
@@ -539,9 +540,8 @@ def _open_stream(bag: Bag, opts: BuildOptions, calib: Calibration, camera_file: 
         if opts.pose_topic is None:
             raise DatasetError(f"{path}: no pose source: give --pose-topic or --poses FILE.tum")
         source = PoseSource(bag, opts.pose_topic, opts.pose_parent, opts.pose_child)
-        for _, _, raw in bag.messages([source.topic]):
-            if source.poses(raw):
-                break
+        if not any(source.poses(raw) for _, _, raw in bag.messages([source.topic])):
+            raise source.nothing_found()
         world, body = source.parent or "world", source.child or (opts.pose_frame or lidar_frame).lstrip("/")
         track = GrowingTrack(world, body)
     static = read_static_transforms(bag)

@@ -9,7 +9,9 @@ types. Bags are opened read-only.
 from __future__ import annotations
 
 import os
+import queue
 import struct
+import threading
 from collections.abc import Collection, Iterator
 from pathlib import Path
 from types import TracebackType
@@ -117,13 +119,18 @@ class Bag:
         raise BagError(f"{self.path}: {what} {role} topics of type {' or '.join(msgtypes)} "
                        f"(name one with the {role} topic option); topics: {_describe(present)}")
 
-    def messages(self, topics: Collection[str]) -> Iterator[tuple[Any, int, bytes]]:
-        """Lazy ``(connection, bag_time_ns, raw)`` of ``topics``, in bag time order."""
+    def messages(self, topics: Collection[str], prefetch: int = 0) -> Iterator[tuple[Any, int, bytes]]:
+        """Lazy ``(connection, bag_time_ns, raw)`` of ``topics``, in bag time order.
+
+        ``prefetch`` > 0 reads ahead in a thread (at most that many messages), so file reads
+        overlap the caller's work.
+        """
         conns = [c for c in self._reader.connections if c.topic in topics]
         if not conns:
             return
+        stream = self._reader.messages(connections=conns)
         try:
-            yield from self._reader.messages(connections=conns)
+            yield from (_read_ahead(stream, prefetch) if prefetch > 0 else stream)
         except Exception as err:  # truncated or corrupt chunks surface here
             raise BagError(f"{self.path}: cannot read messages of {', '.join(sorted(topics))} "
                            f"({_reason(err)})") from err
@@ -146,6 +153,44 @@ class Bag:
             return header_stamp_ns(raw, self.is_ros2)
         except BagError as err:
             raise BagError(f"{self.path}: {topic}: {err}") from err
+
+
+_END = object()
+
+
+def _read_ahead(stream: Iterator[Any], size: int) -> Iterator[Any]:
+    """Items of ``stream`` produced by a thread into a queue of ``size``; its errors re-raised here."""
+    items: queue.Queue[Any] = queue.Queue(maxsize=size)
+    stop = threading.Event()
+
+    def produce() -> None:
+        try:
+            for item in stream:
+                while not stop.is_set():
+                    try:
+                        items.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if stop.is_set():
+                    return
+            items.put(_END)
+        except BaseException as err:  # handed to the consumer
+            items.put(err)
+
+    thread = threading.Thread(target=produce, name="bag-read-ahead", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = items.get()
+            if item is _END:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join()
 
 
 def _reason(err: BaseException) -> str:

@@ -56,6 +56,7 @@ from fusionloc.errors import DatasetError, OutputExistsError
 log = logging.getLogger(__name__)
 DEFAULT_SIZE_WH = (455, 256)  # the paper's resize before the 224 crop
 POSE_KEEP_NS = 5_000_000_000  # poses older than this before the latest sample are pruned
+READ_AHEAD = 8  # messages read ahead by a thread while samples are processed
 GATE_LIMIT = 16  # samples (each holding a raw image) waiting for the pose track before it is read as is
 COMPOSITION = "T_world_cam(t_image) = T_world_body(t_image) @ T_body_lidar @ inv(T_cam_lidar)"
 
@@ -372,7 +373,7 @@ class _BagStream:
         topics = [self.report.lidar_topic, self.report.image_topic]
         if self.pose_source is not None:
             topics.append(self.pose_source.topic)
-        for conn, _, raw in self.bag.messages(topics):
+        for conn, _, raw in self.bag.messages(topics, prefetch=READ_AHEAD):
             if conn.topic == self.report.lidar_topic:
                 stamp = self.bag.stamp_ns(raw, conn.topic)
                 self.report.scans += 1

@@ -281,3 +281,24 @@ def test_writer_refuses_existing_and_type_change(tmp_path):
         with BagWriter(tmp_path / "v.bag", "ros1") as bag:
             bag.add_image("/x", 1, "cam", np.zeros((2, 2, 3), np.uint8))
             bag.add_odometry("/x", 2, "map", "base", np.eye(4))
+
+
+def test_read_ahead_yields_the_same_stream_and_its_errors(tmp_path):
+    from fusionloc.dataset.bagread import _read_ahead
+
+    path = tmp_path / "r.bag"
+    _write_small(path, "ros1")
+    with Bag(path) as bag:
+        plain = [(c.topic, t, bytes(r)) for c, t, r in bag.messages(["/img"])]
+        ahead = [(c.topic, t, bytes(r)) for c, t, r in bag.messages(["/img"], prefetch=3)]
+    assert plain == ahead and len(plain) == 20
+
+    def failing():
+        yield 1
+        raise ValueError("chunk 2 is corrupt")
+
+    with pytest.raises(ValueError, match="chunk 2 is corrupt"):
+        list(_read_ahead(failing(), 2))
+    early = _read_ahead(iter(range(100)), 2)
+    assert next(early) == 0
+    early.close()  # the reading thread stops when the consumer does

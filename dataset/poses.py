@@ -35,6 +35,39 @@ log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
 
 
+NEAR_PI_RAD = 3.0  # relative rotations above this go through scipy (the closed-form log is ill-conditioned)
+
+
+def slerp_matrices(R_a: Array, R_b: Array, frac: NDArray[np.float64]) -> Array:
+    """SLERP of rotation matrices (M,3,3): ``R_a exp(frac log(R_a^T R_b))``, ``frac`` (M,).
+
+    Closed-form log (axis-angle from the skew part and the trace) and exp (Rodrigues) in numpy;
+    rotations farther apart than ``NEAR_PI_RAD`` use ``scipy.spatial.transform.Rotation``. For
+    the few poses per sample of a build this is many times faster than scipy's per-call overhead.
+    """
+    D = np.einsum("mji,mjk->mik", R_a, R_b)  # R_a^T R_b
+    skew = np.stack([D[:, 2, 1] - D[:, 1, 2], D[:, 0, 2] - D[:, 2, 0], D[:, 1, 0] - D[:, 0, 1]], axis=1)
+    sin_theta = 0.5 * np.linalg.norm(skew, axis=1)
+    theta = np.arctan2(sin_theta, 0.5 * (np.trace(D, axis1=1, axis2=2) - 1.0))
+    small = sin_theta < 1e-6
+    scale = np.where(small, 1.0 + theta * theta / 6.0, theta / np.where(small, 1.0, sin_theta))
+    rotvec = 0.5 * skew * scale[:, None] * frac[:, None]
+    far = theta > NEAR_PI_RAD
+    if far.any():
+        rotvec[far] = Rotation.from_matrix(D[far]).as_rotvec() * frac[far, None]
+    # Rodrigues: exp([r]x) = I + sin(a)/a [r]x + (1 - cos(a))/a^2 [r]x^2
+    a = np.linalg.norm(rotvec, axis=1)
+    tiny = a < 1e-8
+    safe = np.where(tiny, 1.0, a)
+    c1 = np.where(tiny, 1.0 - a * a / 6.0, np.sin(a) / safe)
+    c2 = np.where(tiny, 0.5 - a * a / 24.0, (1.0 - np.cos(a)) / (safe * safe))
+    K = np.zeros((len(a), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -rotvec[:, 2], rotvec[:, 1], -rotvec[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = rotvec[:, 2], -rotvec[:, 1], rotvec[:, 0]
+    E = np.eye(3) + c1[:, None, None] * K + c2[:, None, None] * (K @ K)
+    return R_a @ E
+
+
 @dataclass(frozen=True)
 class PoseTrack:
     """``T_parent_child`` (N,4,4) at ``stamps_ns`` (N,), strictly increasing."""
@@ -102,12 +135,8 @@ class PoseTrack:
         left, right = right[valid] - 1, right[valid]
         frac = (query[valid] - t[left]) / (t[right] - t[left]).astype(np.float64)  # < 0 or > 1 outside
         T_left, T_right = self.T_parent_child[left], self.T_parent_child[right]
-        R_left = Rotation.from_matrix(T_left[:, :3, :3])
-        delta = (R_left.inv() * Rotation.from_matrix(T_right[:, :3, :3])).as_rotvec()
-        # SLERP: R_left * exp(frac * log(R_left^T R_right)); linear translation
-        R = R_left * Rotation.from_rotvec(delta * frac[:, None])
         T = np.tile(np.eye(4), (len(left), 1, 1))
-        T[:, :3, :3] = R.as_matrix()
+        T[:, :3, :3] = slerp_matrices(T_left[:, :3, :3], T_right[:, :3, :3], frac)
         T[:, :3, 3] = T_left[:, :3, 3] + frac[:, None] * (T_right[:, :3, 3] - T_left[:, :3, 3])
         out[valid] = T
         return out, valid
@@ -205,6 +234,18 @@ def _unit(q: Any) -> Array:
     return v / n
 
 
+def _tq_matrix(tq: Array) -> Array:
+    """4x4 transform of position + unit quaternion xyzw (7,); the closed form, per message (scipy's
+    per-call overhead is larger than the arithmetic)."""
+    x, y, z, w = tq[3:]
+    T = np.eye(4)
+    T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                 [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                 [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    T[:3, 3] = tq[:3]
+    return T
+
+
 _HAS_CHILD = {ODOMETRY: True, TRANSFORM_STAMPED: True, POSE_STAMPED: False, POSE_COV_STAMPED: False}
 
 
@@ -276,7 +317,7 @@ class PoseSource:
             except BagError as err:
                 raise BagError(f"{self.source}: {err}") from err
             self.parent, self.child = _strip(p), _strip(c) or self.child
-            return [(stamp, poses_from_tq(tq[None, :3], tq[None, 3:])[0])]
+            return [(stamp, _tq_matrix(tq))]
         out = []
         for tf in self.bag.deserialize(raw, self.msgtype, self.topic).transforms:
             edge = (_strip(tf.header.frame_id), _strip(tf.child_frame_id))

@@ -143,3 +143,24 @@ def test_growing_track_windows_match_the_full_track():
         np.testing.assert_allclose(a[ok_a], b[ok_b], atol=1e-12)
     growing.prune_before(2_000_000_000)
     assert len(growing) < len(stamps) and growing.window(2_000_000_000, 2_000_000_000) is not None
+
+
+def test_slerp_matrices_matches_scipy_including_large_angles():
+    from scipy.spatial.transform import Slerp
+
+    from fusionloc.dataset.poses import slerp_matrices
+
+    rng = np.random.default_rng(11)
+    R_a = Rotation.random(300, random_state=1)
+    angles = np.r_[rng.uniform(0, 1e-7, 50), rng.uniform(0, 3.1, 200), rng.uniform(3.0, np.pi - 1e-4, 50)]
+    axes = rng.normal(size=(300, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    R_b = R_a * Rotation.from_rotvec(axes * angles[:, None])
+    frac = rng.uniform(-0.3, 1.3, 300)
+    got = slerp_matrices(R_a.as_matrix(), R_b.as_matrix(), frac)
+    inside = (frac >= 0) & (frac <= 1)
+    for i in np.flatnonzero(inside)[:100]:
+        want = Slerp([0.0, 1.0], Rotation.concatenate([R_a[i], R_b[i]]))([frac[i]]).as_matrix()[0]
+        np.testing.assert_allclose(got[i], want, atol=1e-9)
+    want_all = (R_a * Rotation.from_rotvec((R_a.inv() * R_b).as_rotvec() * frac[:, None])).as_matrix()
+    np.testing.assert_allclose(got, want_all, atol=1e-9)

@@ -9,6 +9,7 @@ out, or inside a gap longer than ``max_gap_ns``, is invalid (never extrapolated 
 from __future__ import annotations
 
 import logging
+import math
 import struct
 from collections import deque
 from collections.abc import Iterable
@@ -285,7 +286,7 @@ def pose_from_raw(raw: bytes | memoryview, msgtype: str, is_ros2: bool) -> tuple
     except (struct.error, ValueError, IndexError) as err:
         raise BagError(f"a {msgtype} message of {len(raw)} bytes is truncated ({err})") from err
     q = values[3:]
-    norm = float(np.linalg.norm(q))
+    norm = math.hypot(*q)  # np.linalg.norm dispatches to BLAS: slow for one 4-vector
     if not np.isfinite(values).all() or norm < 1e-9:
         raise BagError(f"a {msgtype} message holds a non-finite pose or a zero quaternion: {values.tolist()}")
     tq = np.concatenate([values[:3], q / norm])

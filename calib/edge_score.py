@@ -42,9 +42,12 @@ class EdgeFrame:
 
 
 def make_edge_frame(points_lidar: ArrayLike, weights: ArrayLike, distance_image: ArrayLike,
-                    camera: CameraModel, *, min_weight: float = 0.0, centre: bool = True) -> EdgeFrame:
+                    camera: CameraModel, *, min_weight: float = 0.0, centre: bool = True,
+                    centre_window_px: int = 0) -> EdgeFrame:
     """Keep the points with weight > ``min_weight``; check the image matches the intrinsics;
-    with ``centre`` subtract the mean of D (see the module notes)."""
+    with ``centre`` subtract the mean of D (see the module notes), over the whole image or, with
+    ``centre_window_px`` > 1, over that window around each pixel (textured areas then score no
+    more than plain ones: only edges stronger than their surroundings count)."""
     P = check_finite(check_shape(points_lidar, (None, 3), "points_lidar"), "points_lidar")
     X = check_finite(check_shape(weights, (len(P),), "edge weights"), "edge weights")
     D = np.asarray(distance_image, dtype=np.float32)
@@ -52,7 +55,11 @@ def make_edge_frame(points_lidar: ArrayLike, weights: ArrayLike, distance_image:
         raise InputError(f"distance image: expected {camera.width}x{camera.height} for the intrinsics, "
                          f"got {D.shape[1] if D.ndim > 1 else '?'}x{D.shape[0]}")
     keep = X > min_weight
-    D_undistorted = camera.undistort_image(D - np.float32(D.mean()) if centre else D)
+    if centre and centre_window_px > 1:
+        D = D - cv2.blur(D, (centre_window_px, centre_window_px), borderType=cv2.BORDER_REFLECT)
+    elif centre:
+        D = D - np.float32(D.mean())
+    D_undistorted = camera.undistort_image(D)
     return EdgeFrame(P[keep].astype(np.float32), X[keep].astype(np.float32), np.ascontiguousarray(D_undistorted))
 
 
@@ -92,6 +99,12 @@ class EdgeScorer:
         mv = np.pad(v, (0, pad), constant_values=-10.0).reshape(rows, _REMAP_ROW)
         out = cv2.remap(D, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
         return out.reshape(-1)[:n]
+
+    def points_in_view(self, T_cam_lidar: ArrayLike) -> int:
+        """Number of edge points that project into the (undistorted) image."""
+        T = check_finite(check_shape(T_cam_lidar, (4, 4), "T_cam_lidar"), "T_cam_lidar")
+        u, v = self._pixels(T)
+        return int(((u >= 0) & (u <= self.camera.width - 1) & (v >= 0) & (v <= self.camera.height - 1)).sum())
 
     def frame_scores(self, T_cam_lidar: ArrayLike) -> NDArray[np.float64]:
         """Velas eq. 4 per frame: (F,) the weighted sum of D at the projected edge points."""

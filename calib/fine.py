@@ -1,15 +1,17 @@
 """Fine stage: coarse-to-fine 6-DOF search of the edge-alignment score around a start extrinsic.
 
 The extrinsic is searched as ``T = Exp(delta) @ T_start`` with ``delta`` = (rotation vector, translation)
-in the camera frame, inside a box of +-``search_deg`` / +-``search_cm``. Levels of cyclic grid
-scans along each axis shrink the box around the best point, then a local optimiser (Powell)
-finishes. The uncertainty per axis is the half-width of the score peak at which the score falls
-by ``uncertainty_drop`` (from the curvature at the optimum), or the spread of re-optimised results
-over a bootstrap of frames. Pure numpy/scipy; no I/O.
+in the camera frame, inside a box of +-``search_deg`` / +-``search_cm``. A joint grid over
+the three rotations, then levels of cyclic grid scans along each axis that shrink the box
+around the best point, then a local optimiser (Powell) finishes. The uncertainty per axis is
+the half-width of the score peak at which the score falls by ``uncertainty_drop`` (from the
+curvature at the optimum), or the spread of re-optimised results over a bootstrap of frames.
+Pure numpy/scipy; no I/O.
 """
 
 from __future__ import annotations
 
+import itertools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -37,6 +39,7 @@ class FineConfig:
     search_deg: float = 2.0
     search_cm: float = 10.0
     grid_steps: int = 7
+    joint_rotation_steps: int = 9
     levels: int = 4
     shrink: float = 0.35
     max_cycles: int = 4
@@ -98,6 +101,17 @@ def _grid_search(objective: _Objective, config: FineConfig, half: NDArray[np.flo
     best = centre.copy()
     best_score = objective(best)
     seen = [best_score]
+    if config.joint_rotation_steps >= 3:
+        # a joint grid over the three rotations first: the peak is narrow in 6-D and axis scans
+        # from a start rotated about several axes at once can miss it
+        axes = [np.linspace(-half[i], half[i], config.joint_rotation_steps) for i in range(3)]
+        for rx, ry, rz in itertools.product(*axes):
+            trial = centre.copy()
+            trial[:3] += (rx, ry, rz)
+            value = objective(trial)
+            seen.append(value)
+            if value > best_score:
+                best, best_score = trial, value
     width = half.copy()
     for level in range(config.levels):
         for _ in range(config.max_cycles):
@@ -119,7 +133,7 @@ def _grid_search(objective: _Objective, config: FineConfig, half: NDArray[np.flo
             if not moved:
                 break
         width = width * config.shrink
-    spread = (max(seen) - min(seen)) / max(abs(max(seen)), 1e-300)
+    spread = (max(seen) - min(seen)) / max(max(abs(v) for v in seen), 1e-300)
     return best, best_score, spread
 
 
@@ -147,7 +161,7 @@ def _curvature_uncertainty(objective: _Objective, best: NDArray[np.float64], bes
         plus, minus = objective(best + e), objective(best - e)
         curvature[axis] = (plus + minus - 2.0 * best_score) / steps[axis] ** 2
     with np.errstate(divide="ignore", invalid="ignore"):
-        sigma = np.where(curvature < 0, np.sqrt(2.0 * config.uncertainty_drop * best_score / -curvature), np.inf)
+        sigma = np.where(curvature < 0, np.sqrt(2.0 * config.uncertainty_drop * abs(best_score) / -curvature), np.inf)
     return curvature, sigma
 
 
@@ -179,8 +193,8 @@ def refine(scorer: EdgeScorer, T_start: ArrayLike, config: FineConfig | None = N
     t_start = time.perf_counter()
     objective = _Objective(scorer, T0)
     start_score = objective(np.zeros(6))
-    if not start_score > 0:
-        raise CalibrationError("fine stage: no LiDAR edge point projects onto image edges at the start "
+    if scorer.points_in_view(T0) == 0:
+        raise CalibrationError("fine stage: no LiDAR edge point projects into the images at the start "
                                "extrinsic (check the initial calibration and the intrinsics)")
     half = np.array([cfg.search_deg] * 3 + [cfg.search_cm] * 3)
     best, best_score, spread = _grid_search(objective, cfg, half, np.zeros(6))

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -49,10 +49,13 @@ class CalibConfig:
     min_edge_weight: float = 0.3
     compensate_slope: bool = False
     centre_distance: bool = True
+    centre_window_px: int = 31
     fine_scans_per_pose: int = 2
     max_targetless_frames: int = 40
     max_pair_gap_s: float = 0.06
     board_edges_only: bool = True
+    target_search_deg: float = 0.5
+    target_search_cm: float = 2.0
     workers: int = 2
 
     def to_dict(self) -> dict[str, Any]:
@@ -126,7 +129,7 @@ def _edge_frames(recording: Recording, views: list[EdgeView], config: CalibConfi
             points, weights = points[near], weights[near]
         D = edge_distance_image(recording.images[view.image].image_rgb, config.edge_alpha, config.edge_gamma)
         frames.append(make_edge_frame(points, weights, D, recording.camera, min_weight=config.min_edge_weight,
-                                      centre=config.centre_distance))
+                                      centre=config.centre_distance, centre_window_px=config.centre_window_px))
     return frames
 
 
@@ -224,9 +227,11 @@ def calibrate(recording: Recording, config: CalibConfig | None = None, *, target
                  coarse.kabsch_rms_m * 1e3, coarse.reprojection_rms_px)
     with _Stage(timings, "edge images"):
         frames = _edge_frames(recording, views, cfg, progress)
+    fine_cfg = cfg.fine if targetless else replace(cfg.fine, search_deg=cfg.target_search_deg,
+                                                      search_cm=cfg.target_search_cm)
     with _Stage(timings, "fine"):
         scorer = EdgeScorer(frames, recording.camera)
-        fine = refine(scorer, T_start, cfg.fine, rng=gen)
+        fine = refine(scorer, T_start, fine_cfg, rng=gen)
     timings["total"] = time.perf_counter() - start
     log.info("fine: score %.4g (start %.4g), %d evaluations of %d edge points", fine.score, fine.start_score,
              fine.evaluations, scorer.n_points)

@@ -33,8 +33,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--export", choices=sorted(EXPORT_SUFFIX), action="append", default=[],
                         help="also write this format beside the output (repeatable)")
     parser.add_argument("--overlay", type=Path, help="folder for overlay PNGs")
-    parser.add_argument("--search-deg", type=positive_float, default=None, help="fine search half-width, degrees")
-    parser.add_argument("--search-cm", type=positive_float, default=None, help="fine search half-width, cm")
+    parser.add_argument("--search-deg", type=positive_float, default=None,
+                        help="fine search half-width, degrees (default 2 targetless, 0.5 after the target stage)")
+    parser.add_argument("--search-cm", type=positive_float, default=None,
+                        help="fine search half-width, cm (default 10 targetless, 2 after the target stage)")
     parser.add_argument("--bootstrap", type=positive_int, default=None,
                         help="uncertainty from this many frame resamples (default: score curvature)")
     parser.add_argument("--gamma", type=positive_float, default=None, help="IDT decay per pixel (default 0.98)")
@@ -101,8 +103,10 @@ def run(args: argparse.Namespace) -> int:
     fine = config.fine
     if args.search_deg:
         fine = replace(fine, search_deg=args.search_deg)
+        config = replace(config, target_search_deg=args.search_deg)
     if args.search_cm:
         fine = replace(fine, search_cm=args.search_cm)
+        config = replace(config, target_search_cm=args.search_cm)
     if args.bootstrap:
         fine = replace(fine, bootstrap=args.bootstrap)
     config = replace(config, fine=FineConfig(**vars(fine)))

@@ -1,0 +1,70 @@
+import cv2
+import numpy as np
+import pytest
+
+from fusionloc.calib.camera import pinhole
+from fusionloc.calib.edge_score import EdgeScorer, make_edge_frame
+from fusionloc.calib.edges import edge_distance_image
+from fusionloc.calib.fine import FineConfig, refine
+from fusionloc.calib.transforms import from_rotvec, perturb, transform_error, transform_points
+from fusionloc.errors import CalibrationError
+
+CAMERA = pinhole(320, 240, 260.0, 260.0, 159.5, 119.5, (-0.05, 0.01, 0.0, 0.0, 0.0))
+T_CAM_LIDAR = from_rotvec(np.array([-1.2, 1.2, -1.2]) / np.sqrt(3) * 2.094, [0.05, -0.1, 0.02])
+
+
+def synthetic_frame(rng, n_quads=12, clutter=0):
+    """Random bright 3-D quads in front of the camera: the image shows them filled (step edges,
+    plus clutter lines when asked); the LiDAR edge points sample their outlines."""
+    image = np.zeros((CAMERA.height, CAMERA.width), np.uint8)
+    outline_cam = []
+    for _ in range(n_quads):
+        centre = np.array([rng.uniform(-3, 3), rng.uniform(-2, 2), rng.uniform(3, 9)])
+        axes = from_rotvec(rng.normal(0, 0.4, 3))[:3, :3] @ np.diag([rng.uniform(0.3, 1.0), rng.uniform(0.3, 1.0), 0])
+        corners = centre + np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]]) @ axes.T
+        t = np.linspace(0, 1, 40, endpoint=False)[:, None]
+        outline = np.concatenate([corners[i] + t * (corners[(i + 1) % 4] - corners[i]) for i in range(4)])
+        uv = CAMERA.project(outline)
+        if not np.isfinite(uv).all():
+            continue
+        cv2.fillPoly(image, [np.round(uv * 4).astype(np.int32)], int(rng.integers(80, 255)), cv2.LINE_AA, shift=2)
+        outline_cam.append(outline)
+    for _ in range(clutter):
+        a = rng.uniform([0, 0], [CAMERA.width, CAMERA.height]).astype(int)
+        b = rng.uniform([0, 0], [CAMERA.width, CAMERA.height]).astype(int)
+        cv2.line(image, (int(a[0]), int(a[1])), (int(b[0]), int(b[1])), 255, 2)
+    points_lidar = transform_points(np.linalg.inv(T_CAM_LIDAR), np.concatenate(outline_cam))
+    weights = rng.uniform(0.5, 2.0, len(points_lidar))
+    return make_edge_frame(points_lidar, weights, edge_distance_image(np.dstack([image] * 3)), CAMERA)
+
+
+@pytest.mark.parametrize("clutter", [0, 15])
+def test_refine_recovers_the_extrinsic(clutter):
+    rng = np.random.default_rng(clutter)
+    scorer = EdgeScorer([synthetic_frame(rng, clutter=clutter) for _ in range(3)], CAMERA)
+    start = perturb(T_CAM_LIDAR, np.radians([1.0, -0.8, 0.6]), [0.04, -0.03, 0.05])
+    result = refine(scorer, start, FineConfig(search_deg=2.0, search_cm=10.0))
+    rot_deg, trans_m = transform_error(result.T_cam_lidar, T_CAM_LIDAR)
+    assert rot_deg < 0.2 and trans_m < 0.03
+    assert result.score > result.start_score
+    assert result.frame_scores.shape == (3,)
+    assert set(result.uncertainty) == {"rot_x_deg", "rot_y_deg", "rot_z_deg", "trans_x_cm", "trans_y_cm", "trans_z_cm"}
+
+
+def test_flat_landscape_is_refused():
+    rng = np.random.default_rng(5)
+    frame = synthetic_frame(rng)
+    uv = CAMERA.project(transform_points(T_CAM_LIDAR, frame.points_lidar.astype(np.float64)))
+    central = (np.abs(uv[:, 0] - 160) < 60) & (np.abs(uv[:, 1] - 120) < 40)
+    flat = make_edge_frame(frame.points_lidar[central], frame.weights[central],
+                           np.ones((CAMERA.height, CAMERA.width), np.float32), CAMERA, centre=False)
+    with pytest.raises(CalibrationError, match="flat"):
+        refine(EdgeScorer([flat], CAMERA), T_CAM_LIDAR)
+
+
+def test_no_point_in_view_is_refused():
+    rng = np.random.default_rng(6)
+    frame = synthetic_frame(rng)
+    behind = from_rotvec([0.0, np.pi, 0.0]) @ T_CAM_LIDAR
+    with pytest.raises(CalibrationError, match="no LiDAR edge point projects into the images"):
+        refine(EdgeScorer([frame], CAMERA), behind)

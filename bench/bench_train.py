@@ -1,9 +1,9 @@
 """train-reloc speed: loader overhead, training images/s and inference latency on the CPU.
 
 * ``train-loader-overhead``: one training step (batch 32, crop 112, rgbd, Adam) fed by the real
-  loader (PNG decode, crop, normalise; default 2 workers) against the same step on a batch already
-  in memory. ``ratio`` = in-memory / real step time; the issue's target is overhead <= 1.10,
-  i.e. ratio >= 0.909.
+  loader (PNG decode, crop, normalise; 2 workers) against the same step on a batch already in
+  memory, alternating the two on one model (medians). ``ratio`` = in-memory / real step time;
+  the issue's target is overhead <= 1.10, i.e. ratio >= 0.909.
 * ``train-images-per-s-cpu``: the same real-loader training at the paper's crop 224, batch 32.
 * ``infer-latency-cpu-ms``: one 4-channel 224x224 frame through the final head (eval, no grad);
   the paper (Jo et al. 2019) reports 5.9 ms per frame on a GTX 1070 GPU.
@@ -69,29 +69,24 @@ def _step(module: TrainModule, optimizer: torch.optim.Optimizer, batch: tuple[to
     optimizer.step()
 
 
-def _real_loader_seconds(root: Path, crop: int, steps: int, workers: int) -> float:
-    """Mean seconds per step over ``steps`` steps after one warm-up step, loader included."""
+def _paired_step_seconds(root: Path, crop: int, steps: int, workers: int) -> tuple[float, float]:
+    """Median seconds per step (real loader, in-memory batch), alternating the two on one model."""
     norm = compute_normalization(root, "train", "rgbd", SIZE_WH)
     data = PoseDataset(root, "train", "rgbd", SIZE_WH, crop, norm, train=True)
     loader = make_loader(data, BATCH, workers, pin_memory=False, sampler=RandomSampler(data), drop_last=True)
     module, optimizer = _trainer()
     it = iter(loader)
-    _step(module, optimizer, next(it))
-    start = time.perf_counter()
+    in_memory = next(it)
+    _step(module, optimizer, in_memory)
+    real_s, mem_s = [], []
     for _ in range(steps):
+        start = time.perf_counter()
         _step(module, optimizer, next(it))
-    return (time.perf_counter() - start) / steps
-
-
-def _memory_seconds(crop: int, steps: int) -> float:
-    module, optimizer = _trainer()
-    batch = (torch.randn(BATCH, 4, crop, crop), torch.randn(BATCH, 3), torch.nn.functional.normalize(
-        torch.randn(BATCH, 4), dim=1))
-    _step(module, optimizer, batch)
-    start = time.perf_counter()
-    for _ in range(steps):
-        _step(module, optimizer, batch)
-    return (time.perf_counter() - start) / steps
+        real_s.append(time.perf_counter() - start)
+        start = time.perf_counter()
+        _step(module, optimizer, in_memory)
+        mem_s.append(time.perf_counter() - start)
+    return float(np.median(real_s)), float(np.median(mem_s))
 
 
 def _infer_ms(device: str) -> float:
@@ -109,20 +104,19 @@ def _infer_ms(device: str) -> float:
 
 def rows(quick: bool) -> list[BenchRow]:
     torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) - 1))
-    steps = 2 if quick else 4
+    steps = 3 if quick else 5
     workers = 2
     rng = np.random.default_rng(0)
     out: list[BenchRow] = []
     with tempfile.TemporaryDirectory(prefix="bench-train-") as tmp:
         root = Path(tmp)
-        _write_dataset(root, BATCH * (steps + 1), rng)
+        _write_dataset(root, BATCH * (steps + 2), rng)
         crop = 112
-        real_s = _real_loader_seconds(root, crop, steps, workers)
-        mem_s = _memory_seconds(crop, steps)
+        real_s, mem_s = _paired_step_seconds(root, crop, steps, workers)
         ratio = mem_s / real_s
         out.append(BenchRow(f"train-loader-overhead (b{BATCH} crop{crop} w{workers})", real_s, mem_s, "s/step",
                             ratio, f">= {1 / OVERHEAD_LIMIT:.3f}", check(ratio, ">=", 1 / OVERHEAD_LIMIT)))
-        full_s = _real_loader_seconds(root, 224, 1 if quick else 2, workers)
+        full_s, _ = _paired_step_seconds(root, 224, 1 if quick else 2, workers)
         out.append(BenchRow("train-images-per-s-cpu (b32 crop224)", BATCH / full_s, None, "img/s", None))
     cpu_ms = _infer_ms("cpu")
     # reference: the paper's GPU figure, for scale only (no CPU figure is published)

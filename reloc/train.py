@@ -124,9 +124,26 @@ class TrainConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise FormatError(f"{source}: unknown config keys {unknown} (known: {sorted(known)})")
-        cfg = cls(**data)
-        cfg.resize = [int(v) for v in cfg.resize]
+        defaults = cls()
+        for key, value in data.items():
+            if not _same_kind(getattr(defaults, key), value):
+                raise FormatError(f"{source}: {key}: expected a value like {getattr(defaults, key)!r}, got {value!r}")
+        cfg = cls(**{k: (float(v) if isinstance(getattr(defaults, k), float) else v) for k, v in data.items()})
+        cfg.resize = list(cfg.resize)
         return cfg
+
+
+def _same_kind(default: Any, value: Any) -> bool:
+    """Whether a config ``value`` has the type of the field's ``default`` (None = optional string)."""
+    if default is None:
+        return value is None or isinstance(value, str)
+    if isinstance(default, bool) or isinstance(value, bool):
+        return isinstance(default, bool) and isinstance(value, bool)
+    if isinstance(default, float):
+        return isinstance(value, (int, float))
+    if isinstance(default, list):
+        return isinstance(value, list) and len(value) == len(default) and all(type(v) is int for v in value)
+    return isinstance(value, type(default))
 
 
 def read_config(path: str | os.PathLike[str]) -> dict[str, Any]:

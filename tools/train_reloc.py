@@ -8,6 +8,7 @@ and rank 0 writes the run folder.
 from __future__ import annotations
 
 import argparse
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -85,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = resolve_config(args)
     result = train(cfg, resume=getattr(args, "resume", False), overwrite=getattr(args, "overwrite", False))
-    if result.metrics:
+    if result.metrics and os.environ.get("RANK", "0") == "0":
         last = result.metrics[-1]
         print(f"{result.run_dir}: {result.epochs_done} epochs, last loss {last['loss']:.4f}, "
               f"best epoch {result.best_epoch}")

@@ -18,9 +18,9 @@ from fusionloc.reloc.checkpoint import load_checkpoint
 from fusionloc.reloc.data import labels_from_poses, poses_from_labels
 from fusionloc.reloc.inference import load_run
 from fusionloc.reloc.train import TrainConfig, read_config, train
-from fusionloc.tools.train_reloc import main
+from fusionloc.tools.train_reloc import build_parser, main, resolve_config
 
-TINY = ["--resize", "80x64", "--crop", "64", "--batch-size", "4", "--workers", "0", "--threads", "2",
+TINY = ["--resize", "80x64", "--crop", "64", "--batch-size", "4", "--workers", "0", "--threads", "1",
         "--no-progress"]
 
 
@@ -31,7 +31,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def tiny_config(dataset: Path, run_dir: Path, **changes: object) -> TrainConfig:
     cfg = TrainConfig(dataset=str(dataset), run_dir=str(run_dir), resize=[80, 64], crop=64, batch_size=4,
-                      workers=0, threads=2, progress=False, epochs=1)
+                      workers=0, threads=1, progress=False, epochs=1)
     return replace(cfg, **changes)
 
 
@@ -60,8 +60,23 @@ def test_cli_tiny_run_end_to_end(dataset: Path, tmp_path: Path) -> None:
     with pytest.raises(TrainingError, match="range_mm_uint16 is missing"):
         predictor.predict(rgb, None)
 
-    # the saved config reloads: --config gives the same setup, the output exists without --overwrite
+    # the saved config reloads: --config gives the same setup; the output exists without --overwrite
+    reloaded = resolve_config(build_parser().parse_args(["--config", str(run / "config.yaml"), "-o", "other"]))
+    assert reloaded == replace(cfg, run_dir="other")
     assert main(["--config", str(run / "config.yaml")]) == 1
+    # --resume continues from RUN/config.yaml and checkpoint_last.pt
+    assert main(["-o", str(run), "--resume", "--epochs", "2"]) == 0
+    assert [line.split(",")[0] for line in (run / "metrics.csv").read_text().splitlines()] == ["epoch", "1", "2"]
+
+
+def test_config_file_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "cfg.yaml"
+    path.write_text("epochs: ten\n")
+    assert main(["data", "-o", str(tmp_path / "run"), "--config", str(path)]) == 1
+    assert "cfg.yaml: epochs: expected" in capsys.readouterr().err
+    path.write_text("epoch: 3\n")
+    assert main(["data", "-o", str(tmp_path / "run"), "--config", str(path)]) == 1
+    assert "unknown config keys ['epoch']" in capsys.readouterr().err
 
 
 def test_labels_round_trip_in_float64(dataset: Path) -> None:
@@ -76,17 +91,18 @@ def test_labels_round_trip_in_float64(dataset: Path) -> None:
 
 
 def test_overfit_drives_loss_down(dataset: Path, tmp_path: Path) -> None:
-    four = write_tiny_dataset(tmp_path / "four", {"train": 4}, size_wh=(80, 64))
-    cfg = tiny_config(four, tmp_path / "run", channels="rgb", epochs=8, lr=1e-3, dropout=0.0, dropout_aux=0.0)
+    cfg = tiny_config(dataset, tmp_path / "run", channels="rgb", train_split="val", epochs=4, lr=1e-3,
+                      dropout=0.0, dropout_aux=0.0)
     result = train(cfg)
     losses = [row["loss"] for row in result.metrics]
     assert losses[-1] < 0.5 * losses[0], losses
 
 
 def test_resume_is_bit_identical(dataset: Path, tmp_path: Path) -> None:
-    straight = train(tiny_config(dataset, tmp_path / "a", epochs=2, learn_weights=True))
-    train(tiny_config(dataset, tmp_path / "b", epochs=1, learn_weights=True))
-    resumed = train(tiny_config(dataset, tmp_path / "b", epochs=2, learn_weights=True), resume=True)
+    cfg = tiny_config(dataset, tmp_path / "a", epochs=2, learn_weights=True, train_split="val", batch_size=2)
+    straight = train(cfg)
+    train(replace(cfg, run_dir=str(tmp_path / "b"), epochs=1))
+    resumed = train(replace(cfg, run_dir=str(tmp_path / "b")), resume=True)
     a = load_checkpoint(tmp_path / "a" / "checkpoint_last.pt")
     b = load_checkpoint(tmp_path / "b" / "checkpoint_last.pt")
     assert a["epoch"] == b["epoch"] == 2

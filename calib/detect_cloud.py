@@ -13,6 +13,7 @@ no I/O.
 from __future__ import annotations
 
 import logging
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -257,8 +258,11 @@ def detect_board_cloud(scans: list[tuple[NDArray[np.float64], NDArray[np.int64]]
 
         model, inliers = None, None
         if len(idx) >= cfg.min_rim_points:
-            model, inliers = ransac(xy[idx], CircleModel, min_samples=3, residual_threshold=cfg.circle_residual_m,
-                                    max_trials=cfg.ransac_trials, rng=gen, is_model_valid=plausible)
+            with warnings.catch_warnings():  # "no inliers" is reported below, per hole
+                warnings.simplefilter("ignore", UserWarning)
+                model, inliers = ransac(xy[idx], CircleModel, min_samples=3,
+                                        residual_threshold=cfg.circle_residual_m, max_trials=cfg.ransac_trials,
+                                        rng=gen, is_model_valid=plausible)
         if model is None or inliers is None or inliers.sum() < cfg.min_rim_points:
             missing.append(("TL", "TR", "BL", "BR")[hole])
             continue

@@ -53,3 +53,8 @@ def make_sweep(poses: int, extrinsic_seed: int, *, resolution: tuple[int, int] =
 @pytest.fixture(scope="session")
 def sweep() -> Sweep:
     return make_sweep(5, extrinsic_seed=3)
+
+
+@pytest.fixture(scope="session")
+def sweep_factory():
+    return make_sweep

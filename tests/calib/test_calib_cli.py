@@ -1,0 +1,80 @@
+import numpy as np
+import pytest
+import yaml
+
+from fusionloc.calib.fine import FineConfig
+from fusionloc.calib.pipeline import CalibConfig, calibrate
+from fusionloc.calib.transforms import perturb, transform_error
+from fusionloc.errors import CalibrationError
+from fusionloc.tools.calib_inputs import InputOptions, load_recording
+from fusionloc.tools.calib_lidar_cam import main
+from fusionloc.tools.sim_record import SweepConfig, record_calib_sweep
+
+
+@pytest.fixture(scope="module")
+def sweep_bag(tmp_path_factory):
+    out = tmp_path_factory.mktemp("calib") / "sweep"
+    record_calib_sweep(out, SweepConfig(poses=5, resolution=(640, 360), camera_hz=10.0, hold_scans=3,
+                                        extrinsic_seed=4))
+    truth = yaml.safe_load((out / "truth.yaml").read_text())
+    return out / "recording.bag", np.array(truth["T_cam_lidar"])
+
+
+def test_cli_calibrates_a_sweep(sweep_bag, tmp_path):
+    bag, truth = sweep_bag
+    out = tmp_path / "calib.yaml"
+    rc = main([str(bag), "-o", str(out), "--export", "kitti", "--export", "ros-tf", "--overlay",
+               str(tmp_path / "overlay"), "--no-progress"])
+    assert rc == 0
+    data = yaml.safe_load(out.read_text())
+    rot_deg, trans_m = transform_error(np.array(data["T_cam_lidar"]), truth)
+    assert rot_deg < 1.5 and trans_m < 0.05
+    assert data["mode"] == "target" and len(data["frame_scores"]) >= 3
+    assert set(data["uncertainty"]) == {"rot_x_deg", "rot_y_deg", "rot_z_deg", "trans_x_cm", "trans_y_cm",
+                                        "trans_z_cm"}
+    assert (tmp_path / "calib.kitti_velo_to_cam.txt").is_file() and (tmp_path / "calib.ros_static_tf.txt").is_file()
+    assert sorted(p.name for p in (tmp_path / "overlay").iterdir())[0].startswith("frame00_")
+    assert main([str(bag), "-o", str(out), "--no-progress"]) == 1  # exists without --overwrite
+
+
+def test_cli_wrong_topic_lists_those_present(sweep_bag, tmp_path, capsys):
+    bag, _ = sweep_bag
+    out = tmp_path / "calib.yaml"
+    assert main([str(bag), "-o", str(out), "--lidar-topic", "/nope", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "/nope not found" in err and "/velodyne_points" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def test_cli_intrinsics_errors(sweep_bag, tmp_path, capsys):
+    bag, _ = sweep_bag
+    out = tmp_path / "calib.yaml"
+    assert main([str(bag), "-o", str(out), "--camera-info", str(tmp_path / "missing.yaml"), "--no-progress"]) == 1
+    assert "missing.yaml" in capsys.readouterr().err
+    small = tmp_path / "small.yaml"
+    small.write_text(yaml.safe_dump({"image_width": 320, "image_height": 180, "distortion_model": "plumb_bob",
+                                     "camera_matrix": {"data": [300, 0, 160, 0, 300, 90, 0, 0, 1]},
+                                     "distortion_coefficients": {"data": [0, 0, 0, 0, 0]}}))
+    assert main([str(bag), "-o", str(out), "--camera-info", str(small), "--no-progress"]) == 1
+    assert "640x360 but the intrinsics are for 320x180" in capsys.readouterr().err
+    assert main([str(bag), "-o", str(out), "--targetless", "--no-progress"]) == 1
+    assert "--init" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_no_board_found_names_the_poses(sweep_factory):
+    sweep = sweep_factory(3, extrinsic_seed=5, board=False, scans_per_pose=3)
+    with pytest.raises(CalibrationError, match=r"no board found in any of \d+ still poses \(pose 0 \(scans"):
+        calibrate(sweep.recording, CalibConfig(workers=1), progress=False)
+
+
+def test_kitti_targetless_refinement(kitti_dir):
+    recording = load_recording(kitti_dir, InputOptions(kitti_frames=(1, 2)), progress=False)
+    T_kitti = recording.T_cam_lidar_init
+    start = perturb(T_kitti, np.radians([0.3, -0.25, 0.2]), [0.02, -0.01, 0.015])
+    config = CalibConfig(fine=FineConfig(search_deg=1.0, search_cm=5.0))
+    run = calibrate(recording, config, targetless=True, T_init=start, progress=False)
+    rot_deg, trans_m = transform_error(run.T_cam_lidar, T_kitti)
+    assert rot_deg < 0.25 < transform_error(start, T_kitti)[0]
+    assert trans_m < 0.1
+    assert run.fine.score > run.fine.start_score

@@ -1,0 +1,82 @@
+"""Loss, labels and the data pipeline of train-reloc, checked against hand-computed values."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from train_fixtures import write_tiny_dataset
+
+from fusionloc.errors import DatasetError, TrainingError
+from fusionloc.reloc.data import PoseDataset, compute_normalization, crop_offsets, read_range_mm, stack_channels
+from fusionloc.reloc.loss import PoseLoss
+
+
+def _outputs() -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor, torch.Tensor]:
+    xyz_true = torch.tensor([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]])
+    q_true = torch.tensor([[1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
+    xyz_pred = xyz_true + torch.tensor([[3.0, 4.0, 0.0], [0.0, 0.0, 1.0]])  # errors 5 and 1 -> mean 3
+    q_pred = torch.tensor([[2.0, 0.0, 0.0, 0.0], [0.0, 3.0, 0.0, 0.0]])  # unit errors 0 and sqrt(2)
+    return [(xyz_pred, q_pred)] * 3, xyz_true, q_true
+
+
+def test_fixed_beta_loss_matches_hand_computation() -> None:
+    outputs, xyz, q = _outputs()
+    total, heads = PoseLoss(beta=10.0)(outputs, xyz, q)
+    per_head = 3.0 + 10.0 * math.sqrt(2) / 2
+    assert [h.item() for h in heads] == pytest.approx([per_head] * 3)
+    assert total.item() == pytest.approx(1.6 * per_head)
+
+
+def test_learned_weights_start_at_kendall_values_and_train() -> None:
+    outputs, xyz, q = _outputs()
+    criterion = PoseLoss(learn_weights=True)
+    assert (criterion.s_x.item(), criterion.s_q.item()) == (0.0, -3.0)
+    total, heads = criterion(outputs, xyz, q)
+    # Kendall & Cipolla 2017: exp(-s_x) L_x + s_x + exp(-s_q) L_q + s_q
+    assert heads[0].item() == pytest.approx(3.0 + math.exp(3.0) * math.sqrt(2) / 2 - 3.0)
+    total.backward()
+    assert criterion.s_x.grad is not None and criterion.s_q.grad is not None
+
+
+def test_resize_keeps_range_values_and_crops_are_seeded() -> None:
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (72, 96, 3), dtype=np.uint8)
+    range_mm = rng.choice(np.array([0, 1500, 7000], dtype=np.uint16), (72, 96))
+    image = stack_channels(rgb, range_mm, (80, 64))
+    assert image.shape == (64, 80, 4) and image.dtype == np.float32
+    assert set(np.unique(np.round(image[..., 3] * 1000))) <= {0.0, 1500.0, 7000.0}  # nearest: no blending
+    assert 0.0 <= image[..., :3].min() and image[..., :3].max() <= 1.0
+    assert crop_offsets((64, 80), 64, None) == (0, 8)
+    a = crop_offsets((64, 80), 64, np.random.default_rng((0, 1, 5)))
+    assert a == crop_offsets((64, 80), 64, np.random.default_rng((0, 1, 5)))
+    with pytest.raises(TrainingError, match="crop: 100 px"):
+        crop_offsets((64, 80), 100, None)
+    with pytest.raises(DatasetError, match="differ in size"):
+        stack_channels(rgb, range_mm[:10], (80, 64))
+
+
+def test_normalization_from_training_split(tmp_path: Path) -> None:
+    root = write_tiny_dataset(tmp_path / "d", {"train": 6}, size_wh=(80, 64))
+    norm = compute_normalization(root, "train", "rgbd", (80, 64))
+    data = PoseDataset(root, "train", "rgbd", (80, 64), 64, norm, train=False)
+    images = torch.stack([data[i][0] for i in range(len(data))])
+    assert images.shape == (6, 4, 64, 64)
+    # statistics of the full frames; the centre crops are close to zero mean and unit spread
+    assert images.mean(dim=(0, 2, 3)).abs().max() < 0.3
+    assert torch.all((images.std(dim=(0, 2, 3)) > 0.5) & (images.std(dim=(0, 2, 3)) < 1.5))
+    assert norm.std[3] > 0.1 and norm.position_mean_m[2] == pytest.approx(30.0)
+    xyz = torch.stack([data[i][1] for i in range(len(data))])
+    assert xyz.mean(dim=0).abs().max() < 1e-4  # centred in float64 before the float32 cast
+
+
+def test_range_png_must_be_uint16(tmp_path: Path) -> None:
+    import cv2
+
+    path = tmp_path / "range.png"
+    cv2.imwrite(str(path), np.zeros((4, 4), np.uint8))
+    with pytest.raises(DatasetError, match="range.png: expected a single-channel uint16"):
+        read_range_mm(path)

@@ -80,9 +80,10 @@ def read_rgb(path: str | os.PathLike[str]) -> NDArray[np.uint8]:
     if image.dtype != np.uint8:
         raise DatasetError(f"{path}: expected an 8-bit RGB image, got {image.dtype}")
     if image.ndim == 2:
-        return cv2.cvtColor(image, cv2.COLOR_GRAY2RGB)
-    code = cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB
-    return cv2.cvtColor(image, code)
+        code = cv2.COLOR_GRAY2RGB
+    else:
+        code = cv2.COLOR_BGRA2RGB if image.shape[2] == 4 else cv2.COLOR_BGR2RGB
+    return np.asarray(cv2.cvtColor(image, code), dtype=np.uint8)
 
 
 def read_range_mm(path: str | os.PathLike[str]) -> NDArray[np.uint16]:
@@ -93,7 +94,7 @@ def read_range_mm(path: str | os.PathLike[str]) -> NDArray[np.uint16]:
     if image.dtype != np.uint16 or image.ndim != 2:
         raise DatasetError(f"{path}: expected a single-channel uint16 range PNG (mm), "
                            f"got {image.dtype} with shape {image.shape}")
-    return image
+    return np.asarray(image, dtype=np.uint16)
 
 
 def stack_channels(rgb: NDArray[np.uint8], range_mm: NDArray[np.uint16] | None,
@@ -103,9 +104,10 @@ def stack_channels(rgb: NDArray[np.uint8], range_mm: NDArray[np.uint16] | None,
     if range_mm is not None and range_mm.shape != rgb.shape[:2]:
         raise DatasetError(f"{name}: range image {range_mm.shape} and RGB image {rgb.shape[:2]} differ in size")
     if rgb.shape[:2] != (height, width):
-        rgb = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+        rgb = np.asarray(cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA), dtype=np.uint8)
         if range_mm is not None:  # nearest: never blend a return with "no return"
-            range_mm = cv2.resize(range_mm, (width, height), interpolation=cv2.INTER_NEAREST)
+            range_mm = np.asarray(cv2.resize(range_mm, (width, height), interpolation=cv2.INTER_NEAREST),
+                                  dtype=np.uint16)
     out = np.empty((height, width, 3 if range_mm is None else 4), np.float32)
     np.multiply(rgb, np.float32(1.0 / 255.0), out=out[..., :3])
     if range_mm is not None:

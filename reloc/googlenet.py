@@ -10,31 +10,32 @@ module uses a 3x3 convolution (``branch3``), and every convolution is followed b
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from fusionloc.errors import TrainingError
 
-# (name, in, 1x1, 3x3 reduce, 3x3, "5x5" reduce, "5x5", pool proj) -- Szegedy et al. 2015, Table 1.
-INCEPTION_CONFIG = (
-    ("inception3a", 192, 64, 96, 128, 16, 32, 32),
-    ("inception3b", 256, 128, 128, 192, 32, 96, 64),
-    ("inception4a", 480, 192, 96, 208, 16, 48, 64),
-    ("inception4b", 512, 160, 112, 224, 24, 64, 64),
-    ("inception4c", 512, 128, 128, 256, 24, 64, 64),
-    ("inception4d", 512, 112, 144, 288, 32, 64, 64),
-    ("inception4e", 528, 256, 160, 320, 32, 128, 128),
-    ("inception5a", 832, 256, 160, 320, 32, 128, 128),
-    ("inception5b", 832, 384, 192, 384, 48, 128, 128),
-)
+# (in, 1x1, 3x3 reduce, 3x3, "5x5" reduce, "5x5", pool proj) -- Szegedy et al. 2015, Table 1.
+INCEPTION_CONFIG = {
+    "inception3a": (192, 64, 96, 128, 16, 32, 32),
+    "inception3b": (256, 128, 128, 192, 32, 96, 64),
+    "inception4a": (480, 192, 96, 208, 16, 48, 64),
+    "inception4b": (512, 160, 112, 224, 24, 64, 64),
+    "inception4c": (512, 128, 128, 256, 24, 64, 64),
+    "inception4d": (512, 112, 144, 288, 32, 64, 64),
+    "inception4e": (528, 256, 160, 320, 32, 128, 128),
+    "inception5a": (832, 256, 160, 320, 32, 128, 128),
+    "inception5b": (832, 384, 192, 384, 48, 128, 128),
+}
 CLASSIFIER_PREFIXES = ("fc.", "aux1.fc2.", "aux2.fc2.")
 
 
 class BasicConv2d(nn.Module):
     """Conv (no bias) -> BatchNorm (eps 0.001) -> ReLU."""
 
-    def __init__(self, in_channels: int, out_channels: int, **kwargs: int) -> None:
+    def __init__(self, in_channels: int, out_channels: int, **kwargs: Any) -> None:
         super().__init__()
         self.conv = nn.Conv2d(in_channels, out_channels, bias=False, **kwargs)
         self.bn = nn.BatchNorm2d(out_channels, eps=0.001)
@@ -95,12 +96,18 @@ class GoogLeNet(nn.Module):
         self.conv2 = BasicConv2d(64, 64, kernel_size=1)
         self.conv3 = BasicConv2d(64, 192, kernel_size=3, padding=1)
         self.maxpool2 = nn.MaxPool2d(3, stride=2, ceil_mode=True)
-        for name, *channels in INCEPTION_CONFIG:
-            self.add_module(name, Inception(*channels))
-            if name == "inception3b":
-                self.maxpool3 = nn.MaxPool2d(3, stride=2, ceil_mode=True)
-            elif name == "inception4e":
-                self.maxpool4 = nn.MaxPool2d(2, stride=2, ceil_mode=True)
+        cfg = INCEPTION_CONFIG
+        self.inception3a = Inception(*cfg["inception3a"])
+        self.inception3b = Inception(*cfg["inception3b"])
+        self.maxpool3 = nn.MaxPool2d(3, stride=2, ceil_mode=True)
+        self.inception4a = Inception(*cfg["inception4a"])
+        self.inception4b = Inception(*cfg["inception4b"])
+        self.inception4c = Inception(*cfg["inception4c"])
+        self.inception4d = Inception(*cfg["inception4d"])
+        self.inception4e = Inception(*cfg["inception4e"])
+        self.maxpool4 = nn.MaxPool2d(2, stride=2, ceil_mode=True)
+        self.inception5a = Inception(*cfg["inception5a"])
+        self.inception5b = Inception(*cfg["inception5b"])
         self.num_classes = num_classes
         if num_classes is not None:
             if aux_logits:

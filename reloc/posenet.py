@@ -66,7 +66,7 @@ class PoseNet(GoogLeNet):
         self.aux2 = PoseAux(528, dropout_aux)
         self.head = PoseFinal(1024, dropout)
 
-    def forward(self, x: Tensor) -> list[tuple[Tensor, Tensor]] | tuple[Tensor, Tensor]:  # type: ignore[override]
+    def forward(self, x: Tensor) -> list[tuple[Tensor, Tensor]] | tuple[Tensor, Tensor]:
         x4a, x4d, x5b = self.trunk(x)
         final = self.head(x5b)
         if not self.training:

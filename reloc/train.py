@@ -128,9 +128,10 @@ class TrainConfig:
         for key, value in data.items():
             if not _same_kind(getattr(defaults, key), value):
                 raise FormatError(f"{source}: {key}: expected a value like {getattr(defaults, key)!r}, got {value!r}")
-        cfg = cls(**{k: (float(v) if isinstance(getattr(defaults, k), float) else v) for k, v in data.items()})
-        cfg.resize = list(cfg.resize)
-        return cfg
+        for key, value in data.items():
+            setattr(defaults, key, float(value) if isinstance(getattr(defaults, key), float) else value)
+        defaults.resize = list(defaults.resize)
+        return defaults
 
 
 def _same_kind(default: Any, value: Any) -> bool:
@@ -330,7 +331,8 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
     if ctx.is_main:
         write_config(run_dir / CONFIG_FILE, cfg)
 
-    sampler = DistributedSampler(train_set, num_replicas=ctx.world_size, rank=ctx.rank, shuffle=True, seed=cfg.seed)
+    sampler: DistributedSampler[int] = DistributedSampler(train_set, num_replicas=ctx.world_size, rank=ctx.rank,
+                                                          shuffle=True, seed=cfg.seed)
     pin = device.type == "cuda"
     loader = make_loader(train_set, cfg.batch_size // ctx.world_size, cfg.workers, pin, sampler)
     val_loader = make_loader(val_set, cfg.batch_size, cfg.workers, pin) if val_set is not None else None

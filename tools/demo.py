@@ -1,0 +1,236 @@
+"""``make demo``: the whole pipeline on the simulated rig, with a report.
+
+Runs, as a user would, the console programs of the toolkit: a target sweep → ``calib-lidar-cam``
+(error against the simulator's truth), three drives (train / test1 autumn / test2 winter) →
+``build-dataset`` with the *estimated* calibration (Table 1) → ``train-reloc`` rgb and rgbd →
+``eval-reloc --table`` (Table 2) → ``relocalize`` on the test1 recording, and writes
+``OUT/report.md`` with the tables, pictures and the exact commands. Sizes come from a preset
+(``demo`` fits 15 minutes on 2 CPU cores; ``tiny`` is the CI smoke test); they are a demo scale,
+not the paper's setting, and the report says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from fusionloc.errors import FusionlocError
+from fusionloc.tools.cli import add_verbose, run_main
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """Sizes of one demo run (everything else is each tool's default)."""
+
+    sweep_poses: int = 12
+    sweep_resolution: str = "1280x720"
+    drive_frames: dict[str, int] = field(default_factory=lambda: {"train": 600, "test1": 200, "test2": 200})
+    drive_resolution: str = "640x360"
+    camera_hz: float = 10.0
+    dataset_size: str = "228x128"
+    crop: int = 112
+    epochs: int = 12
+    batch_size: int = 16
+    particles: int = 1000
+    world_seed: int = 7
+    extrinsic_seed: int = 3
+
+
+PRESETS = {
+    "demo": DemoConfig(),
+    "tiny": DemoConfig(sweep_poses=4, sweep_resolution="640x360",
+                       drive_frames={"train": 24, "test1": 12, "test2": 12}, drive_resolution="320x180",
+                       dataset_size="114x64", crop=64, epochs=1, batch_size=8, particles=200),
+}
+DRIVE_SEEDS = {"train": 1, "test1": 2, "test2": 3}
+
+
+@dataclass
+class StepLog:
+    title: str
+    command: str
+    seconds: float
+
+
+class Demo:
+    """Runs the steps in order, echoing each command and keeping what the report needs."""
+
+    def __init__(self, out: Path, config: DemoConfig) -> None:
+        self.out = out
+        self.config = config
+        self.steps: list[StepLog] = []
+        self.bin = Path(sys.executable).parent
+
+    def run(self, title: str, argv: list[str], *, capture: bool = False) -> str:
+        exe = self.bin / argv[0]
+        cmd = [str(exe) if exe.exists() else argv[0], *argv[1:]]
+        shown = shlex.join(argv)
+        print(f"\n== {title}\n$ {shown}", flush=True)
+        start = time.perf_counter()
+        if capture:
+            proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=False)
+            sys.stdout.write(proc.stdout)
+        else:
+            proc = subprocess.run(cmd, check=False)
+        seconds = time.perf_counter() - start
+        if proc.returncode != 0:
+            raise FusionlocError(f"demo step '{title}' failed (exit {proc.returncode}): {shown}")
+        self.steps.append(StepLog(title, shown, seconds))
+        print(f"   ({seconds:.1f} s)", flush=True)
+        return proc.stdout if capture else ""
+
+    def path(self, *parts: str) -> str:
+        return str(self.out.joinpath(*parts))
+
+
+def calibration_error_text(truth_yaml: Path, estimate_yaml: Path) -> tuple[str, float, float]:
+    from fusionloc.calib.formats import read_calibration
+    from fusionloc.calib.transforms import transform_error
+
+    truth = read_calibration(truth_yaml)
+    est = read_calibration(estimate_yaml)
+    rot_deg, trans_m = transform_error(est.T_cam_lidar, truth.T_cam_lidar)
+    return (f"calibration error against the simulator's truth: {rot_deg:.3f} deg, {trans_m * 100:.2f} cm",
+            rot_deg, trans_m)
+
+
+def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
+    out.mkdir(parents=True, exist_ok=True)
+    demo = Demo(out, config)
+    total_start = time.perf_counter()
+    c = config
+
+    # 1. target sweep -> calibration
+    demo.run("simulate a target sweep", [
+        "sim-rig", "calib-sweep", demo.path("sweep"), "--poses", str(c.sweep_poses),
+        "--resolution", c.sweep_resolution, "--camera-hz", str(c.camera_hz), "--world-seed", str(c.world_seed),
+        "--extrinsic-seed", str(c.extrinsic_seed), "--overwrite"])
+    demo.run("calibrate LiDAR-camera from the sweep", [
+        "calib-lidar-cam", demo.path("sweep", "recording.bag"), "-o", demo.path("calib.yaml"),
+        "--overlay", demo.path("calib_overlay"), "--export", "ros-tf", "--overwrite"])
+    calib_line, rot_deg, trans_m = calibration_error_text(out / "sweep" / "truth.yaml", out / "calib.yaml")
+    print(calib_line, flush=True)
+
+    # 2. drives -> dataset with the estimated calibration
+    for split, frames in c.drive_frames.items():
+        demo.run(f"simulate the {split} drive", [
+            "sim-rig", "drive", demo.path("drives", split), "--condition", split, "--frames", str(frames),
+            "--seed", str(DRIVE_SEEDS[split]), "--world-seed", str(c.world_seed),
+            "--extrinsic-seed", str(c.extrinsic_seed), "--resolution", c.drive_resolution,
+            "--camera-hz", str(c.camera_hz), "--overwrite"])
+    for split in c.drive_frames:
+        demo.run(f"build the {split} split", [
+            "build-dataset", demo.path("drives", split, "recording.bag"), "-o", demo.path("dataset"),
+            "--split", split, "--calib", demo.path("calib.yaml"), "--pose-topic", "/odom",
+            "--size", c.dataset_size, "--overwrite"])
+    table1 = demo.run("Table 1", ["build-dataset", "--summary", demo.path("dataset")], capture=True)
+
+    # 3. train rgb and rgbd, Table 2
+    resize = c.dataset_size
+    for channels in ("rgb", "rgbd"):
+        demo.run(f"train PoseNet ({channels})", [
+            "train-reloc", demo.path("dataset"), "-o", demo.path(f"run_{channels}"), "--channels", channels,
+            "--epochs", str(c.epochs), "--batch-size", str(c.batch_size), "--resize", resize,
+            "--crop", str(c.crop), "--workers", "0", "--overwrite"])
+    splits = [s for s in c.drive_frames if s != "train"]
+    table2 = demo.run("Table 2", [
+        "eval-reloc", "--table", demo.path("run_rgb"), demo.path("run_rgbd"), "--splits", *splits,
+        "--particles", str(c.particles), "-o", demo.path("table2"), "--overwrite"], capture=True)
+
+    # 4. relocalize the raw test1 recording
+    demo.run("relocalize the test1 recording", [
+        "relocalize", demo.path("drives", "test1", "recording.bag"), "--run", demo.path("run_rgbd"),
+        "--calib", demo.path("calib.yaml"), "-o", demo.path("relocalize", "test1_pf.tum"),
+        "--gt", "/odom", "--particles", str(c.particles), "--overwrite"])
+
+    total = time.perf_counter() - total_start
+    write_report(demo, preset, calib_line, rot_deg, trans_m, table1, table2, total)
+    print(f"\ndemo finished in {total / 60:.1f} min; report: {out / 'report.md'}", flush=True)
+    return 0
+
+
+def _images(folder: Path, root: Path) -> list[str]:
+    return [f"![{p.stem}]({p.relative_to(root).as_posix()})" for p in sorted(folder.rglob("*.png"))] \
+        if folder.is_dir() else []
+
+
+def write_report(demo: Demo, preset: str, calib_line: str, rot_deg: float, trans_m: float, table1: str,
+                 table2: str, total_s: float) -> None:
+    from fusionloc.atomic import write_text_atomic
+
+    out, c = demo.out, demo.config
+    lines = [
+        "# fusionloc demo report",
+        "",
+        f"Preset `{preset}` on {platform.machine()} with {os.cpu_count()} CPU cores, "
+        f"{total_s / 60:.1f} minutes after set-up.",
+        "",
+        "This is a demo scale, not the paper's setting: drives of "
+        + ", ".join(f"{k} {v} scans" for k, v in c.drive_frames.items())
+        + f" at {c.drive_resolution}, datasets stored at {c.dataset_size}, networks trained from scratch for "
+        f"{c.epochs} epochs on {c.crop}-px crops. The paper's scale (5 000-frame splits, 455x256 → 224 crops, "
+        "ImageNet-initialised GoogLeNet, GPU) is in docs/paper-scale.md.",
+        "",
+        "## 1. Calibration",
+        "",
+        f"{calib_line} ({c.sweep_poses} board poses, extrinsic seed {c.extrinsic_seed}).",
+        "",
+        *_images(out / "calib_overlay", out),
+        "",
+        "## 2. Dataset (Table 1)",
+        "",
+        "```",
+        table1.rstrip(),
+        "```",
+        "",
+        "## 3. Relocalization (Table 2)",
+        "",
+        "```",
+        table2.rstrip(),
+        "```",
+        "",
+        *_images(out / "table2", out),
+        "",
+        "## 4. relocalize on the raw test1 recording",
+        "",
+        *_images(out / "relocalize", out),
+        "",
+        "## Commands",
+        "",
+        "| step | seconds | command |",
+        "|---|---:|---|",
+        *[f"| {s.title} | {s.seconds:.1f} | `{s.command}` |" for s in demo.steps],
+        "",
+        "Configuration: `" + repr(dataclasses.asdict(c)) + "`",
+        "",
+    ]
+    write_text_atomic(out / "report.md", "\n".join(lines))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fusionloc-demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("demo-out"), help="output folder (default demo-out)")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="demo", help="sizes (default demo)")
+    add_verbose(parser)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    return run_demo(args.out, PRESETS[args.preset], args.preset)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_main(build_parser(), run, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

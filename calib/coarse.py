@@ -5,7 +5,8 @@ hypotheses with the centres in pixels and in the camera frame (planar PnP of the
 Every hypothesis proposes an extrinsic by 3-D--3-D Kabsch on its four centres; the proposal whose
 reprojection agrees with the most poses selects one hypothesis per pose (shadows and facades
 that mimic the pattern disagree). Kabsch on all selected centres, then PnP refinement on the
-pixel centres (OpenCV, Levenberg--Marquardt), give the coarse extrinsic. Pure numpy/scipy/OpenCV;
+pixel centres (OpenCV, Levenberg--Marquardt), then a joint fit of the LiDAR hole circles to the
+image rim pixels of all poses give the coarse extrinsic. Pure numpy/scipy/OpenCV;
 no I/O.
 """
 
@@ -16,6 +17,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 from numpy.typing import NDArray
+from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from fusionloc.calib.camera import CameraModel
@@ -33,6 +35,8 @@ class CoarseConfig:
     inlier_px: float = 8.0
     inlier_radius_fraction: float = 0.15
     max_pose_rms_px: float = 3.0
+    align_rims: bool = True
+    rim_scale_m: float = 0.005
     min_normal_spread_deg: float = 5.0
 
 
@@ -150,10 +154,47 @@ def estimate_coarse(observations: list[PoseObservation], camera: CameraModel,
         lidar = np.concatenate([o.cloud.centres_lidar for o, _ in selected])
         pixels = np.concatenate([h.centres_px for _, h in selected])
         T = _pnp(lidar, pixels, K, T)
+    if cfg.align_rims:
+        T = align_rims(selected, K, T, cfg)
     P = transform_points(T, lidar)
     uv = (P[:, :2] / P[:, 2:3]) @ K[:2, :2].T + K[:2, 2]
     rms_px = float(np.sqrt(np.mean(np.sum((uv - pixels) ** 2, axis=1))))
     return CoarseResult(T, T_kabsch, [o.name for o, _ in selected], reasons, kabsch_rms, rms_px)
+
+
+def align_rims(selected: list[tuple[PoseObservation, ImageDetection]], K: NDArray[np.float64],
+               T_start: NDArray[np.float64], cfg: CoarseConfig) -> NDArray[np.float64]:
+    """Refine ``T_cam_lidar`` on the hole rims of all poses at once: each image rim pixel's ray meets
+    the LiDAR board plane (moved by T) at a point whose distance from the LiDAR hole centre should be
+    the hole radius (robust least squares, residuals in metres on the plane)."""
+    rays, centres, normals, radius = [], [], [], []
+    K_inv = np.linalg.inv(K)
+    for obs, hyp in selected:
+        n = obs.cloud.T_lidar_board[:3, 2]
+        for hole, px in enumerate(hyp.rim_px):
+            if len(px) < 8:
+                continue
+            r = np.column_stack([px, np.ones(len(px))]) @ K_inv.T
+            rays.append(r)
+            centres.append(np.repeat(obs.cloud.centres_lidar[hole][None], len(px), axis=0))
+            normals.append(np.repeat(n[None], len(px), axis=0))
+            radius.append(np.full(len(px), obs.cloud.hole_radius_m))
+    if len(rays) < 3 * cfg.min_poses:
+        return T_start
+    ray, C, N, R = (np.concatenate(a) for a in (rays, centres, normals, radius))
+    r0, t0 = Rotation.from_matrix(T_start[:3, :3]).as_rotvec(), T_start[:3, 3]
+
+    def residual(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        Rm = Rotation.from_rotvec(x[:3]).as_matrix()
+        C_cam = C @ Rm.T + x[3:]
+        N_cam = N @ Rm.T
+        depth = np.einsum("ij,ij->i", N_cam, C_cam) / np.einsum("ij,ij->i", N_cam, ray)
+        return np.linalg.norm(ray * depth[:, None] - C_cam, axis=1) - R
+
+    fit = least_squares(residual, np.concatenate([r0, t0]), loss="soft_l1", f_scale=cfg.rim_scale_m)
+    if not fit.success:
+        return T_start
+    return make_transform(Rotation.from_rotvec(fit.x[:3]).as_matrix(), fit.x[3:])
 
 
 def _pnp(points_lidar: NDArray[np.float64], pixels: NDArray[np.float64], K: NDArray[np.float64],

@@ -60,12 +60,13 @@ class CloudDetectConfig:
 class CloudDetection:
     """Hole centres (4,3) in the LiDAR frame, order TL, TR, BL, BR (as seen from the sensors, up =
     LiDAR +z); the board pose ``T_lidar_board`` (z = plane normal away from the sensor); the rim
-    points (M,3) used and the number of board points."""
+    points (M,3) used, the number of board points and the hole radius."""
 
     centres_lidar: NDArray[np.float64]
     T_lidar_board: NDArray[np.float64]
     rim_points: NDArray[np.float64]
     board_points: int
+    hole_radius_m: float = 0.0
 
 
 def _board_cluster(points: NDArray[np.float64], all_points: NDArray[np.float64], target: TargetBoard,
@@ -283,4 +284,4 @@ def detect_board_cloud(scans: list[tuple[NDArray[np.float64], NDArray[np.int64]]
     centres_lidar = centroid + centres @ R_plane[:, :2].T
     # board frame: origin at the board centre (the pattern centre), axes right, down, normal
     T_lidar_board = make_transform(R_plane, centres_lidar.mean(axis=0))
-    return CloudDetection(centres_lidar, T_lidar_board, rim[used], int(len(board_idx)))
+    return CloudDetection(centres_lidar, T_lidar_board, rim[used], int(len(board_idx)), R)

@@ -49,8 +49,8 @@ class ImageDetectConfig:
 class ImageDetection:
     """Hole centres (4,2) in undistorted pixels and radii (4,) px, order TL, TR, BL, BR; the board
     pose ``T_cam_board`` from planar PnP; hole centres in the camera frame (4,3), metres; the
-    relative mismatch with the board's pattern and the grey-level spread on the board material
-    around the holes (a flat board is uniform)."""
+    relative mismatch with the board's pattern, the grey-level spread on the board material
+    around the holes (a flat board is uniform), and per hole the edge pixels (K,2) on its rim."""
 
     centres_px: NDArray[np.float64]
     radii_px: NDArray[np.float64]
@@ -58,6 +58,7 @@ class ImageDetection:
     centres_cam: NDArray[np.float64]
     pattern_error: float = 0.0
     material_std: float = 0.0
+    rim_px: tuple[NDArray[np.float64], ...] = ()
 
 
 def _refine_centre(edges: NDArray[np.uint8], x: float, y: float, r: float) -> tuple[float, float, float]:
@@ -181,6 +182,14 @@ def _board_xy(edge_xy: NDArray[np.float64], K: NDArray[np.float64], T_cam_board:
     q = np.column_stack([edge_xy, np.ones(len(edge_xy))]) @ np.linalg.inv(H).T
     with np.errstate(divide="ignore", invalid="ignore"):
         return q[:, :2] / q[:, 2:3]
+
+
+def _rim_pixels(edge_xy: NDArray[np.float64], camera: CameraModel, T_cam_board: NDArray[np.float64],
+                target: TargetBoard, band_m: float) -> tuple[NDArray[np.float64], ...]:
+    """Per hole, the edge pixels (K,2) that map onto the board plane within ``band_m`` of its rim."""
+    xy = _board_xy(edge_xy, camera.K, T_cam_board)
+    holes = target.hole_centers_board()[:, :2]
+    return tuple(edge_xy[np.abs(np.linalg.norm(xy - c, axis=1) - target.hole_radius_m) < band_m] for c in holes)
 
 
 def _refine_pose(edge_xy: NDArray[np.float64], camera: CameraModel, T_cam_board: NDArray[np.float64],
@@ -341,6 +350,7 @@ def _hypotheses(patterns: list[tuple[float, NDArray[np.float64]]], grey: NDArray
             continue
         if any(np.abs(h.centres_px - centres).max() < 2.0 for h in hypotheses):
             continue
-        hypotheses.append(ImageDetection(centres, radii, T_cam_board, centres_cam, err, spread))
+        hypotheses.append(ImageDetection(centres, radii, T_cam_board, centres_cam, err, spread,
+                                         _rim_pixels(edge_xy, camera, T_cam_board, target, cfg.rim_band_m)))
     hypotheses.sort(key=lambda h: h.material_std)
     return hypotheses[: cfg.max_hypotheses]

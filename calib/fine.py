@@ -139,6 +139,7 @@ def _grid_search(objective: _Objective, config: FineConfig, half: NDArray[np.flo
 
 def _local(objective: _Objective, start: NDArray[np.float64], config: FineConfig,
            half: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+    start = np.clip(start, -half, half)
     res = minimize(lambda d: -objective(d), start, method="Powell",
                    bounds=list(zip(-half, half, strict=True)),
                    options={"xtol": config.local_tol, "ftol": config.local_tol * 1e-2,

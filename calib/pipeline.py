@@ -47,13 +47,13 @@ class CalibConfig:
     edge_alpha: float = DEFAULT_ALPHA
     edge_gamma: float = DEFAULT_GAMMA
     min_edge_weight: float = 0.3
-    compensate_slope: bool = False
+    compensate_slope: bool = True
     centre_distance: bool = True
     centre_window_px: int = 31
-    fine_scans_per_pose: int = 2
+    fine_scans_per_pose: int = 3
     max_targetless_frames: int = 40
     max_pair_gap_s: float = 0.06
-    board_edges_only: bool = True
+    board_edges_only: bool = False
     target_search_deg: float = 0.5
     target_search_cm: float = 2.0
     workers: int = 2

@@ -1,0 +1,149 @@
+"""LiDAR-camera calibration: accuracy on simulated sweeps and on KITTI, run time, score speed.
+
+- ``calib-sim-*``: in-memory sweeps of the rig simulator (12 board poses, random extrinsics
+  within 10 deg / 20 cm of the default rig), coarse stage and final result against the truth.
+- ``calib-kitti-*``: targetless refinement on KITTI frames 1-5 from perturbed starts (up to
+  2 deg / 10 cm), against KITTI's own calibration.
+- ``calib-sweep-20-poses-s``: the whole coarse-to-fine run on a 20-pose sweep.
+- ``edge-score-Mpts-per-s``: edge-score point projections per second, against a plain
+  reference (the camera model's float64 projection and SciPy's bilinear ``map_coordinates``).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fusionloc.bench.common import BenchRow, check, median_seconds
+from fusionloc.calib.frames import CameraImage, LidarScan, Recording
+from fusionloc.calib.transforms import perturb, transform_error
+
+SCAN_PERIOD_NS = 100_000_000
+
+
+def sim_sweep(poses: int, extrinsic_seed: int, *, scans_per_pose: int = 4,
+              resolution: tuple[int, int] = (1280, 720)) -> tuple[Recording, np.ndarray]:
+    """A static rig and ``poses`` board placements rendered in memory (as ``sim-rig calib-sweep``)."""
+    from fusionloc.calib.target import DEFAULT_TARGET
+    from fusionloc.tools.sim_camera import render_camera
+    from fusionloc.tools.sim_lidar import scan_lidar
+    from fusionloc.tools.sim_record import SWEEP_RIG_XY, rig_from_seed
+    from fusionloc.tools.sim_trajectory import static_pose, sweep_poses
+    from fusionloc.tools.sim_world import build_world
+
+    rng = np.random.default_rng(extrinsic_seed + 1000)
+    world = build_world(0, "train", pedestrians=0)
+    rig = rig_from_seed(extrinsic_seed, resolution)
+    T_map_base = static_pose(*SWEEP_RIG_XY)
+    T_map_lidar = T_map_base @ rig.T_base_lidar
+    T_map_cam = T_map_base @ rig.T_base_cam
+    scans, images = [], []
+    for i, placement in enumerate(sweep_poses(poses, rng)):
+        scene = world.with_board(DEFAULT_TARGET, T_map_lidar @ placement.T_lidar_board)
+        image = render_camera(scene, T_map_cam, rig.camera, rng)
+        for k in range(scans_per_pose):
+            stamp = (i * scans_per_pose + k) * SCAN_PERIOD_NS
+            cloud = scan_lidar(scene, T_map_lidar, rng)
+            xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=1).astype(np.float64)
+            scans.append(LidarScan.build(stamp, xyz, cloud["ring"]))
+            images.append(CameraImage(stamp, image))
+    return Recording(scans, images, rig.camera, None, f"sim sweep {extrinsic_seed}"), rig.T_cam_lidar
+
+
+def _sim_rows(quick: bool) -> list[BenchRow]:
+    from fusionloc.calib.pipeline import calibrate
+
+    seeds = range(3) if quick else range(10)
+    coarse, final = [], []
+    for seed in seeds:
+        recording, truth = sim_sweep(12, seed)
+        try:
+            run = calibrate(recording, progress=False, rng=seed)
+        except Exception as err:  # a failed sweep counts as a miss, reported below
+            logging.getLogger(__name__).warning("sim sweep %d failed: %s", seed, err)
+            coarse.append((np.inf, np.inf))
+            final.append((np.inf, np.inf))
+            continue
+        coarse.append(transform_error(run.coarse.T_cam_lidar, truth) if run.coarse else (np.inf, np.inf))
+        final.append(transform_error(run.T_cam_lidar, truth))
+    c, f = np.array(coarse), np.array(final)
+    rows = []
+    for name, arr, rot_max, cm_max in (("calib-sim", f, 0.05, 0.5), ("calib-sim-coarse", c, 1.0, 3.0)):
+        rot, cm = float(np.median(arr[:, 0])), float(np.median(arr[:, 1]) * 100)
+        rows.append(BenchRow(f"{name}-rot-deg-median", rot, None, "deg", None, f"<= {rot_max}",
+                             check(rot, "<=", rot_max)))
+        rows.append(BenchRow(f"{name}-trans-cm-median", cm, None, "cm", None, f"<= {cm_max}", check(cm, "<=", cm_max)))
+    return rows
+
+
+def _kitti_rows(quick: bool) -> list[BenchRow]:
+    from fusionloc.calib.pipeline import calibrate
+    from fusionloc.tools.calib_inputs import InputOptions, load_recording
+
+    root = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti" / "training"
+    if not root.is_dir():
+        return [BenchRow("calib-kitti-rot-deg-median", float("nan"), None, "deg (no data)", None, "<= 0.2", None)]
+    recording = load_recording(root, InputOptions(kitti_frames=(1, 5)), progress=False)
+    T_kitti = recording.T_cam_lidar_init
+    rng = np.random.default_rng(7)
+    errors = []
+    for _ in range(8):
+        axis, shift = rng.normal(size=3), rng.normal(size=3)
+        rot = axis / np.linalg.norm(axis) * np.radians(2.0) * rng.uniform(0.5, 1.0)
+        trans = shift / np.linalg.norm(shift) * 0.10 * rng.uniform(0.5, 1.0)
+        run = calibrate(recording, targetless=True, T_init=perturb(T_kitti, rot, trans), progress=False)
+        errors.append(transform_error(run.T_cam_lidar, T_kitti))
+    e = np.array(errors)
+    rot, cm = float(np.median(e[:, 0])), float(np.median(e[:, 1]) * 100)
+    return [BenchRow("calib-kitti-rot-deg-median", rot, None, "deg", None, "<= 0.2", check(rot, "<=", 0.2)),
+            BenchRow("calib-kitti-trans-cm-median", cm, None, "cm", None, "<= 5", check(cm, "<=", 5.0))]
+
+
+def _sweep_time_row() -> BenchRow:
+    from fusionloc.calib.pipeline import calibrate
+
+    recording, _ = sim_sweep(20, 11)
+    start = time.perf_counter()
+    calibrate(recording, progress=False)
+    seconds = time.perf_counter() - start
+    return BenchRow("calib-sweep-20-poses-s", seconds, None, "s", None, "<= 20", check(seconds, "<=", 20.0))
+
+
+def _score_speed_row(quick: bool) -> BenchRow:
+    from scipy.ndimage import map_coordinates
+
+    from fusionloc.calib.camera import pinhole
+    from fusionloc.calib.edge_score import EdgeScorer, make_edge_frame
+    from fusionloc.calib.transforms import from_rotvec, transform_points
+
+    rng = np.random.default_rng(0)
+    camera = pinhole(1242, 375, 721.5, 721.5, 609.6, 172.9, (-0.1, 0.02, 0.0, 0.0, 0.0))
+    T = from_rotvec([-np.pi / 2, 0.0, 0.0]) @ from_rotvec([0.0, 0.0, -np.pi / 2])
+    n = 1_000_000
+    points = np.column_stack([rng.uniform(2, 40, n), rng.uniform(-15, 15, n), rng.uniform(-2, 2, n)])
+    weights = rng.uniform(0.3, 3.0, n)
+    D = rng.random((375, 1242)).astype(np.float32)
+    scorer = EdgeScorer([make_edge_frame(points, weights, D, camera, centre=False)], camera)
+    repeats = 5 if quick else 15
+    ours_s = median_seconds(lambda: scorer.score(T), repeats=repeats)
+
+    def reference() -> float:
+        uv = camera.project(transform_points(T, points))
+        ok = np.isfinite(uv).all(axis=1)
+        return float(map_coordinates(D, [uv[ok, 1], uv[ok, 0]], order=1, cval=0.0) @ weights[ok])
+
+    ref_s = median_seconds(reference, repeats=max(3, repeats // 3))
+    mpts = n / ours_s / 1e6
+    return BenchRow("edge-score-Mpts-per-s", mpts, n / ref_s / 1e6, "Mpts/s", ref_s / ours_s, ">= 20",
+                    check(mpts, ">=", 20.0))
+
+
+def rows(quick: bool) -> list[BenchRow]:
+    out = [_score_speed_row(quick)]
+    out += _kitti_rows(quick)
+    out += _sim_rows(quick)
+    out.append(_sweep_time_row())
+    return out

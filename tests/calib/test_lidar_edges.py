@@ -41,3 +41,13 @@ def test_bad_inputs():
         edge_weights(np.zeros((3, 3)), np.zeros(2))
     with pytest.raises(InputError, match="points_lidar"):
         scan_edges(np.full((3, 3), np.nan))
+
+
+def test_slope_compensation_keeps_steps_and_drops_planes():
+    az = np.radians(np.arange(8) * 0.5)
+    slope = ring_points(5.0 + 0.3 * np.arange(8), np.zeros(8), az)  # a wall seen at a grazing angle
+    assert edge_weights(slope, np.zeros(8, int))[:-1].min() > 0.5
+    np.testing.assert_allclose(edge_weights(slope, np.zeros(8, int), compensate_slope=True)[1:-1], 0.0, atol=1e-6)
+    step = ring_points(np.array([5.0, 5.0, 5.0, 2.0, 2.0, 2.0]), np.zeros(6), az[:6])
+    np.testing.assert_allclose(edge_weights(step, np.zeros(6, int), compensate_slope=True),
+                               edge_weights(step, np.zeros(6, int)))

@@ -10,7 +10,6 @@ dtype per message, then column copies) on the same messages, outputs checked equ
 
 from __future__ import annotations
 
-import os
 import tempfile
 import time
 from pathlib import Path
@@ -88,7 +87,9 @@ def _realtime_row(folder: Path, quick: bool) -> BenchRow:
     truth = write_drive_bag(bag, "ros1", scans=scans, size=(1280, 720), points=28_800, sweep_s=0.1)
     calib = read_calibration(write_calibration_yaml(folder / "calib.yaml", truth))
     recording_s = scans * 0.1
-    workers = min(4, len(os.sched_getaffinity(0)) - 1)  # the build-dataset default
+    from fusionloc.tools.build_dataset import default_workers
+
+    workers = default_workers()
     start = time.perf_counter()
     result = build_split([bag], folder / "dataset", BuildOptions("train", pose_topic="/odom", workers=workers),
                          calib, progress=False)

@@ -228,14 +228,12 @@ def _camera(bag: Bag, opts: BuildOptions, calib: Calibration, camera_file: Camer
 
 
 # --- workers -----------------------------------------------------------------------------------
-_CONTEXT: RenderContext | None = None
+def _init_worker() -> None:
+    """A render process: one OpenCV thread, the compiled range kernel loaded before the first sample."""
+    from fusionloc.calib.camera import pinhole
 
-
-def _init_worker(context: RenderContext) -> None:
-    global _CONTEXT
-    _CONTEXT = context
     cv2.setNumThreads(1)
-    range_channel_mm(np.zeros((1, 3)), np.eye(4), context.camera, (1, 1))  # load the compiled kernel now
+    range_channel_mm(np.zeros((1, 3)), np.eye(4), pinhole(2, 2, 1.0, 1.0, 0.5, 0.5), (1, 1))
 
 
 def _png_params(level: int, photo: bool) -> list[int]:
@@ -262,6 +260,7 @@ def _write_png(path: Path, image: NDArray[Any], level: int) -> None:
 class SampleJob:
     """One sample for a worker: the image (resized RGB or compressed bytes) and the scan."""
 
+    context: RenderContext
     name: str
     image: tuple[str, Any]  # ("raw", rgb (H,W,3) at the stored size) | ("compressed", (format, bytes))
     points_lidar: NDArray[np.float32]
@@ -273,8 +272,7 @@ class SampleJob:
 
 def render_sample(job: SampleJob) -> str | None:
     """Write one sample's PNGs; returns a skip reason or None when written."""
-    ctx = _CONTEXT
-    assert ctx is not None, "worker not initialised"
+    ctx = job.context
     kind, payload = job.image
     if kind == "compressed":
         rgb = decode_compressed_bytes(payload[1], payload[0], f"sample {job.name}")
@@ -301,21 +299,22 @@ def render_sample(job: SampleJob) -> str | None:
 
 
 class _Runner:
-    """Runs :func:`render_sample` in ``workers`` processes with a bounded queue, or inline (0 workers)."""
+    """Runs :func:`render_sample` in ``workers`` processes with a bounded queue, or inline (0 workers).
 
-    def __init__(self, context: RenderContext, workers: int) -> None:
+    Workers come from a fork server that has imported this module once (forking this process itself
+    could inherit locks held by OpenCV's or numba's threads); they start when the runner is made.
+    """
+
+    def __init__(self, workers: int) -> None:
         self.pool: cf.ProcessPoolExecutor | None = None
         self.inflight: deque[tuple[Any, cf.Future[str | None]]] = deque()
         self.limit = 2 * workers
         if workers > 0:
-            # forkserver: workers never inherit OpenCV's or numba's thread state from this process
             ctx = multiprocessing.get_context("forkserver")
-            self.pool = cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker,
-                                               initargs=(context,))
-            for _ in range(workers):  # start the workers while this process reads the first messages
+            ctx.set_forkserver_preload([__name__])
+            self.pool = cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker)
+            for _ in range(workers):  # start every worker now
                 self.pool.submit(int)
-        else:
-            _init_worker(context)
 
     def submit(self, key: Any, job: SampleJob) -> list[tuple[Any, str | None]]:
         if self.pool is None:
@@ -358,9 +357,10 @@ class _BagStream:
 
     def __init__(self, bag: Bag, opts: BuildOptions, calib: Calibration, camera: CameraModel,
                  size_wh: tuple[int, int], report: BagReport, track: PoseTrack | GrowingTrack,
-                 pose_source: PoseSource | None, runner: _Runner, written: _Written, done: set[str],
-                 progress: Any) -> None:
+                 pose_source: PoseSource | None, runner: _Runner, context: RenderContext, written: _Written,
+                 done: set[str], progress: Any) -> None:
         self.bag, self.opts, self.calib, self.camera, self.size_wh = bag, opts, calib, camera, size_wh
+        self.context = context
         self.report, self.track, self.pose_source, self.runner = report, track, pose_source, runner
         self.written, self.done, self.progress = written, done, progress
         self.associator = StreamAssociator(opts.sample_on, opts.sync_tolerance_ns)
@@ -460,7 +460,7 @@ class _BagStream:
                                    f"{rgb.shape[1]}x{rgb.shape[0]}, intrinsics are "
                                    f"{self.camera.width}x{self.camera.height}")
             image = ("raw", resize_rgb(rgb, self.size_wh))
-        job = SampleJob(name, image, ready.points, pair.image_stamp_ns, ready.times,
+        job = SampleJob(self.context, name, image, ready.points, pair.image_stamp_ns, ready.times,
                         window if ready.times is not None else None,
                         self.report.T_body_lidar if ready.times is not None else None)
         _settle(self.runner.submit((name, self.report), job), self.written, self.progress)
@@ -570,9 +570,10 @@ def build_split(bags: Sequence[str | os.PathLike[str]], out: str | os.PathLike[s
     partial = root / f".{opts.split}.partial"
     written = _Written()
     reports: list[BagReport] = []
-    runner: _Runner | None = None
+    context: RenderContext | None = None
     camera: CameraModel | None = None
     size_wh = opts.size_wh
+    runner = _Runner(opts.workers)
     try:
         with tqdm(unit="frame", desc=f"build {opts.split}", disable=not progress) as bar:
             for path in bags:
@@ -582,23 +583,21 @@ def build_split(bags: Sequence[str | os.PathLike[str]], out: str | os.PathLike[s
                         camera, size_wh = bag_camera, opts.size_wh or bag_camera.size
                         _check_compatible(existing, calib, camera, size_wh, root, opts.split)
                         done = _prepare_partial(partial, opts, bags, calib, resume)
-                        runner = _Runner(RenderContext(partial, camera, calib.T_cam_lidar, size_wh, opts.range_mode,
-                                                       opts.densify, opts.png_compression, opts.pose_tolerance_ns,
-                                                       opts.max_pose_gap_ns), opts.workers)
+                        context = RenderContext(partial, camera, calib.T_cam_lidar, size_wh, opts.range_mode,
+                                                opts.densify, opts.png_compression, opts.pose_tolerance_ns,
+                                                opts.max_pose_gap_ns)
                     elif bag_camera.size != camera.size or not np.allclose(bag_camera.K, camera.K):
                         raise DatasetError(f"{bag.path}: intrinsics differ from {bags[0]} (one split, one camera)")
-                    assert runner is not None and size_wh is not None
+                    assert context is not None and size_wh is not None
                     primary = report.lidar_topic if opts.sample_on == "lidar" else report.image_topic
                     bar.total = (bar.total or 0) + bag.message_count(primary)
                     bar.refresh()
-                    _BagStream(bag, opts, calib, camera, size_wh, report, track, pose_source, runner, written,
-                               done, bar).run()
+                    _BagStream(bag, opts, calib, camera, size_wh, report, track, pose_source, runner, context,
+                               written, done, bar).run()
                 reports.append(report)
-            if runner is not None:
-                _settle(runner.drain(), written, bar)
+            _settle(runner.drain(), written, bar)
     finally:
-        if runner is not None:
-            runner.close()
+        runner.close()
     assert camera is not None and size_wh is not None
     skipped: Counter[str] = Counter()
     for report in reports:

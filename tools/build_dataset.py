@@ -21,6 +21,11 @@ def non_negative_int(text: str) -> int:
     return value
 
 
+def default_workers() -> int:
+    """Render processes by default: CPUs - 2, at most 4 (0 on 2 cores: inline was measured faster)."""
+    return max(0, min(4, len(os.sched_getaffinity(0)) - 2))
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="build-dataset",
@@ -66,9 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="PNG compression level (default 1)")
     out.add_argument("--overwrite", action="store_true", help="rebuild an existing split")
     out.add_argument("--resume", action="store_true", help="continue an interrupted build of this split")
-    out.add_argument("--workers", type=non_negative_int, default=min(4, len(os.sched_getaffinity(0)) - 1),
+    out.add_argument("--workers", type=non_negative_int, default=default_workers(),
                      help="render processes beside the one reading the bags; 0 renders inline "
-                          "(default: CPUs - 1, at most 4)")
+                          "(default: CPUs - 2, at most 4: on 2 cores inlining was measured faster)")
     out.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_verbose(parser)
     return parser

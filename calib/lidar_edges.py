@@ -66,6 +66,23 @@ def ring_neighbours(points_lidar: NDArray[np.float64], rings: NDArray[np.int64],
     return order, linked
 
 
+def _ring_jumps(P: NDArray[np.float64], rings: ArrayLike, max_gap_rad: float, compensate_slope: bool
+                ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+    """Azimuth order and, in that order, ``r_{p-1} - r_p`` and ``r_{p+1} - r_p`` (0 without a neighbour)."""
+    ring = np.asarray(rings).astype(np.int64, copy=False)
+    if ring.shape != (len(P),):
+        raise InputError(f"rings: expected shape ({len(P)},), got {ring.shape}")
+    order, linked = ring_neighbours(P, ring, max_gap_rad)
+    r_s = np.linalg.norm(P, axis=1)[order]
+    jump_next = np.zeros(len(P))
+    jump_prev = np.zeros(len(P))
+    jump_next[:-1] = np.where(linked, r_s[1:] - r_s[:-1], 0.0)
+    jump_prev[1:] = np.where(linked, r_s[:-1] - r_s[1:], 0.0)
+    if compensate_slope:
+        jump_next, jump_prev = (jump_next + np.minimum(jump_prev, 0.0), jump_prev + np.minimum(jump_next, 0.0))
+    return order, jump_prev, jump_next
+
+
 def edge_weights(points_lidar: ArrayLike, rings: ArrayLike, *, max_gap_rad: float = DEFAULT_MAX_GAP_RAD,
                  compensate_slope: bool = False) -> NDArray[np.float64]:
     """Velas eq. 1: edge weight X_p (N,) of every point from its ring neighbours in azimuth order.
@@ -76,23 +93,43 @@ def edge_weights(points_lidar: ArrayLike, rings: ArrayLike, *, max_gap_rad: floa
     zero on a plane, the full jump at a depth discontinuity.
     """
     P = check_finite(check_shape(points_lidar, (None, 3), "points_lidar"), "points_lidar")
-    ring = np.asarray(rings).astype(np.int64, copy=False)
-    if ring.shape != (len(P),):
-        raise InputError(f"rings: expected shape ({len(P)},), got {ring.shape}")
     weights = np.zeros(len(P))
     if len(P) < 2:
         return weights
-    order, linked = ring_neighbours(P, ring, max_gap_rad)
-    r_s = np.linalg.norm(P, axis=1)[order]
-    jump_next = np.zeros(len(P))
-    jump_prev = np.zeros(len(P))
-    # r_{p+1} - r_p and r_{p-1} - r_p where the neighbour exists on the same ring
-    jump_next[:-1] = np.where(linked, r_s[1:] - r_s[:-1], 0.0)
-    jump_prev[1:] = np.where(linked, r_s[:-1] - r_s[1:], 0.0)
-    if compensate_slope:
-        jump_next, jump_prev = (jump_next + np.minimum(jump_prev, 0.0), jump_prev + np.minimum(jump_next, 0.0))
+    order, jump_prev, jump_next = _ring_jumps(P, rings, max_gap_rad, compensate_slope)
     weights[order] = np.sqrt(np.maximum(np.maximum(jump_prev, jump_next), 0.0))
     return weights
+
+
+def edge_boundary_points(points_lidar: ArrayLike, rings: ArrayLike, *, max_gap_rad: float = DEFAULT_MAX_GAP_RAD,
+                         compensate_slope: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Edge weights (N,) as :func:`edge_weights`, and each point moved to where its edge is (N,3).
+
+    An edge point is the last return on the near surface; the depth discontinuity lies between it
+    and its far neighbour, so the point is moved (at its own range) onto the ray half way between
+    the two. Points that are no edge stay where they are.
+    """
+    P = check_finite(check_shape(points_lidar, (None, 3), "points_lidar"), "points_lidar")
+    weights = np.zeros(len(P))
+    moved = P.copy()
+    if len(P) < 2:
+        return weights, moved
+    order, jump_prev, jump_next = _ring_jumps(P, rings, max_gap_rad, compensate_slope)
+    best = np.maximum(np.maximum(jump_prev, jump_next), 0.0)
+    weights[order] = np.sqrt(best)
+    P_s = P[order]
+    unit = P_s / np.linalg.norm(P_s, axis=1, keepdims=True)
+    neighbour = unit.copy()
+    towards_next = (best > 0) & (jump_next >= jump_prev)
+    towards_prev = (best > 0) & ~towards_next
+    idx = np.flatnonzero(towards_next)
+    neighbour[idx] = unit[idx + 1]
+    idx = np.flatnonzero(towards_prev)
+    neighbour[idx] = unit[idx - 1]
+    mid = unit + neighbour
+    mid /= np.linalg.norm(mid, axis=1, keepdims=True)
+    moved[order] = mid * np.linalg.norm(P_s, axis=1, keepdims=True)
+    return weights, moved
 
 
 def scan_edges(points_lidar: ArrayLike, rings: ArrayLike | None = None, *, scan_ordered: bool = False,

@@ -24,7 +24,7 @@ from fusionloc.calib.edge_score import EdgeFrame, EdgeScorer, make_edge_frame
 from fusionloc.calib.edges import DEFAULT_ALPHA, DEFAULT_GAMMA, edge_distance_image
 from fusionloc.calib.fine import FineConfig, FineResult, refine
 from fusionloc.calib.frames import Recording
-from fusionloc.calib.lidar_edges import edge_weights
+from fusionloc.calib.lidar_edges import edge_boundary_points
 from fusionloc.calib.static_segments import StaticConfig, static_segments
 from fusionloc.calib.target import DEFAULT_TARGET, TargetBoard
 from fusionloc.calib.transforms import validate_transform
@@ -121,9 +121,10 @@ def _edge_frames(recording: Recording, views: list[EdgeView], config: CalibConfi
     frames = []
     for view in tqdm(views, desc="edge images", unit="frame", disable=not progress, leave=False):
         scans = [recording.scans[i] for i in view.scans]
-        points = np.concatenate([s.points_lidar for s in scans])
-        weights = np.concatenate([edge_weights(s.points_lidar, s.rings, compensate_slope=config.compensate_slope)
-                                  for s in scans])
+        edges = [edge_boundary_points(s.points_lidar, s.rings, compensate_slope=config.compensate_slope)
+                 for s in scans]
+        weights = np.concatenate([w for w, _ in edges])
+        points = np.concatenate([p for _, p in edges])
         if view.board_centre_lidar is not None:
             near = np.linalg.norm(points - np.asarray(view.board_centre_lidar), axis=1) < view.board_reach_m
             points, weights = points[near], weights[near]

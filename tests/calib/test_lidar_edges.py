@@ -1,7 +1,13 @@
 import numpy as np
 import pytest
 
-from fusionloc.calib.lidar_edges import edge_weights, rings_from_elevation, rings_from_scan_order, scan_edges
+from fusionloc.calib.lidar_edges import (
+    edge_boundary_points,
+    edge_weights,
+    rings_from_elevation,
+    rings_from_scan_order,
+    scan_edges,
+)
 from fusionloc.errors import InputError
 
 
@@ -51,3 +57,13 @@ def test_slope_compensation_keeps_steps_and_drops_planes():
     step = ring_points(np.array([5.0, 5.0, 5.0, 2.0, 2.0, 2.0]), np.zeros(6), az[:6])
     np.testing.assert_allclose(edge_weights(step, np.zeros(6, int), compensate_slope=True),
                                edge_weights(step, np.zeros(6, int)))
+
+
+def test_edge_points_move_half_way_to_their_far_neighbour():
+    az = np.radians(np.array([0.0, 0.5, 1.0, 1.5]))
+    P = ring_points(np.array([2.0, 2.0, 6.0, 6.0]), np.zeros(4), az)
+    X, moved = edge_boundary_points(P, np.zeros(4, int))
+    np.testing.assert_allclose(X, edge_weights(P, np.zeros(4, int)))
+    assert np.degrees(np.arctan2(moved[1, 1], moved[1, 0])) == pytest.approx(0.75)
+    assert np.linalg.norm(moved[1]) == pytest.approx(2.0)
+    np.testing.assert_allclose(moved[[0, 2, 3]], P[[0, 2, 3]], atol=1e-12)

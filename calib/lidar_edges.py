@@ -120,8 +120,9 @@ def edge_boundary_points(points_lidar: ArrayLike, rings: ArrayLike, *, max_gap_r
     P_s = P[order]
     unit = P_s / np.linalg.norm(P_s, axis=1, keepdims=True)
     neighbour = unit.copy()
-    towards_next = (best > 0) & (jump_next >= jump_prev)
-    towards_prev = (best > 0) & ~towards_next
+    is_edge = best > 1e-9  # range differences below a nanometre are rounding, not steps
+    towards_next = is_edge & (jump_next >= jump_prev)
+    towards_prev = is_edge & ~towards_next
     idx = np.flatnonzero(towards_next)
     neighbour[idx] = unit[idx + 1]
     idx = np.flatnonzero(towards_prev)

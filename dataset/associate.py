@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from fusionloc.errors import InputError
 
@@ -141,3 +142,43 @@ class StreamAssociator:
             best.used = True
             return Pair(item.stamp_ns, best.stamp_ns, item.payload, best.payload)
         return Pair(best.stamp_ns, item.stamp_ns, best.payload, item.payload)
+
+
+@dataclass(frozen=True)
+class Association:
+    """Pairs sorted by image stamp: indices into the scan and image stamp arrays, and skip counts."""
+
+    scan_index: NDArray[np.int64]
+    image_index: NDArray[np.int64]
+    skipped: dict[str, int]
+
+    def __len__(self) -> int:
+        return len(self.scan_index)
+
+
+def scan_period_ns(scan_stamps_ns: ArrayLike) -> int:
+    """Median interval between consecutive scan stamps (ns); needs at least two scans."""
+    stamps = np.sort(np.asarray(scan_stamps_ns, dtype=np.int64))
+    if len(stamps) < 2:
+        raise InputError(f"scan stamps: need at least 2 scans to know the scan period, got {len(stamps)}")
+    period = int(np.median(np.diff(stamps)))
+    if period <= 0:
+        raise InputError("scan stamps: the median interval between scans is 0 (repeated stamps)")
+    return period
+
+
+def associate(scan_stamps_ns: ArrayLike, image_stamps_ns: ArrayLike, tolerance_ns: int,
+              sample_on: SampleOn = "lidar") -> Association:
+    """The batch form of :class:`StreamAssociator` (same rules): all stamps known, fed in time order."""
+    scans = np.asarray(scan_stamps_ns, dtype=np.int64)
+    images = np.asarray(image_stamps_ns, dtype=np.int64)
+    stream = StreamAssociator(sample_on, tolerance_ns, max_pending=len(scans) + len(images) + 1)
+    events = sorted([(int(s), 0, k) for k, s in enumerate(scans)] + [(int(s), 1, k) for k, s in enumerate(images)])
+    pairs: list[Pair] = []
+    for stamp, kind, k in events:
+        pairs += stream.add_scan(stamp, k) if kind == 0 else stream.add_image(stamp, k)
+    pairs += stream.finish()
+    scan_index = np.array([p.scan for p in pairs], dtype=np.int64)
+    image_index = np.array([p.image for p in pairs], dtype=np.int64)
+    order = np.lexsort((scan_index, images[image_index])) if len(pairs) else np.zeros(0, dtype=np.int64)
+    return Association(scan_index[order], image_index[order], dict(stream.skipped))

@@ -357,7 +357,8 @@ class _BagStream:
 
     def __init__(self, bag: Bag, opts: BuildOptions, calib: Calibration, camera: CameraModel,
                  size_wh: tuple[int, int], report: BagReport, track: PoseTrack | GrowingTrack,
-                 pose_source: PoseSource | None, runner: _Runner, context: RenderContext, written: _Written,
+                 pose_source: PoseSource | None, runner: _Runner | None, context: RenderContext | None,
+                 written: _Written,
                  done: set[str], progress: Any) -> None:
         self.bag, self.opts, self.calib, self.camera, self.size_wh = bag, opts, calib, camera, size_wh
         self.context = context
@@ -445,7 +446,7 @@ class _BagStream:
             return
         name = self.written.reserve(pair.image_stamp_ns, T_world_body[0] @ self.T_body_cam)
         self.report.frames += 1
-        if name in self.done:
+        if name in self.done or self.runner is None:  # already written, or planning only
             self.progress.update(1)
             return
         raw, msgtype = pair.image
@@ -460,6 +461,7 @@ class _BagStream:
                                    f"{rgb.shape[1]}x{rgb.shape[0]}, intrinsics are "
                                    f"{self.camera.width}x{self.camera.height}")
             image = ("raw", resize_rgb(rgb, self.size_wh))
+        assert self.context is not None
         job = SampleJob(self.context, name, image, ready.points, pair.image_stamp_ns, ready.times,
                         window if ready.times is not None else None,
                         self.report.T_body_lidar if ready.times is not None else None)
@@ -550,6 +552,34 @@ def _open_stream(bag: Bag, opts: BuildOptions, calib: Calibration, camera_file: 
     report = BagReport(path, lidar, image, image_type, info, lidar_frame, body, world, T_body_lidar, how,
                        camera_source)
     return report, camera, track, source
+
+
+@dataclass(frozen=True)
+class BagPlan:
+    """The samples ``build-dataset`` makes from one bag, planned without writing them."""
+
+    image_stamps_ns: NDArray[np.int64]  # (N,) image header stamp of each sample, in sample order
+    T_world_cam: NDArray[np.float64]  # (N,4,4) the pose the dataset stores for it
+    skipped: dict[str, int]
+
+    @property
+    def image_index(self) -> NDArray[np.int64]:
+        """Sample -> index into ``image_stamps_ns`` (the identity: one stamp per sample)."""
+        return np.arange(len(self.image_stamps_ns))
+
+
+def plan_bag(path: str | os.PathLike[str], opts: BuildOptions, calib: Calibration,
+             camera_file: CameraModel | None = None, tum_track: PoseTrack | None = None) -> BagPlan:
+    """Stamps and stored poses of the samples of ``path``, by the same single pass as a build."""
+    from tqdm import tqdm
+
+    written = _Written()
+    with Bag(path) as bag, tqdm(disable=True) as quiet:
+        report, camera, track, pose_source = _open_stream(bag, opts, calib, camera_file, tum_track)
+        _BagStream(bag, opts, calib, camera, opts.size_wh or camera.size, report, track, pose_source, None, None,
+                   written, set(), quiet).run()
+    poses = np.stack(written.T_world_cam) if written.names else np.zeros((0, 4, 4))
+    return BagPlan(np.asarray(written.stamps_ns, dtype=np.int64), poses, dict(report.skipped))
 
 
 def build_split(bags: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str], opts: BuildOptions,

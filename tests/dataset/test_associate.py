@@ -75,3 +75,20 @@ def test_bad_input():
         for _ in range(5):
             same.add_scan(7, None)
     assert StreamAssociator().finish() == []
+
+
+def test_batch_form_equals_the_stream():
+    from fusionloc.dataset.associate import associate, scan_period_ns
+
+    rng = np.random.default_rng(3)
+    scans = np.arange(30) * 100 * MS + rng.integers(-3 * MS, 3 * MS, 30)
+    images = np.sort(rng.integers(0, 3000 * MS, 70))
+    tol = scan_period_ns(scans) // 2
+    for mode in ("lidar", "camera"):
+        batch = associate(scans, images, tol, mode)
+        pairs, skipped, _ = _stream(scans, images, sample_on=mode, tolerance_ns=tol)
+        assert batch.skipped == skipped
+        want = sorted((images[p.image[1]], p.scan[1], p.image[1]) for p in pairs)
+        assert [(int(images[i]), int(s), int(i)) for s, i in zip(batch.scan_index, batch.image_index,
+                                                                 strict=True)] == want
+    assert len(associate(np.zeros(0), np.zeros(0), 10)) == 0

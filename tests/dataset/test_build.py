@@ -301,3 +301,16 @@ def test_several_bags_make_one_split(drive, tmp_path):
     assert len(manifest) == 13 and len(set(manifest.rgb_paths)) == 13
     bags = read_dataset_yaml(out)["splits"]["train"]["bags"]
     assert [b["frames"] for b in bags] == [8, 5] and bags[1]["path"].endswith("second.bag")
+
+
+def test_plan_bag_gives_the_poses_a_build_stores(drive, tmp_path):
+    from fusionloc.calib.formats import read_calibration
+    from fusionloc.dataset.build import BuildOptions, plan_bag
+
+    root, truth = drive
+    assert _build(root / "drive.bag", tmp_path / "ds", "train", root / "calib.yaml") == 0
+    calib = read_calibration(root / "calib.yaml")
+    plan = plan_bag(root / "drive.bag", BuildOptions("train", pose_topic="/odom"), calib)
+    stamps, _ = read_tum(tmp_path / "ds" / "train" / "poses.tum")
+    np.testing.assert_array_equal(plan.image_stamps_ns[plan.image_index], stamps)
+    np.testing.assert_allclose(plan.T_world_cam, read_manifest(tmp_path / "ds", "train").T_world_cam, atol=1e-5)

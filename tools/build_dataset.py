@@ -7,18 +7,7 @@ import os
 from collections.abc import Sequence
 
 from fusionloc.errors import FusionlocError
-from fusionloc.tools.cli import add_verbose, positive_float, run_main, size_wxh
-
-
-def non_negative_int(text: str) -> int:
-    """argparse type: an integer >= 0."""
-    try:
-        value = int(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from err
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return value
+from fusionloc.tools.cli import add_verbose, non_negative_int, positive_float, run_main, size_wxh
 
 
 def default_workers() -> int:

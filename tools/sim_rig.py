@@ -10,19 +10,9 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
-from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main, size_wxh
+from fusionloc.tools.cli import add_verbose, non_negative_int, positive_float, positive_int, run_main, size_wxh
 
 CONDITION_NAMES = ("train", "test1", "test2")
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from err
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return value
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:
@@ -32,9 +22,9 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resolution", type=size_wxh, default=(1280, 720), metavar="WxH",
                    help="camera image size (default 1280x720)")
     p.add_argument("--camera-hz", type=positive_float, default=30.0, help="camera rate (default 30)")
-    p.add_argument("--seed", type=_non_negative_int, default=0, help="seed of trajectory and sensor noise")
-    p.add_argument("--world-seed", type=_non_negative_int, default=0, help="seed of the procedural world")
-    p.add_argument("--extrinsic-seed", type=_non_negative_int, default=None,
+    p.add_argument("--seed", type=non_negative_int, default=0, help="seed of trajectory and sensor noise")
+    p.add_argument("--world-seed", type=non_negative_int, default=0, help="seed of the procedural world")
+    p.add_argument("--extrinsic-seed", type=non_negative_int, default=None,
                    help="draw a random extrinsic within 10 deg / 20 cm of the default rig")
     p.add_argument("--compressed", action="store_true", help="write JPEG /camera/image_raw/compressed")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
@@ -50,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(drive)
     drive.add_argument("--condition", default="train", help="train | test1 (autumn) | test2 (winter)")
     drive.add_argument("--frames", type=positive_int, default=100, help="number of LiDAR scans at 10 Hz")
-    drive.add_argument("--pedestrians", type=_non_negative_int, default=None,
+    drive.add_argument("--pedestrians", type=non_negative_int, default=None,
                        help="pedestrians on the sidewalks (default: the condition's)")
     sweep = sub.add_parser("calib-sweep", help="record a static rig facing the calibration board")
     _add_common(sweep)

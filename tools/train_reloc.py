@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main, size_wxh
+from fusionloc.tools.cli import add_verbose, non_negative_int, positive_float, positive_int, run_main, size_wxh
 
 # flag destination -> TrainConfig field
 FIELD_OF = {"dataset": "dataset", "output": "run_dir", "channels": "channels", "epochs": "epochs",
@@ -21,13 +21,6 @@ FIELD_OF = {"dataset": "dataset", "output": "run_dir", "channels": "channels", "
             "resize": "resize", "crop": "crop", "pretrained": "pretrained", "seed": "seed", "device": "device",
             "amp": "amp", "workers": "workers", "val_split": "val_split", "train_split": "train_split",
             "freeze_bn": "freeze_bn", "threads": "threads", "progress": "progress", "weight_decay": "weight_decay"}
-
-
-def _non_negative_int(text: str) -> int:
-    value = int(text) if text.lstrip("-").isdigit() else -1
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,8 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, help="random seed (default 0)")
     parser.add_argument("--device", choices=("cpu", "cuda"), help="default cpu")
     parser.add_argument("--amp", action="store_true", help="mixed precision (fp16 on CUDA, bf16 on CPU)")
-    parser.add_argument("--workers", type=_non_negative_int, help="data loader processes (default 2)")
-    parser.add_argument("--threads", type=_non_negative_int, help="torch threads per process (0 = auto)")
+    parser.add_argument("--workers", type=non_negative_int, help="data loader processes (default 2)")
+    parser.add_argument("--threads", type=non_negative_int, help="torch threads per process (0 = auto)")
     parser.add_argument("--train-split", metavar="NAME", help="training split (default train)")
     parser.add_argument("--val-split", metavar="NAME", help="validation split for checkpoint_best.pt")
     parser.add_argument("--freeze-bn", action="store_true", help="batch norm uses running statistics")

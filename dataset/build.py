@@ -217,12 +217,14 @@ def _body_to_lidar(body: str, lidar: str, image_frame: str, calib: Calibration, 
     return T, "/tf_static"
 
 
-def _camera(bag: Bag, opts: BuildOptions, calib: Calibration, camera_file: CameraModel | None
-            ) -> tuple[CameraModel, str, str | None]:
+def recording_camera(bag: Bag, camera_info_topic: str | None, calib: Calibration, camera_file: CameraModel | None
+                     ) -> tuple[CameraModel, str, str | None]:
+    """The intrinsics of a recording and their source: a ``--camera-info`` file, else the CameraInfo
+    topic, else the calibration's camera. Returns (camera, source description, topic or None)."""
     if camera_file is not None:
         return camera_file, "--camera-info file", None
-    if opts.camera_info_topic or CAMERA_INFO in bag.topics.values():
-        info = bag.resolve_topic(opts.camera_info_topic, (CAMERA_INFO,), "camera_info")
+    if camera_info_topic or CAMERA_INFO in bag.topics.values():
+        info = bag.resolve_topic(camera_info_topic, (CAMERA_INFO,), "camera_info")
         return camera_from_info(_first(bag, info), f"{bag.path}: {info}"), f"{info} topic", info
     return calib.camera, "calibration file", None
 
@@ -526,7 +528,7 @@ def _open_stream(bag: Bag, opts: BuildOptions, calib: Calibration, camera_file: 
     path = bag.path
     lidar = bag.resolve_topic(opts.lidar_topic, (POINTCLOUD2,), "lidar")
     image = bag.resolve_topic(opts.image_topic, IMAGE_TYPES, "image")
-    camera, camera_source, info = _camera(bag, opts, calib, camera_file)
+    camera, camera_source, info = recording_camera(bag, opts.camera_info_topic, calib, camera_file)
     scan_msg, image_msg = _first(bag, lidar), _first(bag, image)
     lidar_frame = str(scan_msg.header.frame_id).lstrip("/")
     image_frame = str(image_msg.header.frame_id).lstrip("/")

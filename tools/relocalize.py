@@ -9,6 +9,7 @@ pose topic of the bag, or a TUM file of camera poses) also the evaluation folder
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -34,6 +35,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--gt-tolerance-ms", type=positive_float, default=10.0,
                         help="stamp tolerance against a TUM ground truth (default 10 ms)")
     parser.add_argument("--lidar-topic", help="PointCloud2 topic (auto-detected when unambiguous)")
+    parser.add_argument("--camera-info-topic", help="CameraInfo topic (auto-detected when unambiguous)")
+    parser.add_argument("--camera-info", type=Path, metavar="FILE",
+                        help="intrinsics YAML (ROS camera_info or OpenCV); default: the CameraInfo topic, "
+                        "else the calibration's intrinsics (as build-dataset)")
     parser.add_argument("--image-topic", help="Image or CompressedImage topic (auto-detected when unambiguous)")
     parser.add_argument("--sync-tolerance", type=positive_float, metavar="S",
                         help="scan/image pairing tolerance in s (default half the scan period)")
@@ -132,8 +137,9 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
 
-    from fusionloc.calib.formats import read_calibration
+    from fusionloc.calib.formats import read_calibration, read_camera_yaml
     from fusionloc.dataset.bagread import IMAGE_TYPES, POINTCLOUD2, Bag
+    from fusionloc.dataset.build import recording_camera
     from fusionloc.dataset.tum import write_tum
     from fusionloc.errors import OutputExistsError
     from fusionloc.reloc.particle_filter import FilterConfig, FilteredSequence
@@ -144,12 +150,15 @@ def run(args: argparse.Namespace) -> int:
         if path.exists() and not args.overwrite:
             raise OutputExistsError(f"{path}: output exists (pass --overwrite to replace it)")
     calib = read_calibration(args.calib)
+    camera_file = read_camera_yaml(args.camera_info) if args.camera_info else None
     config = FilterConfig(particles=args.particles, sigma=args.sigma, sigma_position_m=args.sigma_position,
                           sigma_orientation=args.sigma_orientation, resample=args.resample)
-    reloc = Relocalizer(args.run, calib, config, use_pf=not args.no_pf, device=args.device, which=args.which,
-                        rng=args.seed)
     sync_ns = None if args.sync_tolerance is None else int(round(args.sync_tolerance * 1e9))
     with Bag(args.bag) as bag:
+        camera, camera_source, _ = recording_camera(bag, args.camera_info_topic, calib, camera_file)
+        log.info("intrinsics from the %s", camera_source)
+        reloc = Relocalizer(args.run, dataclasses.replace(calib, camera=camera), config, use_pf=not args.no_pf,
+                            device=args.device, which=args.which, rng=args.seed)
         image = bag.resolve_topic(args.image_topic, IMAGE_TYPES, "image")
         lidar = None
         if reloc.needs_scan or args.lidar_topic:

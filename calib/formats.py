@@ -282,8 +282,9 @@ def calibration_from_dict(data: dict[str, Any], source: str = "calibration") -> 
     if not isinstance(cam, dict):
         raise FormatError(f"{source}: field 'camera' must be a mapping")
     csrc = f"{source}: camera"
+    K = _matrix(_require(cam, "K", csrc), (3, 3), source, "camera.K")
     camera = _checked_camera(str(_require(cam, "model", csrc)), _require(cam, "width", csrc),
-                             _require(cam, "height", csrc), _matrix(_require(cam, "K", csrc), (3, 3), source, "camera.K"),
+                             _require(cam, "height", csrc), K,
                              np.asarray(_require(cam, "distortion", csrc), dtype=np.float64), source)
     frames = data.get("frames") or {}
     score = data.get("score")

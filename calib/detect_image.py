@@ -39,7 +39,6 @@ class ImageDetectConfig:
     max_hypotheses: int = 6
     material_std_max: float = 12.0
     max_patterns: int = 10
-    max_search_radius_px: float = 1e9
     flat_blur_px: float = 1.5
     flat_gradient: float = 0.3
     rim_band_m: float = 0.02
@@ -81,18 +80,13 @@ def _refine_centre(edges: NDArray[np.uint8], x: float, y: float, r: float) -> tu
 def _candidates(grey: NDArray[np.uint8], edges: NDArray[np.uint8], r_min: float, r_max: float,
                 cfg: ImageDetectConfig) -> NDArray[np.float64]:
     """Hough circles (M,3) x, y, r with a low vote threshold (the holes are rarely the strongest
-    circles in clutter), found on an image reduced so that the largest hole radius is at most
-    ``max_search_radius_px``, each refined twice at full size by the ellipse fit, duplicates merged."""
-    scale = min(1.0, cfg.max_search_radius_px / r_max)
-    small = grey if scale == 1.0 else cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    lo, hi = max(int(r_min * scale), 3), int(np.ceil(r_max * scale))
-    circles = cv2.HoughCircles(small, cv2.HOUGH_GRADIENT, dp=1, minDist=max(lo / 2, 2), param1=cfg.canny_high,
-                               param2=cfg.accumulator, minRadius=lo, maxRadius=hi)
+    circles in clutter), each refined twice by the ellipse fit, duplicates merged."""
+    circles = cv2.HoughCircles(grey, cv2.HOUGH_GRADIENT, dp=1, minDist=max(r_min / 2, 2), param1=cfg.canny_high,
+                               param2=cfg.accumulator, minRadius=max(int(r_min), 3), maxRadius=int(np.ceil(r_max)))
     if circles is None:
         return np.zeros((0, 3))
     refined = []
     for x, y, r in circles[0, : cfg.max_candidates].astype(np.float64):
-        x, y, r = (x + 0.5) / scale - 0.5, (y + 0.5) / scale - 0.5, r / scale
         for _ in range(2):
             x, y, r = _refine_centre(edges, x, y, r)
         refined.append((x, y, r))

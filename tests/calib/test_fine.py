@@ -68,3 +68,12 @@ def test_no_point_in_view_is_refused():
     behind = from_rotvec([0.0, np.pi, 0.0]) @ T_CAM_LIDAR
     with pytest.raises(CalibrationError, match="no LiDAR edge point projects into the images"):
         refine(EdgeScorer([frame], CAMERA), behind)
+
+
+def test_bootstrap_uncertainty_over_frames():
+    rng = np.random.default_rng(8)
+    scorer = EdgeScorer([synthetic_frame(rng) for _ in range(3)], CAMERA)
+    result = refine(scorer, T_CAM_LIDAR, FineConfig(search_deg=0.5, search_cm=2.0, bootstrap=3,
+                                                    joint_rotation_steps=3))
+    values = np.array(list(result.uncertainty.values()))
+    assert np.all(np.isfinite(values)) and np.all(values >= 0) and values[:3].max() < 0.5

@@ -130,9 +130,10 @@ def estimate_coarse(observations: list[PoseObservation], camera: CameraModel,
             if best is None or count > best[0] or (count == best[0] and total < best[1]):
                 best = (count, total, choice)
     assert best is not None
-    selected = [(o, o.images[q]) for o, q in zip(observations, best[2], strict=True) if q is not None]
-    for o, q in zip(observations, best[2], strict=True):
-        if q is None:
+    best_choice: list[int | None] = best[2]
+    selected = [(o, o.images[pick]) for o, pick in zip(observations, best_choice, strict=True) if pick is not None]
+    for o, pick in zip(observations, best_choice, strict=True):
+        if pick is None:
             reasons[o.name] = "image detection disagrees with the other poses"
     if len(selected) < cfg.min_poses:
         raise failure(f"coarse stage: only {len(selected)} board poses agree, need at least {cfg.min_poses}")

@@ -83,8 +83,8 @@ def _board_cluster(points: NDArray[np.float64], all_points: NDArray[np.float64],
         if len(remaining) < cfg.min_board_points:
             break
         sub = cloud.select_by_index(remaining.tolist())
-        _, inliers = sub.segment_plane(cfg.plane_threshold_m, 3, cfg.plane_iterations)
-        inliers = remaining[np.asarray(inliers, dtype=np.int64)]
+        _, plane_inliers = sub.segment_plane(cfg.plane_threshold_m, 3, cfg.plane_iterations)
+        inliers = remaining[np.asarray(plane_inliers, dtype=np.int64)]
         if len(inliers) < cfg.min_board_points:
             break
         labels = np.asarray(cloud.select_by_index(inliers.tolist()).cluster_dbscan(cfg.cluster_eps_m, 5))

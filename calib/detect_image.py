@@ -246,7 +246,7 @@ def _match_patterns(cand: NDArray[np.float64], edges: NDArray[np.uint8], target:
     found: dict[tuple[float, ...], tuple[float, NDArray[np.float64]]] = {}
     for a in range(len(cand)):
         near = np.flatnonzero(similar[a] & (dist[a] > 0.7 * s_min * r[a]) & (dist[a] < 1.3 * s_max * r[a]))
-        for b, c in itertools.combinations(near, 2):
+        for b, c in itertools.combinations(near.tolist(), 2):
             u, v = xy[b] - xy[a], xy[c] - xy[a]
             cos = float(u @ v) / (np.linalg.norm(u) * np.linalg.norm(v))
             if abs(cos) > 0.6:

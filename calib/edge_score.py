@@ -98,7 +98,7 @@ class EdgeScorer:
         mu = np.pad(u, (0, pad), constant_values=-10.0).reshape(rows, _REMAP_ROW)
         mv = np.pad(v, (0, pad), constant_values=-10.0).reshape(rows, _REMAP_ROW)
         out = cv2.remap(D, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-        return out.reshape(-1)[:n]
+        return np.asarray(out, dtype=np.float32).reshape(-1)[:n]
 
     def points_in_view(self, T_cam_lidar: ArrayLike) -> int:
         """Number of edge points that project into the (undistorted) image."""

@@ -41,9 +41,9 @@ def sobel_edges(image: NDArray[np.generic]) -> NDArray[np.float32]:
     grey = grey_float(image)
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
-    magnitude = cv2.magnitude(gx, gy)
+    magnitude = np.asarray(cv2.magnitude(gx, gy), dtype=np.float32)
     peak = float(magnitude.max(initial=0.0))
-    return magnitude / peak if peak > 0 else magnitude
+    return magnitude / np.float32(peak) if peak > 0 else magnitude
 
 
 def chessboard_max_decay(edges: NDArray[np.floating], gamma: float = DEFAULT_GAMMA) -> NDArray[np.float32]:

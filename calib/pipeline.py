@@ -192,7 +192,8 @@ def _detect_poses(recording: Recording, config: CalibConfig, progress: bool, rng
         observations.append(PoseObservation(name, cloud, images))
         step = max(1, (seg.stop - seg.start) // config.fine_scans_per_pose)
         picked = tuple(range(seg.start, seg.stop, step))[: config.fine_scans_per_pose]
-        centre = tuple(float(v) for v in cloud.T_lidar_board[:3, 3]) if config.board_edges_only else None
+        cx, cy, cz = (float(v) for v in cloud.T_lidar_board[:3, 3])
+        centre = (cx, cy, cz) if config.board_edges_only else None
         views.append(EdgeView(name, seg.image, picked, centre, reach))
     return observations, views, rejected
 

@@ -136,8 +136,8 @@ class BagWriter:
             return header_cls(seq=seq, stamp=self._time(stamp_ns), frame_id=frame_id)
         return header_cls(stamp=self._time(stamp_ns), frame_id=frame_id)
 
-    def _pose(self, T: ArrayLike, name: str) -> Any:
-        T = validate_transform(T, name)
+    def _pose(self, T_in: ArrayLike, name: str) -> Any:
+        T = validate_transform(T_in, name)
         q = to_quat_xyzw(T)
         t = self._types
         return t["geometry_msgs/msg/Pose"](
@@ -145,8 +145,8 @@ class BagWriter:
             orientation=t["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]),
                                                         w=float(q[3])))
 
-    def _transform(self, T: ArrayLike, name: str) -> Any:
-        T = validate_transform(T, name)
+    def _transform(self, T_in: ArrayLike, name: str) -> Any:
+        T = validate_transform(T_in, name)
         q = to_quat_xyzw(T)
         t = self._types
         return t["geometry_msgs/msg/Transform"](
@@ -180,9 +180,9 @@ class BagWriter:
         step = src.itemsize if point_step is None else int(point_step)
         if step < src.itemsize:
             raise InputError(f"point_step: {step} is smaller than the point size {src.itemsize}")
-        order = ">" if bigendian else "<"
+        order: Literal["<", ">"] = ">" if bigendian else "<"
         names = list(src.names or ())
-        layout = np.dtype({"names": names,
+        layout = np.dtype({"names": names,  # type: ignore[call-overload]
                            "formats": [src.fields[n][0].newbyteorder(order) for n in names],  # type: ignore[index]
                            "offsets": [src.fields[n][1] for n in names],  # type: ignore[index]
                            "itemsize": step})

@@ -50,7 +50,7 @@ def decode_raw_image(msg: Any, source: str = "") -> NDArray[np.uint8]:
     if encoding == "rgb8":
         return np.ascontiguousarray(pixels)
     src = np.ascontiguousarray(pixels)
-    return cv2.cvtColor(src[..., 0] if encoding == "mono8" else src, TO_RGB[encoding])
+    return np.asarray(cv2.cvtColor(src[..., 0] if encoding == "mono8" else src, TO_RGB[encoding]), dtype=np.uint8)
 
 
 def decode_compressed_bytes(data: Any, fmt: str, source: str = "") -> NDArray[np.uint8]:
@@ -61,7 +61,7 @@ def decode_compressed_bytes(data: Any, fmt: str, source: str = "") -> NDArray[np
     image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
     if image is None:
         raise BagError(f"{_where(source)}compressed image ({fmt}) cannot be decoded")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2RGB), dtype=np.uint8)
 
 
 def decode_compressed_image(msg: Any, source: str = "") -> NDArray[np.uint8]:
@@ -91,10 +91,11 @@ def resize_rgb(image_rgb: NDArray[np.uint8], size_wh: tuple[int, int]) -> NDArra
         return image_rgb
     factor = min(w // w_out, h // h_out)
     if factor >= 2:
-        image_rgb = cv2.resize(image_rgb, (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+        image_rgb = np.asarray(cv2.resize(image_rgb, (w // factor, h // factor), interpolation=cv2.INTER_AREA),
+                               dtype=np.uint8)
         if image_rgb.shape[:2] == (h_out, w_out):
             return image_rgb
-    return cv2.resize(image_rgb, (w_out, h_out), interpolation=cv2.INTER_LINEAR)
+    return np.asarray(cv2.resize(image_rgb, (w_out, h_out), interpolation=cv2.INTER_LINEAR), dtype=np.uint8)
 
 
 def camera_from_info(msg: Any, source: str = "") -> CameraModel:

@@ -3,16 +3,26 @@
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
+from fusionloc.dataset.build import extent_m
 from fusionloc.dataset.layout import read_dataset_yaml, read_manifest
 from fusionloc.errors import DatasetError
 
 
-def split_table(root: str | os.PathLike[str]) -> list[dict[str, object]]:
-    """One row per split: name, frames, extent (x span, y span) in metres, skips per reason."""
+@dataclass(frozen=True)
+class SplitRow:
+    """One split of Table 1: frames, extent (x span, y span) of the camera positions in metres, skips."""
+
+    split: str
+    frames: int
+    extent_m: tuple[float, float]
+    skipped: dict[str, int]
+
+
+def split_table(root: str | os.PathLike[str]) -> list[SplitRow]:
+    """One row per split listed in ``dataset.yaml``."""
     data = read_dataset_yaml(root)
     splits = data.get("splits")
     if not isinstance(splits, dict) or not splits:
@@ -20,22 +30,20 @@ def split_table(root: str | os.PathLike[str]) -> list[dict[str, object]]:
     rows = []
     for name, info in splits.items():
         manifest = read_manifest(root, str(name))
-        xy = manifest.T_world_cam[:, :2, 3]
-        span = np.ptp(xy, axis=0)
         skipped = (info or {}).get("skipped", {}) if isinstance(info, dict) else {}
-        rows.append({"split": str(name), "frames": len(manifest), "extent_m": (float(span[0]), float(span[1])),
-                     "skipped": dict(skipped)})
+        rows.append(SplitRow(str(name), len(manifest), extent_m(manifest.T_world_cam),
+                             {str(k): int(v) for k, v in dict(skipped).items()}))
     return rows
 
 
 def format_summary(root: str | os.PathLike[str]) -> str:
     """Table 1 as text: ``split | frames | extent (m x m) | skipped``."""
     rows = split_table(root)
-    width = max(5, *(len(r["split"]) for r in rows))  # type: ignore[arg-type]
+    width = max(5, *(len(r.split) for r in rows))
     lines = [f"{'split':{width}}  {'frames':>7}  {'extent (m x m)':>16}  skipped",
              f"{'-' * width}  {'-' * 7}  {'-' * 16}  -------"]
     for r in rows:
-        ex, ey = r["extent_m"]  # type: ignore[misc]
-        skips = ", ".join(f"{k} {v}" for k, v in sorted(r["skipped"].items())) or "-"  # type: ignore[attr-defined]
-        lines.append(f"{r['split']:{width}}  {r['frames']:>7}  {f'{ex:.1f} x {ey:.1f}':>16}  {skips}")
+        ex, ey = r.extent_m
+        skips = ", ".join(f"{k} {v}" for k, v in sorted(r.skipped.items())) or "-"
+        lines.append(f"{r.split:{width}}  {r.frames:>7}  {f'{ex:.1f} x {ey:.1f}':>16}  {skips}")
     return "\n".join(lines) + "\n"

@@ -33,11 +33,12 @@ class DemoConfig:
 
     sweep_poses: int = 12
     sweep_resolution: str = "1280x720"
-    drive_frames: dict[str, int] = field(default_factory=lambda: {"train": 600, "test1": 200, "test2": 200})
-    drive_resolution: str = "640x360"
+    sweep_camera_hz: float = 3.0
+    drive_frames: dict[str, int] = field(default_factory=lambda: {"train": 400, "test1": 150, "test2": 150})
+    drive_resolution: str = "480x270"
     camera_hz: float = 10.0
-    dataset_size: str = "228x128"
-    crop: int = 112
+    dataset_size: str = "114x64"
+    crop: int = 64
     epochs: int = 12
     batch_size: int = 16
     particles: int = 1000
@@ -112,7 +113,7 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     # 1. target sweep -> calibration
     demo.run("simulate a target sweep", [
         "sim-rig", "calib-sweep", demo.path("sweep"), "--poses", str(c.sweep_poses),
-        "--resolution", c.sweep_resolution, "--camera-hz", str(c.camera_hz), "--world-seed", str(c.world_seed),
+        "--resolution", c.sweep_resolution, "--camera-hz", str(c.sweep_camera_hz), "--world-seed", str(c.world_seed),
         "--extrinsic-seed", str(c.extrinsic_seed), "--overwrite"])
     demo.run("calibrate LiDAR-camera from the sweep", [
         "calib-lidar-cam", demo.path("sweep", "recording.bag"), "-o", demo.path("calib.yaml"),

@@ -22,6 +22,7 @@ from scipy.spatial.transform import Rotation
 from fusionloc import __version__
 from fusionloc.atomic import write_text_atomic
 from fusionloc.calib.camera import CameraModel
+from fusionloc.calib.target import TargetBoard
 from fusionloc.calib.transforms import invert, make_transform, to_quat_xyzw, validate_transform
 from fusionloc.errors import FormatError, FusionlocError
 
@@ -70,7 +71,8 @@ def _require(data: dict[str, Any], key: str, source: str) -> Any:
     return data[key]
 
 
-def _load_yaml(path: PathLike) -> dict[str, Any]:
+def read_yaml_mapping(path: PathLike) -> dict[str, Any]:
+    """A YAML file whose top level is a mapping (safe loader); errors name the file."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -125,7 +127,7 @@ def read_camera_yaml(path: PathLike) -> CameraModel:
     head = p.read_text(encoding="utf-8", errors="replace")[:64]
     if head.startswith("%YAML"):
         return _read_opencv_camera(p)
-    data = _load_yaml(p)
+    data = read_yaml_mapping(p)
     cm = _require(data, "camera_matrix", str(p))
     dc = _require(data, "distortion_coefficients", str(p))
     k_data = _require(cm, "data", f"{p}: camera_matrix") if isinstance(cm, dict) else cm
@@ -304,13 +306,21 @@ def read_calibration(path: PathLike, image_size: tuple[int, int] | None = None) 
             raise FormatError(f"{p}: a KITTI calibration needs the image size (not stored in the file)")
         camera, T = read_kitti_object_calib(p, *image_size)
         return Calibration(T, camera, provenance={"source": str(p), "format": "kitti-object"})
-    return calibration_from_dict(_load_yaml(p), str(p))
+    return calibration_from_dict(read_yaml_mapping(p), str(p))
 
 
 def write_calibration(path: PathLike, calib: Calibration) -> None:
     """Write the calibration YAML atomically."""
     text = yaml.safe_dump(calibration_to_dict(calib), sort_keys=False, default_flow_style=None)
     write_text_atomic(path, text)
+
+
+def read_target(path: PathLike) -> TargetBoard:
+    """Board geometry YAML: the :class:`TargetBoard` fields at the top level or under ``target``."""
+    data = read_yaml_mapping(path)
+    if isinstance(data.get("target"), dict):
+        data = data["target"]
+    return TargetBoard.from_dict(data, str(path))
 
 
 # --- exports ---------------------------------------------------------------------------------

@@ -44,17 +44,21 @@ def distort_array(xy: np.ndarray, model: int, d: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def lidar_range_image_kernel(points: np.ndarray, T: np.ndarray, K: np.ndarray, model: int, d: np.ndarray,
-                             distorted: bool, min_depth: float, euclidean: bool, image: np.ndarray) -> None:
-    """Fill ``image`` (H,W) float32 (zeros on entry) with the nearest range per pixel.
+def zbuffer_points_kernel(points: np.ndarray, T: np.ndarray, K: np.ndarray, model: int, d: np.ndarray,
+                          distorted: bool, width: int, height: int, min_depth: float, euclidean: bool,
+                          to_mm: bool, out: np.ndarray) -> None:
+    """Transform, cull, project and z-buffer each point into ``out`` (zeros on entry), nearest wins.
 
-    ``points`` (N,3) in the source frame, ``T`` (4,4) source -> camera; pixel = floor(uv + 0.5).
+    ``points`` (N,3) in the source frame, ``T`` (4,4) source -> camera, ``K``/``d`` the camera of
+    ``width`` x ``height``; pixel = floor(uv + 0.5). ``out`` (H_out,W_out) may be smaller than the
+    camera: a pixel lands where its centre falls. Values: the range (Euclidean or z) in metres, or
+    with ``to_mm`` rounded millimetres in 1..65535 (farther returns are left out).
     """
-    h, w = image.shape
+    h_out, w_out = out.shape
     for i in range(points.shape[0]):
         px, py, pz = points[i, 0], points[i, 1], points[i, 2]
         z = T[2, 0] * px + T[2, 1] * py + T[2, 2] * pz + T[2, 3]
-        if z <= min_depth:
+        if not z > min_depth:
             continue
         x = T[0, 0] * px + T[0, 1] * py + T[0, 2] * pz + T[0, 3]
         y = T[1, 0] * px + T[1, 1] * py + T[1, 2] * pz + T[1, 3]
@@ -63,10 +67,17 @@ def lidar_range_image_kernel(points: np.ndarray, T: np.ndarray, K: np.ndarray, m
             xn, yn = distort_point(xn, yn, model, d)
         u = K[0, 0] * xn + K[0, 1] * yn + K[0, 2] + 0.5
         v = K[1, 1] * yn + K[1, 2] + 0.5
-        if u < 0.0 or v < 0.0 or u >= w or v >= h:
+        if not (u >= 0.0 and v >= 0.0 and u < width and v < height):
             continue
         col, row = int(u), int(v)
-        rng = np.sqrt(x * x + y * y + z * z) if euclidean else z
-        current = image[row, col]
-        if current == 0.0 or rng < current:
-            image[row, col] = rng
+        if w_out != width or h_out != height:  # pixel centre (col + 0.5) scaled to the output, floored
+            col = ((2 * col + 1) * w_out) // (2 * width)
+            row = ((2 * row + 1) * h_out) // (2 * height)
+        value = np.sqrt(x * x + y * y + z * z) if euclidean else z
+        if to_mm:
+            value = np.rint(value * 1000.0)
+            if value < 1.0 or value > 65535.0:
+                continue
+        current = out[row, col]
+        if current == 0 or value < current:
+            out[row, col] = value

@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fusionloc.calib.camera import CameraModel
-from fusionloc.calib.kernels import lidar_range_image_kernel
+from fusionloc.calib.kernels import zbuffer_points_kernel
 from fusionloc.calib.transforms import check_shape
 from fusionloc.errors import InputError
 
@@ -114,6 +114,6 @@ def lidar_range_image(points_lidar: ArrayLike, T_cam_lidar: ArrayLike, camera: C
         raise ValueError(f"mode: expected 'euclidean' or 'z', got {mode!r}")
     T = check_shape(T_cam_lidar, (4, 4), "T_cam_lidar")
     image = np.zeros((camera.height, camera.width), dtype=np.float32)
-    lidar_range_image_kernel(P, T, camera.K, camera.model_code, camera.distortion, camera.has_distortion,
-                             float(min_depth_m), mode == "euclidean", image)
+    zbuffer_points_kernel(P, T, camera.K, camera.model_code, camera.distortion, camera.has_distortion,
+                          camera.width, camera.height, float(min_depth_m), mode == "euclidean", False, image)
     return image

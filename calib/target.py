@@ -63,9 +63,13 @@ class TargetBoard:
         if unknown:
             raise InputError(f"{source}: unknown target fields {sorted(unknown)}; expected {sorted(known)}")
         try:
-            return cls(**{k: float(v) for k, v in data.items()})  # type: ignore[arg-type]
+            values = {k: float(v) for k, v in data.items()}  # type: ignore[arg-type]
         except (TypeError, ValueError) as err:
             raise InputError(f"{source}: target dimensions must be numbers ({err})") from err
+        try:
+            return cls(**values)
+        except InputError as err:
+            raise InputError(f"{source}: {err}") from err
 
 
 # Default board: 0.44 m holes span >= 3 VLP-16 rings (2 deg apart) out to 4 m (4 m * tan 2 deg = 0.14 m).

@@ -31,7 +31,7 @@ import yaml
 from numpy.typing import NDArray
 
 from fusionloc import __version__
-from fusionloc.atomic import write_bytes_atomic, write_text_atomic
+from fusionloc.atomic import replace_dir, write_bytes_atomic, write_text_atomic
 from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.formats import Calibration, calibration_to_dict
 from fusionloc.calib.projection import RangeMode
@@ -471,17 +471,6 @@ class _BagStream:
 
 
 # --- the split ---------------------------------------------------------------------------------
-def _promote(tmp: Path, target: Path) -> None:
-    if target.exists():
-        old = target.with_name(f".{target.name}.old")
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(target, old)
-        os.replace(tmp, target)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, target)
-
-
 def extent_m(T_world_cam: NDArray[np.float64]) -> tuple[float, float]:
     """Spatial extent (x span, y span) in metres of the camera positions in the world."""
     if len(T_world_cam) == 0:
@@ -640,7 +629,7 @@ def build_split(bags: Sequence[str | os.PathLike[str]], out: str | os.PathLike[s
     write_tum(partial / "poses.tum", np.asarray(written.stamps_ns, dtype=np.int64), poses,
               comment=f"fusionloc {opts.split}: camera optical frame in the world at image header stamps")
     (partial / "build.yaml").unlink()
-    _promote(partial, final)
+    replace_dir(partial, final)
     write_manifest(root, opts.split, [rgb_relpath(opts.split, n) for n in written.names], poses)
     span = extent_m(poses)
     _update_dataset_yaml(root, existing, opts, calib, calibration_source, camera, reports, size_wh,

@@ -13,49 +13,16 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from fusionloc.calib.camera import CameraModel
-from fusionloc.calib.kernels import distort_point
+from fusionloc.calib.kernels import zbuffer_points_kernel
 from fusionloc.calib.projection import DEFAULT_MIN_DEPTH_M, RangeMode
 from fusionloc.calib.transforms import check_shape
 from fusionloc.errors import InputError
 
 MAX_RANGE_MM = 65535  # uint16; farther returns are left out (0)
 DENSIFY_KERNEL_PX = 5
-
-
-@njit(cache=True)
-def _range_kernel(points: np.ndarray, T: np.ndarray, K: np.ndarray, model: int, d: np.ndarray, distorted: bool,
-                  width: int, height: int, min_depth: float, euclidean: bool, out: np.ndarray) -> None:
-    """Fill ``out`` (H_out,W_out) uint16 (zeros on entry) with the nearest range per stored pixel, in mm."""
-    h_out, w_out = out.shape
-    for i in range(points.shape[0]):
-        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
-        z = T[2, 0] * px + T[2, 1] * py + T[2, 2] * pz + T[2, 3]
-        if not z > min_depth:
-            continue
-        x = T[0, 0] * px + T[0, 1] * py + T[0, 2] * pz + T[0, 3]
-        y = T[1, 0] * px + T[1, 1] * py + T[1, 2] * pz + T[1, 3]
-        xn, yn = x / z, y / z
-        if distorted:
-            xn, yn = distort_point(xn, yn, model, d)
-        u = K[0, 0] * xn + K[0, 1] * yn + K[0, 2] + 0.5
-        v = K[1, 1] * yn + K[1, 2] + 0.5
-        if not (u >= 0.0 and v >= 0.0 and u < width and v < height):
-            continue
-        col, row = int(u), int(v)
-        # pixel centre (col + 0.5) scaled to the stored width, floored
-        col_out = ((2 * col + 1) * w_out) // (2 * width)
-        row_out = ((2 * row + 1) * h_out) // (2 * height)
-        rng = np.sqrt(x * x + y * y + z * z) if euclidean else z
-        mm = np.rint(rng * 1000.0)
-        if mm < 1.0 or mm > 65535.0:
-            continue
-        current = out[row_out, col_out]
-        if current == 0 or mm < current:
-            out[row_out, col_out] = np.uint16(mm)
 
 
 def range_channel_mm(points_lidar: ArrayLike, T_cam_lidar: ArrayLike, camera: CameraModel,
@@ -74,8 +41,9 @@ def range_channel_mm(points_lidar: ArrayLike, T_cam_lidar: ArrayLike, camera: Ca
     if w_out <= 0 or h_out <= 0:
         raise InputError(f"size_wh: expected positive width and height, got {size_wh}")
     out = np.zeros((h_out, w_out), dtype=np.uint16)
-    _range_kernel(np.ascontiguousarray(P), T, camera.K, camera.model_code, camera.distortion, camera.has_distortion,
-                  camera.width, camera.height, float(min_depth_m), mode == "euclidean", out)
+    zbuffer_points_kernel(np.ascontiguousarray(P), T, camera.K, camera.model_code, camera.distortion,
+                          camera.has_distortion, camera.width, camera.height, float(min_depth_m), mode == "euclidean",
+                          True, out)
     return out
 
 

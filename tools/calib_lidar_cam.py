@@ -9,7 +9,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from fusionloc.errors import FormatError, InputError, OutputExistsError
+from fusionloc.errors import InputError, OutputExistsError
 from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main
 
 log = logging.getLogger("calib-lidar-cam")
@@ -59,22 +59,6 @@ def _frame_range(text: str) -> tuple[int, int]:
     return first, last
 
 
-def _read_target(path: Path) -> Any:
-    import yaml
-
-    from fusionloc.calib.target import TargetBoard
-
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise FormatError(f"{path}: cannot read the target file ({err.strerror})") from err
-    except yaml.YAMLError as err:
-        raise FormatError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from err
-    if isinstance(data, dict) and isinstance(data.get("target"), dict):
-        data = data["target"]
-    return TargetBoard.from_dict(data, str(path))
-
-
 def _outputs(args: argparse.Namespace) -> list[Path]:
     out = [args.output] + [args.output.with_name(args.output.stem + EXPORT_SUFFIX[e]) for e in args.export]
     return out + ([args.overlay] if args.overlay else [])
@@ -99,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("--targetless needs --init FILE (or a KITTI folder with calib/*.txt)")
     config = CalibConfig()
     if args.target:
-        config = replace(config, target=_read_target(args.target))
+        config = replace(config, target=formats.read_target(args.target))
     fine = config.fine
     if args.search_deg:
         fine = replace(fine, search_deg=args.search_deg)

@@ -50,28 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _read_target(path: Path) -> dict[str, float]:
-    import yaml
-
-    from fusionloc.calib.target import TargetBoard
-    from fusionloc.errors import FormatError, InputError
-
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise FormatError(f"{path}: cannot read the target file ({err.strerror})") from err
-    except yaml.YAMLError as err:
-        raise FormatError(f"{path}: not valid YAML ({str(err).splitlines()[0]})") from err
-    if isinstance(data, dict) and isinstance(data.get("target"), dict):
-        data = data["target"]
-    try:
-        return TargetBoard.from_dict(data, str(path)).to_dict()
-    except InputError as err:
-        message = str(err)
-        raise FormatError(message if message.startswith(str(path)) else f"{path}: {message}") from err
-
-
 def run(args: argparse.Namespace) -> int:
+    from fusionloc.calib.formats import read_target
     from fusionloc.tools.sim_record import DriveConfig, SweepConfig, record_calib_sweep, record_drive
 
     common = {"seed": args.seed, "world_seed": args.world_seed, "format": args.format,
@@ -81,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
         summary = record_drive(args.out, DriveConfig(frames=args.frames, pedestrians=args.pedestrians, **common),
                                overwrite=args.overwrite)
     else:
-        target = {} if args.target is None else {"target": _read_target(args.target)}
+        target = {} if args.target is None else {"target": read_target(args.target).to_dict()}
         summary = record_calib_sweep(args.out, SweepConfig(poses=args.poses, **target, **common),
                                      overwrite=args.overwrite)
     counts = ", ".join(f"{topic} {n}" for topic, n in sorted(summary.counts.items()))

@@ -12,14 +12,14 @@ the same surfaces the LiDAR measures.
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.transforms import check_shape, validate_transform
 from fusionloc.rng import RngLike, as_generator
-from fusionloc.tools.sim_world import Condition, World
+from fusionloc.tools.sim_kernels import shade_pass, shadow_rays, surface_pass, world_rays
+from fusionloc.tools.sim_world import NOISE_TABLES, Condition, World
 
 SHADOW_OFFSET_M = 2e-3
 NOISE_DN = 1.5              # sensor noise, standard deviation in 8-bit counts
@@ -40,31 +40,16 @@ def camera_rays(camera: CameraModel) -> NDArray[np.float32]:
     return rays
 
 
-def _world_rays(T_map_cam: NDArray[np.float64], camera: CameraModel
-                ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """Rays (N,6) ``[origin, direction]`` in the map frame and the directions (N,3) alone, contiguous."""
+def _world_rays(T_map_cam: NDArray[np.float64], camera: CameraModel) -> NDArray[np.float32]:
+    """Rays (N,6) ``[origin, direction]`` in the map frame through every pixel centre."""
     T = validate_transform(check_shape(T_map_cam, (4, 4), "T_map_cam"), "T_map_cam")
-    dirs = _rotate(camera_rays(camera), T[:3, :3])
-    rays = np.empty((len(dirs), 6), dtype=np.float32)
-    rays[:, :3] = T[:3, 3]
-    rays[:, 3:] = dirs
-    return rays, dirs
-
-
-def _rotate(vectors: NDArray[np.float32], R: NDArray[np.float64]) -> NDArray[np.float32]:
-    """``vectors @ R.T`` for (N,3) float32 by OpenCV's per-row transform (no BLAS thread pool)."""
-    return cv2.transform(vectors.reshape(-1, 1, 3), np.asarray(R, dtype=np.float32)).reshape(-1, 3)
-
-
-def _dot(vectors: NDArray[np.float32], direction: NDArray[np.float32]) -> NDArray[np.float32]:
-    """Row-wise dot products (N,) of (N,3) float32 vectors with one direction (3,)."""
-    return cv2.transform(vectors.reshape(-1, 1, 3), direction.reshape(1, 3).astype(np.float32)).reshape(-1)
+    return world_rays(camera_rays(camera), T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32))
 
 
 def depth_image(world: World, T_map_cam: NDArray[np.float64], camera: CameraModel,
                 t_s: float = 0.0) -> NDArray[np.float32]:
     """Ray-cast Euclidean range (H,W) float32 in metres from the camera centre; inf where nothing is hit."""
-    hits = world.scene_at(t_s).cast(_world_rays(T_map_cam, camera)[0])
+    hits = world.scene_at(t_s).cast(_world_rays(T_map_cam, camera))
     return hits.t.reshape(camera.height, camera.width)
 
 
@@ -99,40 +84,18 @@ def render_camera(world: World, T_map_cam: NDArray[np.float64], camera: CameraMo
     cond = world.condition if condition is None else condition
     gen = as_generator(rng)
     scene = world.scene_at(t_s)
-    rays, d = _world_rays(T_map_cam, camera)
+    rays = _world_rays(T_map_cam, camera)
     hits = scene.cast(rays)
     sun = cond.sun_dir_map().astype(np.float32)
     scale = np.float32(cond.exposure * (GAMMA_LUT_SIZE - 1))    # exposure, in lookup-table steps
-    sun_rgb = np.asarray(cond.sun_rgb, dtype=np.float32) * scale
-    horizon = np.asarray(cond.sky_horizon_rgb, dtype=np.float32) * scale
-    zenith = np.asarray(cond.sky_zenith_rgb, dtype=np.float32) * scale
-    hit = hits.hit
-    # misses get t = 0 so that every array below stays finite; their colour is the sky
-    points = d * np.where(hit, hits.t, np.float32(0.0))[:, None]
-    points += rays[0, :3]
-    normal = hits.normal
-    albedo = scene.albedo_at(np.where(hit, hits.tri, 0), points)
-    lambert = _dot(normal, sun)
-    facing = np.flatnonzero(hit & (lambert > 0))
-    shadow_rays = np.empty((len(facing), 6), dtype=np.float32)
-    # np.take(axis=0) gathers rows several times faster than fancy indexing
-    shadow_rays[:, :3] = np.take(points, facing, axis=0) + SHADOW_OFFSET_M * np.take(normal, facing, axis=0)
-    shadow_rays[:, 3:] = sun
-    # Lambert: L = albedo * (E_sun * max(n.s, 0) * visible + ambient * (0.6 + 0.4 n_z) * E_sky), as the
-    # product of the per-pixel weights (sun, sky) with the 2x3 matrix of the two light colours
-    weights = np.zeros((len(rays), 1, 2), dtype=np.float32)
-    weights[facing, 0, 0] = np.where(scene.occluded(shadow_rays), 0.0, lambert[facing])
-    weights[:, 0, 1] = cond.ambient * (0.6 + 0.4 * normal[:, 2])
-    radiance = cv2.transform(weights, np.stack([sun_rgb, horizon], axis=1)).reshape(-1, 3)
-    radiance *= albedo
-    if not hit.all():
-        miss = np.flatnonzero(~hit)
-        dm = np.take(d, miss, axis=0)
-        up = np.clip(dm[:, 2], 0.0, 1.0)[:, None] ** 0.6
-        glow = np.clip(_dot(dm, sun), 0.0, 1.0) ** 64
-        radiance[miss] = (1 - up) * horizon + up * zenith + glow[:, None] * sun_rgb
-    # gamma (lookup table), sensor noise; radiance is >= 0 by construction
-    level = np.minimum(radiance, np.float32(GAMMA_LUT_SIZE - 1)).astype(np.uint16)
-    value = np.take(_GAMMA_LUT, level)
-    value += _sensor_noise(value.size, gen).reshape(value.shape)
-    return np.clip(value, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)
+    albedo, cos_sun = surface_pass(rays, hits.t, hits.tri, hits.normal, scene.albedo, scene.texture, NOISE_TABLES,
+                                   sun)
+    # cast shadows: shadow rays only for hit pixels facing the sun
+    facing = np.flatnonzero(cos_sun)
+    cos_sun[facing[scene.occluded(shadow_rays(rays, hits.t, hits.normal, facing, sun, SHADOW_OFFSET_M))]] = 0.0
+    image = np.empty((camera.height, camera.width, 3), dtype=np.uint8)
+    shade_pass(rays, hits.tri, hits.normal, albedo, cos_sun, sun, np.asarray(cond.sun_rgb, dtype=np.float32) * scale,
+               np.asarray(cond.sky_horizon_rgb, dtype=np.float32) * scale,
+               np.asarray(cond.sky_zenith_rgb, dtype=np.float32) * scale, np.float32(cond.ambient), _GAMMA_LUT,
+               _sensor_noise(image.size, gen), image.reshape(-1, 3))
+    return image

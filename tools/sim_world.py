@@ -26,7 +26,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-import cv2
 import numpy as np
 import open3d as o3d
 from numpy.typing import NDArray
@@ -35,21 +34,28 @@ from fusionloc.calib.target import TargetBoard
 from fusionloc.calib.transforms import check_shape, transform_points
 from fusionloc.errors import SimulationError
 from fusionloc.rng import as_generator
+from fusionloc.tools.sim_kernels import (
+    TEX_ASPHALT,
+    TEX_GRASS,
+    TEX_PAVING,
+    TEX_PLAIN,
+    TEX_PLASTER,
+    finish_hits,
+    lane_paint_mask,
+    noise_tables,
+    textured_albedo,
+)
 
 F32 = NDArray[np.float32]
 
 LANE_Y_M = 1.75           # centre of each driving lane
 ROAD_HALF_M = 5.5         # driving lanes |y| < 3.5, parking strips 3.5 .. 5.5
-LANE_EDGE_M = 3.5
 SIDEWALK_OUT_M = 9.5
 SIDEWALK_HEIGHT_M = 0.12
 FACADE_Y_M = 12.0
 FLOOR_HEIGHT_M = 3.2
 
-PAINT_ALBEDO = 0.85
 PAINT_REFLECTIVITY = 1.5  # > 1: retro-reflective
-# texture kinds (per triangle)
-TEX_PLAIN, TEX_GRASS, TEX_ASPHALT, TEX_PAVING, TEX_PLASTER = range(5)
 
 
 @dataclass(frozen=True)
@@ -224,11 +230,8 @@ class Scene:
             if gid != len(offsets) - 1:
                 raise SimulationError(f"unexpected geometry id {gid} for part {p.name!r}")
             offsets.append(offsets[-1] + len(p.triangles))
-        self._offsets = np.asarray(offsets[:-1] + [-1], dtype=np.int64)  # a miss maps to the sentinel -1
+        self._offsets = np.asarray(offsets[:-1], dtype=np.int64)   # flat index of each geometry's first triangle
         self.albedo = np.concatenate([p.albedo for p in parts])
-        rows = np.zeros((len(self.albedo), 4), dtype=np.float32)
-        rows[:, :3] = self.albedo
-        self._albedo_rows = rows.view(np.complex128).reshape(-1)
         self.reflectivity = np.concatenate([p.reflectivity for p in parts])
         self.texture = np.concatenate([p.texture for p in parts])
         self.part_names = [p.name for p in parts]
@@ -238,13 +241,10 @@ class Scene:
         """First hits of rays (N,6) float32 ``[ox oy oz dx dy dz]``."""
         rays = np.ascontiguousarray(rays, dtype=np.float32)
         out = self.raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays))
-        t = out["t_hit"].numpy()
-        gid = out["geometry_ids"].numpy()
-        hit = gid != o3d.t.geometry.RaycastingScene.INVALID_ID
-        tri = self._offsets[np.minimum(gid, len(self._offsets) - 1)] + np.where(hit, out["primitive_ids"].numpy(), 0)
         normal = out["primitive_normals"].numpy()
-        normal *= np.where(np.einsum("ij,ij->i", normal, rays[:, 3:]) > 0, -1.0, 1.0).astype(np.float32)[:, None]
-        return Hits(t, tri, normal)
+        tri = finish_hits(rays, out["geometry_ids"].numpy(), out["primitive_ids"].numpy(), normal, self._offsets,
+                          o3d.t.geometry.RaycastingScene.INVALID_ID)
+        return Hits(out["t_hit"].numpy(), tri, normal)
 
     def occluded(self, rays: F32, tnear: float = 0.0) -> NDArray[np.bool_]:
         """True where rays (N,6) float32 hit anything beyond ``tnear``."""
@@ -254,73 +254,20 @@ class Scene:
         return self.raycaster.test_occlusions(o3d.core.Tensor.from_numpy(rays), tnear=tnear).numpy().astype(bool)
 
     def albedo_at(self, tri: NDArray[np.int64], points_world: F32) -> F32:
-        """Textured albedo (N,3), linear RGB, at hit points (N,3) on triangles ``tri`` (N,)."""
-        # one 16-byte row per triangle gathered as a single complex128 value (much faster than 2-D take)
-        albedo = np.take(self._albedo_rows, tri).view(np.float32).reshape(-1, 4)[:, :3]
-        kind = self.texture[tri]
-        x, y = points_world[:, 0], points_world[:, 1]
-        factor = np.ones(len(tri), dtype=np.float32)
-        marks = np.zeros(0, dtype=np.int64)
-        for tex in (TEX_GRASS, TEX_ASPHALT, TEX_PAVING, TEX_PLASTER):
-            sel = np.flatnonzero(kind == tex)
-            if len(sel) == 0:
-                continue
-            xs, ys = x[sel], y[sel]
-            if tex == TEX_GRASS:
-                f = 0.7 + 0.5 * _value_noise(xs, ys, 0.35, 11) + 0.2 * _value_noise(xs, ys, 2.0, 12)
-            elif tex == TEX_ASPHALT:
-                f = 0.85 + 0.3 * _value_noise(xs, ys, 0.15, 21)
-                marks = sel[_lane_marking(xs, ys)]
-            elif tex == TEX_PAVING:
-                # 0.5 m slabs with dark joints
-                gx, gy = np.abs(((xs + 0.25) % 0.5) - 0.25), np.abs(((ys + 0.25) % 0.5) - 0.25)
-                f = np.where(np.minimum(gx, gy) > 0.235, 0.9 + 0.2 * _value_noise(xs, ys, 0.5, 31), 0.55)
-            else:
-                f = 0.9 + 0.2 * _value_noise(xs + ys, points_world[sel, 2], 0.4, 41)
-            factor[sel] = f
-        albedo *= factor[:, None]
-        albedo[marks] = PAINT_ALBEDO
-        return albedo
+        """Textured albedo (N,3), linear RGB, at hit points (N,3) on triangles ``tri`` (N,) (grass, asphalt
+        with lane paint, paving slabs with joints, plaster: value noise on fixed lattices)."""
+        return textured_albedo(np.ascontiguousarray(tri), np.ascontiguousarray(points_world, dtype=np.float32),
+                               self.albedo, self.texture, NOISE_TABLES)
 
     def reflectivity_at(self, tri: NDArray[np.int64], points_world: F32) -> F32:
         """LiDAR reflectivity (N,) at hit points (N,3) on triangles ``tri`` (N,); lane paint is retro-reflective."""
         refl = self.reflectivity[tri]
-        sel = np.flatnonzero(self.texture[tri] == TEX_ASPHALT)
-        refl[sel[_lane_marking(points_world[sel, 0], points_world[sel, 1])]] = PAINT_REFLECTIVITY
+        refl[lane_paint_mask(np.ascontiguousarray(tri), np.ascontiguousarray(points_world, dtype=np.float32),
+                             self.texture)] = PAINT_REFLECTIVITY
         return refl
 
 
-NOISE_TABLE_SIZE = 256       # value-noise lattice, repeats every 256 cells
-_REMAP_ROW = 1024             # cv2.remap maps must stay narrower than SHRT_MAX
-_NOISE_TABLES: dict[int, F32] = {}
-
-
-def _value_noise(x: F32, y: F32, cell_m: float, salt: int) -> F32:
-    """Bilinear value noise in [0, 1) on a ``cell_m`` grid: a fixed random lattice per ``salt``,
-    sampled with OpenCV's bilinear remap (wrapping at the lattice size)."""
-    table = _NOISE_TABLES.get(salt)
-    if table is None:
-        table = np.random.default_rng(salt).random((NOISE_TABLE_SIZE, NOISE_TABLE_SIZE), dtype=np.float32)
-        _NOISE_TABLES[salt] = table
-    n = len(x)
-    if n == 0:
-        return np.zeros(0, dtype=np.float32)
-    rows = -(-n // _REMAP_ROW)
-    maps = np.zeros((2, rows * _REMAP_ROW), dtype=np.float32)
-    # BORDER_WRAP wraps any lattice coordinate; remap's fixed-point maps hold |coordinate| < 32767 cells,
-    # far beyond the world (a few hundred metres at >= 0.15 m cells)
-    np.multiply(x, np.float32(1.0 / cell_m), out=maps[0, :n])
-    np.multiply(y, np.float32(1.0 / cell_m), out=maps[1, :n])
-    out = cv2.remap(table, maps[0].reshape(rows, _REMAP_ROW), maps[1].reshape(rows, _REMAP_ROW),
-                    cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-    return out.reshape(-1)[:n]
-
-
-def _lane_marking(x: F32, y: F32) -> NDArray[np.bool_]:
-    """Dashed centre line (3 m on, 3 m off) and solid lane edge lines, 0.15 m wide."""
-    centre = (np.abs(y) < 0.075) & ((x % 6.0) < 3.0)
-    edge = np.abs(np.abs(y) - (LANE_EDGE_M - 0.1)) < 0.075
-    return centre | edge
+NOISE_TABLES = noise_tables()
 
 
 # --- world ---------------------------------------------------------------------------------------

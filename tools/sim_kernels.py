@@ -3,13 +3,14 @@
 One implementation of the textures (value noise, lane paint, paving joints) serves both the
 vectorised ``Scene.albedo_at`` / ``reflectivity_at`` and the fused camera kernels, which turn the
 first hits of all pixel rays into shadow rays and then into 8-bit RGB in two passes without
-temporaries per pixel.
+temporaries per pixel. The loops run on the calling thread: next to Open3D's own ray-casting threads,
+numba's parallel loops (workqueue layer) measured slower on a busy 2-core machine (3.2 vs 3.8 frames/s).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 # texture kinds (per triangle), shared with sim_world
 TEX_PLAIN, TEX_GRASS, TEX_ASPHALT, TEX_PAVING, TEX_PLASTER = range(5)
@@ -66,12 +67,12 @@ def texture_factor(kind: int, x: float, y: float, z: float, tables: np.ndarray) 
     return 1.0
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def textured_albedo(tri: np.ndarray, points: np.ndarray, albedo: np.ndarray, texture: np.ndarray,
                     tables: np.ndarray) -> np.ndarray:
     """Albedo (N,3) float32 at points (N,3) on triangles ``tri`` (N,) from per-triangle tables."""
     out = np.empty((len(tri), 3), dtype=np.float32)
-    for i in prange(len(tri)):
+    for i in range(len(tri)):
         k = tri[i]
         f = texture_factor(texture[k], points[i, 0], points[i, 1], points[i, 2], tables)
         for c in range(3):
@@ -88,11 +89,11 @@ def lane_paint_mask(tri: np.ndarray, points: np.ndarray, texture: np.ndarray) ->
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def world_rays(rays_cam: np.ndarray, R: np.ndarray, origin: np.ndarray) -> np.ndarray:
     """Rays (N,6) float32 ``[origin, R @ d]`` from camera-frame unit rays (N,3)."""
     out = np.empty((rays_cam.shape[0], 6), dtype=np.float32)
-    for i in prange(rays_cam.shape[0]):
+    for i in range(rays_cam.shape[0]):
         dx, dy, dz = rays_cam[i, 0], rays_cam[i, 1], rays_cam[i, 2]
         for r in range(3):
             out[i, r] = origin[r]
@@ -100,7 +101,7 @@ def world_rays(rays_cam: np.ndarray, R: np.ndarray, origin: np.ndarray) -> np.nd
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def surface_pass(rays: np.ndarray, t: np.ndarray, tri: np.ndarray, normal: np.ndarray, albedo: np.ndarray,
                  texture: np.ndarray, tables: np.ndarray, sun: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """First pass over the pixels: textured albedo (N,3) and Lambert cosine n.s (N,) of each hit
@@ -108,7 +109,7 @@ def surface_pass(rays: np.ndarray, t: np.ndarray, tri: np.ndarray, normal: np.nd
     n = len(t)
     alb = np.zeros((n, 3), dtype=np.float32)
     cos_sun = np.zeros(n, dtype=np.float32)
-    for i in prange(n):
+    for i in range(n):
         k = tri[i]
         if k < 0:
             continue
@@ -122,12 +123,12 @@ def surface_pass(rays: np.ndarray, t: np.ndarray, tri: np.ndarray, normal: np.nd
     return alb, cos_sun
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def shadow_rays(rays: np.ndarray, t: np.ndarray, normal: np.ndarray, pixels: np.ndarray, sun: np.ndarray,
                 offset_m: float) -> np.ndarray:
     """Rays (K,6) towards the sun from the hit points of ``pixels`` (K,), nudged along the normal."""
     out = np.empty((len(pixels), 6), dtype=np.float32)
-    for j in prange(len(pixels)):
+    for j in range(len(pixels)):
         i = pixels[j]
         for r in range(3):
             out[j, r] = rays[i, r] + t[i] * rays[i, 3 + r] + offset_m * normal[i, r]
@@ -135,7 +136,7 @@ def shadow_rays(rays: np.ndarray, t: np.ndarray, normal: np.ndarray, pixels: np.
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def shade_pass(rays: np.ndarray, tri: np.ndarray, normal: np.ndarray, alb: np.ndarray, cos_sun: np.ndarray,
                sun: np.ndarray, sun_rgb: np.ndarray, horizon: np.ndarray, zenith: np.ndarray, ambient: float,
                gamma_lut: np.ndarray, noise: np.ndarray, out: np.ndarray) -> None:
@@ -146,7 +147,7 @@ def shade_pass(rays: np.ndarray, tri: np.ndarray, normal: np.ndarray, alb: np.nd
     nothing is hit: horizon-to-zenith gradient by elevation^0.6 plus a sun glow (d.s)^64.
     """
     top = len(gamma_lut) - 1
-    for i in prange(len(tri)):
+    for i in range(len(tri)):
         if tri[i] >= 0:
             sky = ambient * (0.6 + 0.4 * normal[i, 2])
             for c in range(3):
@@ -163,13 +164,13 @@ def shade_pass(rays: np.ndarray, tri: np.ndarray, normal: np.ndarray, alb: np.nd
                 out[i, c] = np.uint8(min(max(value, 0.0), 255.0))
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def finish_hits(rays: np.ndarray, geometry_ids: np.ndarray, primitive_ids: np.ndarray, normal: np.ndarray,
                 offsets: np.ndarray, invalid_id: int) -> np.ndarray:
     """Flat triangle index (N,) int64 of each hit (-1 = miss) from Open3D's geometry and primitive ids;
     flips ``normal`` (N,3) in place to face the ray."""
     tri = np.empty(len(geometry_ids), dtype=np.int64)
-    for i in prange(len(geometry_ids)):
+    for i in range(len(geometry_ids)):
         g = geometry_ids[i]
         if g == invalid_id:
             tri[i] = -1
@@ -179,3 +180,26 @@ def finish_hits(rays: np.ndarray, geometry_ids: np.ndarray, primitive_ids: np.nd
             for c in range(3):
                 normal[i, c] = -normal[i, c]
     return tri
+
+
+@njit(cache=True)
+def rays_into_boxes(rays: np.ndarray, t_max: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """True (N,) where ray i (N,6) enters any axis-aligned box (B,3)..(B,3) before ``t_max[i]`` (slab test)."""
+    out = np.zeros(rays.shape[0], dtype=np.bool_)
+    for i in range(rays.shape[0]):
+        for b in range(lo.shape[0]):
+            t0, t1 = 0.0, t_max[i]
+            for a in range(3):
+                o, d = rays[i, a], rays[i, 3 + a]
+                if abs(d) < 1e-12:
+                    if o < lo[b, a] or o > hi[b, a]:
+                        t0 = 1.0
+                        t1 = 0.0
+                    continue
+                ta, tb = (lo[b, a] - o) / d, (hi[b, a] - o) / d
+                t0 = max(t0, min(ta, tb))
+                t1 = min(t1, max(ta, tb))
+            if t0 <= t1:
+                out[i] = True
+                break
+    return out

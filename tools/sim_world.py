@@ -9,10 +9,11 @@ API:
   bands, doors, ground-floor pillars under a canopy, balconies, parapets). Facade styles repeat
   along the avenue, so distant views look alike. The geometry depends only on ``world_seed``; the
   condition changes foliage (colour, crown density), ground colours, light and pedestrians.
-- ``World.scene_at(t_s) -> Scene``: an Open3D ``RaycastingScene`` of the world at time ``t_s``
-  (pedestrians walk along the sidewalks; the calibration board, if any, is placed by
-  ``World.with_board``). ``Scene.cast(rays)`` returns hit distance, flat triangle index and unit
-  normals facing the ray; ``Scene.albedo_at(tri, points_world)`` (linear RGB) and
+- ``World.scene_at(t_s) -> Scene``: the world at time ``t_s`` for Open3D's ``RaycastingScene``: a
+  static layer built once per world and a small layer of the dynamic objects (pedestrians walk along
+  the sidewalks; the calibration board, if any, is placed by ``World.with_board``).
+  ``Scene.cast(rays)`` returns hit distance, flat triangle index and unit normals facing the ray;
+  ``Scene.albedo_at(tri, points_world)`` (linear RGB) and
   ``Scene.reflectivity_at(tri, points_world)`` (LiDAR) apply the procedural textures (grass,
   asphalt with lane markings, paving, plaster).
 - ``CONDITIONS`` / ``get_condition(name)``: ``train`` (summer noon), ``test1`` (autumn afternoon),
@@ -43,6 +44,7 @@ from fusionloc.tools.sim_kernels import (
     finish_hits,
     lane_paint_mask,
     noise_tables,
+    rays_into_boxes,
     textured_albedo,
 )
 
@@ -213,45 +215,84 @@ class Hits:
         return self.tri >= 0
 
 
-class Scene:
-    """A committed ``RaycastingScene`` and the material tables of its triangles.
+class Layer:
+    """One committed ``RaycastingScene`` over parts whose triangles are numbered from ``first_triangle``
+    on, with the bounding box (P,3)..(P,3) of each part."""
 
-    Dynamic objects are merged into one acceleration structure with the static world (rebuilding it
-    takes a few milliseconds; a second, separate structure would cost a second full ray cast per image).
-    """
-
-    def __init__(self, parts: list[Part]) -> None:
-        if not parts:
-            raise SimulationError("scene: no geometry")
+    def __init__(self, parts: list[Part], first_triangle: int = 0) -> None:
         self.raycaster = o3d.t.geometry.RaycastingScene()
-        offsets = [0]
+        offsets = [first_triangle]
         for p in parts:
             gid = self.raycaster.add_triangles(o3d.core.Tensor(p.vertices), o3d.core.Tensor(p.triangles))
             if gid != len(offsets) - 1:
                 raise SimulationError(f"unexpected geometry id {gid} for part {p.name!r}")
             offsets.append(offsets[-1] + len(p.triangles))
-        self._offsets = np.asarray(offsets[:-1], dtype=np.int64)   # flat index of each geometry's first triangle
+        self.offsets = np.asarray(offsets[:-1], dtype=np.int64)   # flat index of each geometry's first triangle
+        self.end = int(offsets[-1])
+        self.lo = np.array([p.vertices.min(axis=0) for p in parts], dtype=np.float32).reshape(-1, 3) - BOX_MARGIN_M
+        self.hi = np.array([p.vertices.max(axis=0) for p in parts], dtype=np.float32).reshape(-1, 3) + BOX_MARGIN_M
+
+    def cast(self, rays: F32) -> Hits:
+        out = self.raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        normal = out["primitive_normals"].numpy()
+        tri = finish_hits(rays, out["geometry_ids"].numpy(), out["primitive_ids"].numpy(), normal, self.offsets,
+                          o3d.t.geometry.RaycastingScene.INVALID_ID)
+        return Hits(out["t_hit"].numpy(), tri, normal)
+
+    def occluded(self, rays: F32, tnear: float) -> NDArray[np.bool_]:
+        return self.raycaster.test_occlusions(o3d.core.Tensor.from_numpy(rays), tnear=tnear).numpy().astype(bool)
+
+
+BOX_MARGIN_M = 0.01
+
+
+class Scene:
+    """The static world's ray-casting layer (built once per world) and a small layer of the dynamic
+    objects at one time (pedestrians, the board), with the material tables of all their triangles.
+
+    Only rays that enter a dynamic object's bounding box before their static hit are cast against the
+    dynamic layer, so moving objects cost neither a rebuild of the static structure nor a second full cast.
+    """
+
+    def __init__(self, static_parts: list[Part], dynamic_parts: list[Part] = (), static: Layer | None = None
+                 ) -> None:
+        if not static_parts:
+            raise SimulationError("scene: no geometry")
+        self.static = Layer(static_parts) if static is None else static
+        self.dynamic = Layer(dynamic_parts, self.static.end) if dynamic_parts else None
+        self.raycaster = self.static.raycaster
+        parts = list(static_parts) + list(dynamic_parts)
         self.albedo = np.concatenate([p.albedo for p in parts])
         self.reflectivity = np.concatenate([p.reflectivity for p in parts])
         self.texture = np.concatenate([p.texture for p in parts])
         self.part_names = [p.name for p in parts]
-        self.triangle_count = int(offsets[-1])
+        self.triangle_count = len(self.texture)
 
     def cast(self, rays: F32) -> Hits:
         """First hits of rays (N,6) float32 ``[ox oy oz dx dy dz]``."""
         rays = np.ascontiguousarray(rays, dtype=np.float32)
-        out = self.raycaster.cast_rays(o3d.core.Tensor.from_numpy(rays))
-        normal = out["primitive_normals"].numpy()
-        tri = finish_hits(rays, out["geometry_ids"].numpy(), out["primitive_ids"].numpy(), normal, self._offsets,
-                          o3d.t.geometry.RaycastingScene.INVALID_ID)
-        return Hits(out["t_hit"].numpy(), tri, normal)
+        hits = self.static.cast(rays)
+        if self.dynamic is not None:
+            near = np.flatnonzero(rays_into_boxes(rays, hits.t, self.dynamic.lo, self.dynamic.hi))
+            if len(near):
+                dyn = self.dynamic.cast(np.ascontiguousarray(rays[near]))
+                closer = dyn.t < hits.t[near]
+                sel = near[closer]
+                hits.t[sel], hits.tri[sel], hits.normal[sel] = dyn.t[closer], dyn.tri[closer], dyn.normal[closer]
+        return hits
 
     def occluded(self, rays: F32, tnear: float = 0.0) -> NDArray[np.bool_]:
         """True where rays (N,6) float32 hit anything beyond ``tnear``."""
         if len(rays) == 0:
             return np.zeros(0, dtype=bool)
         rays = np.ascontiguousarray(rays, dtype=np.float32)
-        return self.raycaster.test_occlusions(o3d.core.Tensor.from_numpy(rays), tnear=tnear).numpy().astype(bool)
+        occluded = self.static.occluded(rays, tnear)
+        if self.dynamic is not None:
+            t_max = np.where(occluded, np.float32(-1.0), np.float32(np.inf))   # occluded already: skip
+            near = np.flatnonzero(rays_into_boxes(rays, t_max, self.dynamic.lo, self.dynamic.hi))
+            if len(near):
+                occluded[near] = self.dynamic.occluded(np.ascontiguousarray(rays[near]), tnear)
+        return occluded
 
     def albedo_at(self, tri: NDArray[np.int64], points_world: F32) -> F32:
         """Textured albedo (N,3), linear RGB, at hit points (N,3) on triangles ``tri`` (N,) (grass, asphalt
@@ -298,6 +339,7 @@ class World:
     board: TargetBoard | None = None
     T_map_board: NDArray[np.float64] | None = None
     _cache: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
+    _static: dict[str, Layer] = field(default_factory=dict, compare=False, repr=False)  # kept by with_board
 
     @property
     def triangle_count(self) -> int:
@@ -309,21 +351,24 @@ class World:
         return replace(self, board=board, T_map_board=T.copy(), _cache={})
 
     def dynamic_parts(self, t_s: float) -> list[Part]:
+        """One part per pedestrian at time ``t_s``, and the board if any."""
         parts = []
-        if self.walkers:
+        for i, w in enumerate(self.walkers):
             mb = MeshBuilder()
-            for w in self.walkers:
-                _walker_mesh(mb, w.x_at(t_s, self.length_m), w.y_m, w.height_m, w.shirt_rgb)
-            parts.append(mb.part("pedestrians"))
+            _walker_mesh(mb, w.x_at(t_s, self.length_m), w.y_m, w.height_m, w.shirt_rgb)
+            parts.append(mb.part(f"pedestrian {i}"))
         if self.board is not None and self.T_map_board is not None:
             parts.append(board_part(self.board, self.T_map_board))
         return parts
 
     def scene_at(self, t_s: float = 0.0) -> Scene:
-        """The scene at time ``t_s`` (seconds from the start of the recording); cached per time."""
+        """The scene at time ``t_s`` (seconds from the start of the recording); cached per time, the static
+        layer once per world."""
         key = 0.0 if not self.walkers else float(t_s)
         if self._cache.get("t") != key:
-            self._cache["scene"] = Scene(list(self.parts) + self.dynamic_parts(key))
+            if "layer" not in self._static:
+                self._static["layer"] = Layer(list(self.parts))
+            self._cache["scene"] = Scene(list(self.parts), self.dynamic_parts(key), self._static["layer"])
             self._cache["t"] = key
         return self._cache["scene"]
 

@@ -157,7 +157,9 @@ def shade_pass(rays: np.ndarray, tri: np.ndarray, normal: np.ndarray, alb: np.nd
         else:
             dx, dy, dz = rays[i, 3], rays[i, 4], rays[i, 5]
             up = min(max(dz, 0.0), 1.0) ** 0.6
-            glow = min(max(dx * sun[0] + dy * sun[1] + dz * sun[2], 0.0), 1.0) ** 64
+            glow = min(max(dx * sun[0] + dy * sun[1] + dz * sun[2], 0.0), 1.0)
+            for _ in range(6):             # glow ** 64 by squaring
+                glow *= glow
             for c in range(3):
                 level = (1 - up) * horizon[c] + up * zenith[c] + glow * sun_rgb[c]
                 value = gamma_lut[min(int(level), top)] + noise[3 * i + c]

@@ -184,25 +184,36 @@ def finish_hits(rays: np.ndarray, geometry_ids: np.ndarray, primitive_ids: np.nd
     return tri
 
 
+@njit(cache=True, inline="always")
+def _lesser(a: float, b: float) -> float:
+    return a if a < b else b
+
+
+@njit(cache=True, inline="always")
+def _greater(a: float, b: float) -> float:
+    return a if a > b else b
+
+
 @njit(cache=True, error_model="numpy")
 def rays_into_boxes(rays: np.ndarray, t_max: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """True (N,) where ray i (N,6) enters any axis-aligned box (B,3)..(B,3) before ``t_max[i]`` (slab test
     with the reciprocal direction; a zero component gives infinite slab distances)."""
     n = rays.shape[0]
-    inv = np.empty((n, 3), dtype=np.float32)
+    inv = np.empty((3, n), dtype=np.float32)
+    org = np.empty((3, n), dtype=np.float32)
     for i in range(n):
         for a in range(3):
-            inv[i, a] = np.float32(1.0) / rays[i, 3 + a]
+            inv[a, i] = np.float32(1.0) / rays[i, 3 + a]
+            org[a, i] = rays[i, a]
     out = np.zeros(n, dtype=np.uint8)
     zero = np.float32(0.0)
     for b in range(lo.shape[0]):           # boxes outermost: a branch-free inner loop over the rays
         lx, ly, lz, hx, hy, hz = lo[b, 0], lo[b, 1], lo[b, 2], hi[b, 0], hi[b, 1], hi[b, 2]
         for i in range(n):
-            ox, oy, oz = rays[i, 0], rays[i, 1], rays[i, 2]
-            x0, x1 = (lx - ox) * inv[i, 0], (hx - ox) * inv[i, 0]
-            y0, y1 = (ly - oy) * inv[i, 1], (hy - oy) * inv[i, 1]
-            z0, z1 = (lz - oz) * inv[i, 2], (hz - oz) * inv[i, 2]
-            t0 = max(max(min(x0, x1), min(y0, y1)), max(min(z0, z1), zero))
-            t1 = min(min(max(x0, x1), max(y0, y1)), min(max(z0, z1), t_max[i]))
+            x0, x1 = (lx - org[0, i]) * inv[0, i], (hx - org[0, i]) * inv[0, i]
+            y0, y1 = (ly - org[1, i]) * inv[1, i], (hy - org[1, i]) * inv[1, i]
+            z0, z1 = (lz - org[2, i]) * inv[2, i], (hz - org[2, i]) * inv[2, i]
+            t0 = _greater(_greater(_lesser(x0, x1), _lesser(y0, y1)), _greater(_lesser(z0, z1), zero))
+            t1 = _lesser(_lesser(_greater(x0, x1), _greater(y0, y1)), _lesser(_greater(z0, z1), t_max[i]))
             out[i] |= t0 <= t1
     return out.view(np.bool_)

@@ -1,6 +1,8 @@
 """Rig simulator speed: camera frames per second at 1280x720 with shading and shadows (target >= 10
 on 2 cores) and VLP-16 scans per second while driving (target >= 100). For context, the rate of the
-primary ray cast alone (Open3D ``create_rays_pinhole`` + ``cast_rays``, no shading) is reported too."""
+primary ray cast alone (Open3D ``create_rays_pinhole`` + ``cast_rays``, no shading) is reported too, and
+the rate of the two Open3D queries a frame needs, the primary cast and the shadow-ray occlusion test of
+the sun-facing hits, which bounds the frame rate from above whatever the shading costs."""
 
 from __future__ import annotations
 
@@ -10,7 +12,8 @@ import numpy as np
 import open3d as o3d
 
 from fusionloc.bench.common import BenchRow, check
-from fusionloc.tools.sim_camera import render_camera
+from fusionloc.tools.sim_camera import SHADOW_OFFSET_M, _world_rays, render_camera
+from fusionloc.tools.sim_kernels import shadow_rays
 from fusionloc.tools.sim_lidar import scan_lidar
 from fusionloc.tools.sim_record import default_rig
 from fusionloc.tools.sim_trajectory import loop_drive
@@ -53,11 +56,21 @@ def rows(quick: bool) -> list[BenchRow]:
     rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
         o3d.core.Tensor(rig.camera.K), o3d.core.Tensor(T_cam_map), rig.camera.width, rig.camera.height)
     cast_fps = _rate(lambda i: scene.raycaster.cast_rays(rays), n_frames)
+    primary = _world_rays(drive.poses([1.0])[0] @ rig.T_base_cam, rig.camera)
+    hits = scene.cast(primary)
+    sun = world.condition.sun_dir_map().astype(np.float32)
+    facing = np.flatnonzero((hits.tri >= 0) & (hits.normal @ sun > 0))
+    shadow = o3d.core.Tensor.from_numpy(shadow_rays(primary, hits.t, hits.normal, facing, sun, SHADOW_OFFSET_M))
+    primary_t = o3d.core.Tensor.from_numpy(primary)
+    queries_fps = _rate(lambda i: (scene.raycaster.cast_rays(primary_t), scene.raycaster.test_occlusions(shadow)),
+                        n_frames)
 
     return [
         BenchRow("sim-camera-frames-per-s", fps, None, "frames/s (1280x720)", None, f">= {CAMERA_TARGET_FPS:g}",
                  check(fps, ">=", CAMERA_TARGET_FPS)),
         BenchRow("sim-camera-raycast-only-frames-per-s", cast_fps, None, "frames/s (1280x720)", None),
+        BenchRow("sim-camera-open3d-queries-frames-per-s", queries_fps, None,
+                 f"frames/s (primary + {len(facing)} shadow rays)", None),
         BenchRow("sim-lidar-scans-per-s", sps, None, "scans/s (VLP-16)", None, f">= {LIDAR_TARGET_SPS:g}",
                  check(sps, ">=", LIDAR_TARGET_SPS)),
     ]

@@ -13,11 +13,11 @@ import open3d as o3d
 
 from fusionloc.bench.common import BenchRow, check
 from fusionloc.tools.sim_camera import SHADOW_OFFSET_M, _world_rays, render_camera
-from fusionloc.tools.sim_kernels import shadow_rays
+from fusionloc.tools.sim_kernels import surface_pass
 from fusionloc.tools.sim_lidar import scan_lidar
 from fusionloc.tools.sim_record import default_rig
 from fusionloc.tools.sim_trajectory import loop_drive
-from fusionloc.tools.sim_world import build_world
+from fusionloc.tools.sim_world import NOISE_TABLES, build_world
 
 CAMERA_TARGET_FPS = 10.0
 LIDAR_TARGET_SPS = 100.0
@@ -59,8 +59,9 @@ def rows(quick: bool) -> list[BenchRow]:
     primary = _world_rays(drive.poses([1.0])[0] @ rig.T_base_cam, rig.camera)
     hits = scene.cast(primary)
     sun = world.condition.sun_dir_map().astype(np.float32)
-    facing = np.flatnonzero((hits.tri >= 0) & (hits.normal @ sun > 0))
-    shadow = o3d.core.Tensor.from_numpy(shadow_rays(primary, hits.t, hits.normal, facing, sun, SHADOW_OFFSET_M))
+    shadow_rays = surface_pass(primary, hits.t, hits.tri, hits.normal, scene.albedo, scene.texture, NOISE_TABLES,
+                               sun, SHADOW_OFFSET_M)[3]
+    shadow = o3d.core.Tensor.from_numpy(shadow_rays)
     primary_t = o3d.core.Tensor.from_numpy(primary)
     queries_fps = _rate(lambda i: (scene.raycaster.cast_rays(primary_t), scene.raycaster.test_occlusions(shadow)),
                         n_frames)
@@ -70,7 +71,7 @@ def rows(quick: bool) -> list[BenchRow]:
                  check(fps, ">=", CAMERA_TARGET_FPS)),
         BenchRow("sim-camera-raycast-only-frames-per-s", cast_fps, None, "frames/s (1280x720)", None),
         BenchRow("sim-camera-open3d-queries-frames-per-s", queries_fps, None,
-                 f"frames/s (primary + {len(facing)} shadow rays)", None),
+                 f"frames/s (primary + {len(shadow_rays)} shadow rays)", None),
         BenchRow("sim-lidar-scans-per-s", sps, None, "scans/s (VLP-16)", None, f">= {LIDAR_TARGET_SPS:g}",
                  check(sps, ">=", LIDAR_TARGET_SPS)),
     ]

@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.transforms import check_shape, validate_transform
 from fusionloc.rng import RngLike, as_generator
-from fusionloc.tools.sim_kernels import shade_pass, shadow_rays, surface_pass, world_rays
+from fusionloc.tools.sim_kernels import shade_pass, surface_pass, world_rays
 from fusionloc.tools.sim_world import NOISE_TABLES, Condition, World
 
 SHADOW_OFFSET_M = 2e-3
@@ -88,11 +88,10 @@ def render_camera(world: World, T_map_cam: NDArray[np.float64], camera: CameraMo
     hits = scene.cast(rays)
     sun = cond.sun_dir_map().astype(np.float32)
     scale = np.float32(cond.exposure * (GAMMA_LUT_SIZE - 1))    # exposure, in lookup-table steps
-    albedo, cos_sun = surface_pass(rays, hits.t, hits.tri, hits.normal, scene.albedo, scene.texture, NOISE_TABLES,
-                                   sun)
     # cast shadows: shadow rays only for hit pixels facing the sun
-    facing = np.flatnonzero(cos_sun)
-    cos_sun[facing[scene.occluded(shadow_rays(rays, hits.t, hits.normal, facing, sun, SHADOW_OFFSET_M))]] = 0.0
+    albedo, cos_sun, facing, shadow = surface_pass(rays, hits.t, hits.tri, hits.normal, scene.albedo, scene.texture,
+                                                   NOISE_TABLES, sun, SHADOW_OFFSET_M)
+    cos_sun[facing[scene.occluded(shadow)]] = 0.0
     image = np.empty((camera.height, camera.width, 3), dtype=np.uint8)
     shade_pass(rays, hits.tri, hits.normal, albedo, cos_sun, sun, np.asarray(cond.sun_rgb, dtype=np.float32) * scale,
                np.asarray(cond.sky_horizon_rgb, dtype=np.float32) * scale,

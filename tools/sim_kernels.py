@@ -103,37 +103,37 @@ def world_rays(rays_cam: np.ndarray, R: np.ndarray, origin: np.ndarray) -> np.nd
 
 @njit(cache=True)
 def surface_pass(rays: np.ndarray, t: np.ndarray, tri: np.ndarray, normal: np.ndarray, albedo: np.ndarray,
-                 texture: np.ndarray, tables: np.ndarray, sun: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """First pass over the pixels: textured albedo (N,3) and Lambert cosine n.s (N,) of each hit
-    (0 for misses and for surfaces facing away from the sun)."""
+                 texture: np.ndarray, tables: np.ndarray, sun: np.ndarray, shadow_offset_m: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """First pass over the pixels: textured albedo (N,3) and Lambert cosine n.s (N,) of each hit (0 for
+    misses and for surfaces facing away from the sun), and, for the K hits facing the sun, their pixel
+    indices (K,) and shadow rays (K,6) towards the sun from the hit point nudged along the normal."""
     n = len(t)
     alb = np.zeros((n, 3), dtype=np.float32)
     cos_sun = np.zeros(n, dtype=np.float32)
+    facing = np.empty(n, dtype=np.int64)
+    shadow = np.empty((n, 6), dtype=np.float32)
+    k = 0
     for i in range(n):
-        k = tri[i]
-        if k < 0:
+        g = tri[i]
+        if g < 0:
             continue
         px = rays[i, 0] + t[i] * rays[i, 3]
         py = rays[i, 1] + t[i] * rays[i, 4]
         pz = rays[i, 2] + t[i] * rays[i, 5]
-        f = texture_factor(texture[k], px, py, pz, tables)
+        f = texture_factor(texture[g], px, py, pz, tables)
         for c in range(3):
-            alb[i, c] = PAINT_ALBEDO if f < 0 else albedo[k, c] * f
-        cos_sun[i] = max(normal[i, 0] * sun[0] + normal[i, 1] * sun[1] + normal[i, 2] * sun[2], 0.0)
-    return alb, cos_sun
-
-
-@njit(cache=True)
-def shadow_rays(rays: np.ndarray, t: np.ndarray, normal: np.ndarray, pixels: np.ndarray, sun: np.ndarray,
-                offset_m: float) -> np.ndarray:
-    """Rays (K,6) towards the sun from the hit points of ``pixels`` (K,), nudged along the normal."""
-    out = np.empty((len(pixels), 6), dtype=np.float32)
-    for j in range(len(pixels)):
-        i = pixels[j]
-        for r in range(3):
-            out[j, r] = rays[i, r] + t[i] * rays[i, 3 + r] + offset_m * normal[i, r]
-            out[j, 3 + r] = sun[r]
-    return out
+            alb[i, c] = PAINT_ALBEDO if f < 0 else albedo[g, c] * f
+        cs = normal[i, 0] * sun[0] + normal[i, 1] * sun[1] + normal[i, 2] * sun[2]
+        if cs > 0:
+            cos_sun[i] = cs
+            facing[k] = i
+            shadow[k, 0] = px + shadow_offset_m * normal[i, 0]
+            shadow[k, 1] = py + shadow_offset_m * normal[i, 1]
+            shadow[k, 2] = pz + shadow_offset_m * normal[i, 2]
+            shadow[k, 3], shadow[k, 4], shadow[k, 5] = sun[0], sun[1], sun[2]
+            k += 1
+    return alb, cos_sun, facing[:k], shadow[:k]
 
 
 @njit(cache=True)

@@ -80,13 +80,49 @@ def textured_albedo(tri: np.ndarray, points: np.ndarray, albedo: np.ndarray, tex
     return out
 
 
+@njit(cache=True, inline="always")
+def surface_reflectivity(g: int, x: float, y: float, reflectivity: np.ndarray, texture: np.ndarray,
+                         paint_reflectivity: float) -> float:
+    """LiDAR reflectivity of triangle ``g`` at map (x, y): its material's, or the lane paint's on asphalt."""
+    if texture[g] == TEX_ASPHALT and lane_marking(x, y):
+        return paint_reflectivity
+    return reflectivity[g]
+
+
 @njit(cache=True)
-def lane_paint_mask(tri: np.ndarray, points: np.ndarray, texture: np.ndarray) -> np.ndarray:
-    """True (N,) where points (N,3) on triangles ``tri`` lie on asphalt lane paint."""
-    out = np.zeros(len(tri), dtype=np.bool_)
+def reflectivities(tri: np.ndarray, points: np.ndarray, reflectivity: np.ndarray, texture: np.ndarray,
+                   paint_reflectivity: float) -> np.ndarray:
+    """:func:`surface_reflectivity` (N,) float32 at points (N,3) on triangles ``tri`` (N,)."""
+    out = np.empty(len(tri), dtype=np.float32)
     for i in range(len(tri)):
-        out[i] = texture[tri[i]] == TEX_ASPHALT and lane_marking(points[i, 0], points[i, 1])
+        out[i] = surface_reflectivity(tri[i], points[i, 0], points[i, 1], reflectivity, texture, paint_reflectivity)
     return out
+
+
+@njit(cache=True)
+def lidar_hits(rays: np.ndarray, t: np.ndarray, tri: np.ndarray, normal: np.ndarray, reflectivity: np.ndarray,
+               texture: np.ndarray, paint_reflectivity: float, min_range_m: float, max_range_m: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The K beams (N,6) that hit within the range limits: indices (K,), range (K,) float64, |cosine of
+    incidence| (K,) float32 and reflectivity (K,) float32 at the hit point."""
+    n = len(t)
+    idx = np.empty(n, dtype=np.int64)
+    range_m = np.empty(n, dtype=np.float64)
+    cos_inc = np.empty(n, dtype=np.float32)
+    refl = np.empty(n, dtype=np.float32)
+    k = 0
+    for i in range(n):
+        g = tri[i]
+        r = np.float64(t[i])
+        if g < 0 or r < min_range_m or r > max_range_m:
+            continue
+        idx[k] = i
+        range_m[k] = r
+        cos_inc[k] = abs(normal[i, 0] * rays[i, 3] + normal[i, 1] * rays[i, 4] + normal[i, 2] * rays[i, 5])
+        refl[k] = surface_reflectivity(g, rays[i, 0] + t[i] * rays[i, 3], rays[i, 1] + t[i] * rays[i, 4],
+                                       reflectivity, texture, paint_reflectivity)
+        k += 1
+    return idx[:k], range_m[:k], cos_inc[:k], refl[:k]
 
 
 @njit(cache=True)

@@ -23,7 +23,8 @@ from numpy.typing import NDArray
 from fusionloc.calib.transforms import check_shape
 from fusionloc.errors import SimulationError
 from fusionloc.rng import RngLike, as_generator
-from fusionloc.tools.sim_world import World
+from fusionloc.tools.sim_kernels import lidar_hits
+from fusionloc.tools.sim_world import PAINT_REFLECTIVITY, World
 
 POINT_DTYPE = np.dtype([("x", np.float32), ("y", np.float32), ("z", np.float32), ("intensity", np.float32),
                         ("ring", np.uint16), ("time", np.float32)])
@@ -93,18 +94,13 @@ def scan_lidar(world: World, T_map_lidar: PoseSource, rng: RngLike = None, *, t_
     rays = rays.reshape(-1, 6)
     scene = world.scene_at(t_s)
     hits = scene.cast(rays)
-    rng_m = hits.t.astype(np.float64)
-    valid = hits.hit & (rng_m >= spec.min_range_m) & (rng_m <= spec.max_range_m)
-    idx = np.flatnonzero(valid)
-    rays_hit = np.take(rays, idx, axis=0)
-    cos_inc = np.abs(np.einsum("ij,ij->i", np.take(hits.normal, idx, axis=0), rays_hit[:, 3:]))
-    points_map = rays_hit[:, :3] + hits.t[idx, None] * rays_hit[:, 3:]
-    refl = scene.reflectivity_at(hits.tri[idx], points_map)
+    idx, rng_m, cos_inc, refl = lidar_hits(rays, hits.t, hits.tri, hits.normal, scene.reflectivity, scene.texture,
+                                           PAINT_REFLECTIVITY, spec.min_range_m, spec.max_range_m)
     # dropouts: grazing incidence, dark (low reflectivity) surfaces, and a small random rate
     p_return = np.clip(refl / spec.dark_reflectivity, 0.0, 1.0) * (1.0 - spec.random_dropout)
     keep = (cos_inc >= spec.grazing_cos) & (gen.random(len(idx)) < p_return)
     idx, cos_inc, refl = idx[keep], cos_inc[keep], refl[keep]
-    noisy = rng_m[idx] + gen.normal(0.0, spec.range_sigma_m, len(idx))
+    noisy = rng_m[keep] + gen.normal(0.0, spec.range_sigma_m, len(idx))
     out = np.empty(len(idx), dtype=POINT_DTYPE)
     d = np.take(d_lidar.reshape(-1, 3), idx, axis=0)
     out["x"], out["y"], out["z"] = (d * noisy[:, None]).T

@@ -42,9 +42,9 @@ from fusionloc.tools.sim_kernels import (
     TEX_PLAIN,
     TEX_PLASTER,
     finish_hits,
-    lane_paint_mask,
     noise_tables,
     rays_into_boxes,
+    reflectivities,
     textured_albedo,
 )
 
@@ -302,10 +302,8 @@ class Scene:
 
     def reflectivity_at(self, tri: NDArray[np.int64], points_world: F32) -> F32:
         """LiDAR reflectivity (N,) at hit points (N,3) on triangles ``tri`` (N,); lane paint is retro-reflective."""
-        refl = self.reflectivity[tri]
-        refl[lane_paint_mask(np.ascontiguousarray(tri), np.ascontiguousarray(points_world, dtype=np.float32),
-                             self.texture)] = PAINT_REFLECTIVITY
-        return refl
+        return reflectivities(np.ascontiguousarray(tri), np.ascontiguousarray(points_world, dtype=np.float32),
+                              self.reflectivity, self.texture, PAINT_REFLECTIVITY)
 
 
 NOISE_TABLES = noise_tables()

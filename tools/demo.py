@@ -34,12 +34,14 @@ class DemoConfig:
     sweep_poses: int = 12
     sweep_resolution: str = "1280x720"
     sweep_camera_hz: float = 3.0
-    drive_frames: dict[str, int] = field(default_factory=lambda: {"train": 400, "test1": 150, "test2": 150})
+    drive_frames: dict[str, int] = field(default_factory=lambda: {"train": 400, "val": 150, "test1": 150,
+                                                                  "test2": 150})
     drive_resolution: str = "480x270"
     camera_hz: float = 10.0
     dataset_size: str = "114x64"
     crop: int = 64
     epochs: int = 12
+    lr: float = 1e-3
     batch_size: int = 16
     particles: int = 1000
     world_seed: int = 7
@@ -49,10 +51,12 @@ class DemoConfig:
 PRESETS = {
     "demo": DemoConfig(),
     "tiny": DemoConfig(sweep_poses=4, sweep_resolution="640x360",
-                       drive_frames={"train": 24, "test1": 12, "test2": 12}, drive_resolution="320x180",
+                       drive_frames={"train": 24, "val": 12, "test1": 12, "test2": 12}, drive_resolution="320x180",
                        dataset_size="114x64", crop=64, epochs=1, batch_size=8, particles=200),
 }
-DRIVE_SEEDS = {"train": 1, "test1": 2, "test2": 3}
+DRIVE_SEEDS = {"train": 1, "test1": 2, "test2": 3, "val": 4}
+# the simulator's condition of each split: val is a second drive in the training season
+DRIVE_CONDITIONS = {"train": "train", "val": "train", "test1": "test1", "test2": "test2"}
 
 
 @dataclass
@@ -93,15 +97,47 @@ class Demo:
         return str(self.out.joinpath(*parts))
 
 
-def calibration_error_text(truth_yaml: Path, estimate_yaml: Path) -> tuple[str, float, float]:
+def calibration_error_text(truth_yaml: Path, estimate_yaml: Path) -> str:
     from fusionloc.calib.formats import read_calibration
     from fusionloc.calib.transforms import transform_error
 
     truth = read_calibration(truth_yaml)
     est = read_calibration(estimate_yaml)
     rot_deg, trans_m = transform_error(est.T_cam_lidar, truth.T_cam_lidar)
-    return (f"calibration error against the simulator's truth: {rot_deg:.3f} deg, {trans_m * 100:.2f} cm",
-            rot_deg, trans_m)
+    return f"calibration error against the simulator's truth: {rot_deg:.3f} deg, {trans_m * 100:.2f} cm"
+
+
+def filter_sigmas(metrics_yaml: Path) -> tuple[float, float]:
+    """(position sigma in m, quaternion-distance sigma) of the filter an eval-reloc run used."""
+    import yaml
+
+    config = yaml.safe_load(metrics_yaml.read_text(encoding="utf-8"))["filter"]["config"]
+    return float(config["sigma_position_m"]), float(config["sigma_orientation"])
+
+
+def ordering_findings(table_dir: Path, splits: list[str]) -> list[str]:
+    """Whether the paper's Table 2 ordering holds on each split, from the evaluations behind the table."""
+    import yaml
+
+    lines = []
+    for split in splits:
+        m = {ch: yaml.safe_load((table_dir / f"{split}_{ch}" / "metrics.yaml").read_text(encoding="utf-8"))
+             for ch in ("rgb", "rgbd")}
+        rows = {"PoseNet": ("rgb", "raw"), "PoseNet+Depth": ("rgbd", "raw"), "PoseNet+PF": ("rgb", "pf"),
+                "Proposed": ("rgbd", "pf")}
+        t = {name: m[ch][section]["translation_median_m"] for name, (ch, section) in rows.items()}
+        r_rgb, r_rgbd = m["rgb"]["raw"]["rotation_median_deg"], m["rgbd"]["raw"]["rotation_median_deg"]
+        best = min(t, key=t.__getitem__)
+        ratio = t["Proposed"] / t["PoseNet"]
+        lines.append(
+            f"- {split}: lowest median translation error: {best} ({t[best]:.2f} m); "
+            f"depth {'helps' if r_rgbd < r_rgb else 'does not help'} rotation ({r_rgb:.2f} -> {r_rgbd:.2f} deg); "
+            f"the filter {'helps' if t['PoseNet+PF'] < t['PoseNet'] else 'does not help'} translation for rgb "
+            f"({t['PoseNet']:.2f} -> {t['PoseNet+PF']:.2f} m) and "
+            f"{'helps' if t['Proposed'] < t['PoseNet+Depth'] else 'does not help'} for rgbd "
+            f"({t['PoseNet+Depth']:.2f} -> {t['Proposed']:.2f} m); Proposed / PoseNet = {ratio:.2f} "
+            f"(goal <= 0.5: {'met' if ratio <= 0.5 else 'not met'}).")
+    return lines
 
 
 def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
@@ -118,13 +154,14 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     demo.run("calibrate LiDAR-camera from the sweep", [
         "calib-lidar-cam", demo.path("sweep", "recording.bag"), "-o", demo.path("calib.yaml"),
         "--overlay", demo.path("calib_overlay"), "--export", "ros-tf", "--overwrite"])
-    calib_line, rot_deg, trans_m = calibration_error_text(out / "sweep" / "truth.yaml", out / "calib.yaml")
+    calib_line = calibration_error_text(out / "sweep" / "truth.yaml", out / "calib.yaml")
     print(calib_line, flush=True)
 
     # 2. drives -> dataset with the estimated calibration
     for split, frames in c.drive_frames.items():
         demo.run(f"simulate the {split} drive", [
-            "sim-rig", "drive", demo.path("drives", split), "--condition", split, "--frames", str(frames),
+            "sim-rig", "drive", demo.path("drives", split), "--condition", DRIVE_CONDITIONS[split],
+            "--frames", str(frames),
             "--seed", str(DRIVE_SEEDS[split]), "--world-seed", str(c.world_seed),
             "--extrinsic-seed", str(c.extrinsic_seed), "--resolution", c.drive_resolution,
             "--camera-hz", str(c.camera_hz), "--overwrite"])
@@ -140,21 +177,27 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     for channels in ("rgb", "rgbd"):
         demo.run(f"train PoseNet ({channels})", [
             "train-reloc", demo.path("dataset"), "-o", demo.path(f"run_{channels}"), "--channels", channels,
-            "--epochs", str(c.epochs), "--batch-size", str(c.batch_size), "--resize", resize,
-            "--crop", str(c.crop), "--workers", "0", "--overwrite"])
-    splits = [s for s in c.drive_frames if s != "train"]
+            "--epochs", str(c.epochs), "--batch-size", str(c.batch_size), "--lr", str(c.lr), "--resize", resize,
+            "--crop", str(c.crop), "--val-split", "val", "--workers", "0", "--overwrite"])
+    splits = [s for s in c.drive_frames if s.startswith("test")]
     table2 = demo.run("Table 2", [
         "eval-reloc", "--table", demo.path("run_rgb"), demo.path("run_rgbd"), "--splits", *splits,
-        "--particles", str(c.particles), "-o", demo.path("table2"), "--overwrite"], capture=True)
+        "--sigma-from", "val", "--particles", str(c.particles), "-o", demo.path("table2"), "--overwrite"],
+        capture=True)
 
-    # 4. relocalize the raw test1 recording
+    findings = ordering_findings(out / "table2", splits)
+    print("\n".join(findings), flush=True)
+
+    # 4. relocalize the raw test1 recording, with the filter sigmas Table 2 measured on val
+    sigma_position_m, sigma_orientation = filter_sigmas(out / "table2" / "test1_rgbd" / "metrics.yaml")
     demo.run("relocalize the test1 recording", [
         "relocalize", demo.path("drives", "test1", "recording.bag"), "--run", demo.path("run_rgbd"),
         "--calib", demo.path("calib.yaml"), "-o", demo.path("relocalize", "test1_pf.tum"),
-        "--gt", "/odom", "--particles", str(c.particles), "--overwrite"])
+        "--gt", "/odom", "--particles", str(c.particles), "--sigma-position", f"{sigma_position_m:.4g}",
+        "--sigma-orientation", f"{sigma_orientation:.4g}", "--overwrite"])
 
     total = time.perf_counter() - total_start
-    write_report(demo, preset, calib_line, rot_deg, trans_m, table1, table2, total)
+    write_report(demo, preset, calib_line, table1, table2, findings, total)
     print(f"\ndemo finished in {total / 60:.1f} min; report: {out / 'report.md'}", flush=True)
     return 0
 
@@ -164,8 +207,8 @@ def _images(folder: Path, root: Path) -> list[str]:
         if folder.is_dir() else []
 
 
-def write_report(demo: Demo, preset: str, calib_line: str, rot_deg: float, trans_m: float, table1: str,
-                 table2: str, total_s: float) -> None:
+def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: str, findings: list[str],
+                 total_s: float) -> None:
     from fusionloc.atomic import write_text_atomic
 
     out, c = demo.out, demo.config
@@ -195,9 +238,16 @@ def write_report(demo: Demo, preset: str, calib_line: str, rot_deg: float, trans
         "",
         "## 3. Relocalization (Table 2)",
         "",
+        "Median errors on the test splits. Checkpoints were chosen by the median translation error on the "
+        "val drive, and the filter's sigmas were set from the networks' errors on it (`--sigma-from val`).",
+        "",
         "```",
         table2.rstrip(),
         "```",
+        "",
+        "Does the paper's ordering hold here?",
+        "",
+        *findings,
         "",
         *_images(out / "table2", out),
         "",

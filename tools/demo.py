@@ -40,7 +40,7 @@ class DemoConfig:
     camera_hz: float = 10.0
     dataset_size: str = "114x64"
     crop: int = 64
-    epochs: int = 12
+    epochs: int = 24
     lr: float = 1e-3
     batch_size: int = 16
     particles: int = 1000

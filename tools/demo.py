@@ -179,7 +179,8 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
             "train-reloc", demo.path("dataset"), "-o", demo.path(f"run_{channels}"), "--channels", channels,
             "--epochs", str(c.epochs), "--batch-size", str(c.batch_size), "--lr", str(c.lr), "--resize", resize,
             "--crop", str(c.crop), "--val-split", "val", "--workers", "0", "--overwrite"])
-    splits = [s for s in c.drive_frames if s.startswith("test")]
+    # val (a second drive in the training season) shows the networks within the season they saw
+    splits = ["val", *(s for s in c.drive_frames if s.startswith("test"))]
     table2 = demo.run("Table 2", [
         "eval-reloc", "--table", demo.path("run_rgb"), demo.path("run_rgbd"), "--splits", *splits,
         "--sigma-from", "val", "--particles", str(c.particles), "-o", demo.path("table2"), "--overwrite"],
@@ -238,8 +239,9 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         "",
         "## 3. Relocalization (Table 2)",
         "",
-        "Median errors on the test splits. Checkpoints were chosen by the median translation error on the "
-        "val drive, and the filter's sigmas were set from the networks' errors on it (`--sigma-from val`).",
+        "Median errors. test1 (autumn) and test2 (winter) are the paper's test conditions; val is a second drive "
+        "in the training season, which also chose the checkpoints (median translation error) and set the "
+        "filter's sigmas (`--sigma-from val`), so its column is not an independent test.",
         "",
         "```",
         table2.rstrip(),

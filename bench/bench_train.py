@@ -114,16 +114,16 @@ def rows(quick: bool) -> list[BenchRow]:
         crop = 112
         real_s, mem_s = _paired_step_seconds(root, crop, steps, workers)
         ratio = mem_s / real_s
-        out.append(BenchRow(f"train-loader-overhead (b{BATCH} crop{crop} w{workers})", real_s, mem_s, "s/step",
+        out.append(BenchRow("train-loader-overhead", real_s, mem_s, f"s/step (b{BATCH} crop{crop} w{workers})",
                             ratio, f">= {1 / OVERHEAD_LIMIT:.3f}", check(ratio, ">=", 1 / OVERHEAD_LIMIT)))
         full_s, _ = _paired_step_seconds(root, 224, 1 if quick else 2, workers)
-        out.append(BenchRow("train-images-per-s-cpu (b32 crop224)", BATCH / full_s, None, "img/s", None))
+        out.append(BenchRow("train-images-per-s-cpu", BATCH / full_s, None, "img/s (b32 crop224)", None))
     cpu_ms = _infer_ms("cpu")
     # reference: the paper's GPU figure, for scale only (no CPU figure is published)
-    out.append(BenchRow("infer-latency-cpu-ms (b1 224 rgbd)", cpu_ms, PAPER_GPU_MS, "ms", None, "paper: GTX 1070"))
+    out.append(BenchRow("infer-latency-cpu-ms", cpu_ms, PAPER_GPU_MS, "ms (b1 224 rgbd)", None, "paper: GTX 1070"))
     if torch.cuda.is_available():
         gpu_ms = _infer_ms("cuda")
         ratio = PAPER_GPU_MS / gpu_ms
-        out.append(BenchRow("infer-latency-gpu-ms (b1 224 rgbd)", gpu_ms, PAPER_GPU_MS, "ms", ratio, ">= 1.0",
+        out.append(BenchRow("infer-latency-gpu-ms", gpu_ms, PAPER_GPU_MS, "ms (b1 224 rgbd)", ratio, ">= 1.0",
                             check(ratio, ">=", 1.0)))
     return out

@@ -98,12 +98,13 @@ def range_image(points_cam: ArrayLike, camera: CameraModel, *, mode: RangeMode =
     return image
 
 
-def lidar_range_image(points_lidar: ArrayLike, T_cam_lidar: ArrayLike, camera: CameraModel, *,
-                      mode: RangeMode = "euclidean", min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> NDArray[np.float32]:
-    """Range image of LiDAR-frame points (N,3) seen by ``camera`` through ``T_cam_lidar``.
+def zbuffer_lidar_points(points_lidar: ArrayLike, T_cam_lidar: ArrayLike, camera: CameraModel,
+                         out: NDArray[np.float32] | NDArray[np.uint16], *, mode: RangeMode = "euclidean",
+                         min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> None:
+    """Z-buffer LiDAR-frame points (N,3) seen by ``camera`` into ``out`` (zeros on entry), in one compiled pass.
 
-    Same result as ``range_image(transform_points(T_cam_lidar, points_lidar), camera)``, in one
-    compiled pass (transform, cull, project, z-buffer).
+    ``out`` float32 (camera size or smaller) receives metres; uint16 receives millimetres (1..65535).
+    A smaller ``out`` keeps the nearest return whose full-resolution pixel centre falls in each pixel.
     """
     P = np.asarray(points_lidar)
     if P.ndim != 2 or P.shape[1] != 3:
@@ -111,9 +112,20 @@ def lidar_range_image(points_lidar: ArrayLike, T_cam_lidar: ArrayLike, camera: C
     if P.dtype not in (np.float32, np.float64):
         P = P.astype(np.float64)
     if mode not in ("euclidean", "z"):
-        raise ValueError(f"mode: expected 'euclidean' or 'z', got {mode!r}")
+        raise InputError(f"range mode: expected 'euclidean' or 'z', got {mode!r}")
     T = check_shape(T_cam_lidar, (4, 4), "T_cam_lidar")
+    zbuffer_points_kernel(np.ascontiguousarray(P), T, camera.K, camera.model_code, camera.distortion,
+                          camera.has_distortion, camera.width, camera.height, float(min_depth_m), mode == "euclidean",
+                          out.dtype == np.uint16, out)
+
+
+def lidar_range_image(points_lidar: ArrayLike, T_cam_lidar: ArrayLike, camera: CameraModel, *,
+                      mode: RangeMode = "euclidean", min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> NDArray[np.float32]:
+    """Range image of LiDAR-frame points (N,3) seen by ``camera`` through ``T_cam_lidar``.
+
+    Same result as ``range_image(transform_points(T_cam_lidar, points_lidar), camera)``, in one
+    compiled pass (transform, cull, project, z-buffer).
+    """
     image = np.zeros((camera.height, camera.width), dtype=np.float32)
-    zbuffer_points_kernel(P, T, camera.K, camera.model_code, camera.distortion, camera.has_distortion,
-                          camera.width, camera.height, float(min_depth_m), mode == "euclidean", False, image)
+    zbuffer_lidar_points(points_lidar, T_cam_lidar, camera, image, mode=mode, min_depth_m=min_depth_m)
     return image

@@ -16,8 +16,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fusionloc.calib.camera import CameraModel
-from fusionloc.calib.kernels import zbuffer_points_kernel
-from fusionloc.calib.projection import DEFAULT_MIN_DEPTH_M, RangeMode
+from fusionloc.calib.projection import DEFAULT_MIN_DEPTH_M, RangeMode, zbuffer_lidar_points
 from fusionloc.calib.transforms import check_shape
 from fusionloc.errors import InputError
 
@@ -29,21 +28,11 @@ def range_channel_mm(points_lidar: ArrayLike, T_cam_lidar: ArrayLike, camera: Ca
                      size_wh: tuple[int, int], mode: RangeMode = "euclidean",
                      min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> NDArray[np.uint16]:
     """Range image (H,W) uint16 in mm at ``size_wh`` = (W, H) of LiDAR points (N,3) seen by ``camera``."""
-    P = np.asarray(points_lidar)
-    if P.ndim != 2 or P.shape[1] != 3:
-        raise InputError(f"points_lidar: expected shape (N,3), got {P.shape}")
-    if P.dtype not in (np.float32, np.float64):
-        P = P.astype(np.float64)
-    if mode not in ("euclidean", "z"):
-        raise InputError(f"range mode: expected 'euclidean' or 'z', got {mode!r}")
-    T = check_shape(T_cam_lidar, (4, 4), "T_cam_lidar")
     w_out, h_out = int(size_wh[0]), int(size_wh[1])
     if w_out <= 0 or h_out <= 0:
         raise InputError(f"size_wh: expected positive width and height, got {size_wh}")
     out = np.zeros((h_out, w_out), dtype=np.uint16)
-    zbuffer_points_kernel(np.ascontiguousarray(P), T, camera.K, camera.model_code, camera.distortion,
-                          camera.has_distortion, camera.width, camera.height, float(min_depth_m), mode == "euclidean",
-                          True, out)
+    zbuffer_lidar_points(points_lidar, T_cam_lidar, camera, out, mode=mode, min_depth_m=min_depth_m)
     return out
 
 

@@ -18,39 +18,17 @@ from pathlib import Path
 import numpy as np
 
 from fusionloc.bench.common import BenchRow, check, median_seconds
-from fusionloc.calib.frames import CameraImage, LidarScan, Recording
+from fusionloc.calib.frames import Recording
 from fusionloc.calib.transforms import perturb, transform_error
 
-SCAN_PERIOD_NS = 100_000_000
 
+def sim_sweep(poses: int, extrinsic_seed: int) -> tuple[Recording, np.ndarray]:
+    """A 1280x720 sweep with 4 scans per pose rendered in memory (as ``sim-rig calib-sweep``)."""
+    from fusionloc.tools.calib_inputs import simulated_sweep
 
-def sim_sweep(poses: int, extrinsic_seed: int, *, scans_per_pose: int = 4,
-              resolution: tuple[int, int] = (1280, 720)) -> tuple[Recording, np.ndarray]:
-    """A static rig and ``poses`` board placements rendered in memory (as ``sim-rig calib-sweep``)."""
-    from fusionloc.calib.target import DEFAULT_TARGET
-    from fusionloc.tools.sim_camera import render_camera
-    from fusionloc.tools.sim_lidar import scan_lidar
-    from fusionloc.tools.sim_record import SWEEP_RIG_XY, rig_from_seed
-    from fusionloc.tools.sim_trajectory import static_pose, sweep_poses
-    from fusionloc.tools.sim_world import build_world
-
-    rng = np.random.default_rng(extrinsic_seed + 1000)
-    world = build_world(0, "train", pedestrians=0)
-    rig = rig_from_seed(extrinsic_seed, resolution)
-    T_map_base = static_pose(*SWEEP_RIG_XY)
-    T_map_lidar = T_map_base @ rig.T_base_lidar
-    T_map_cam = T_map_base @ rig.T_base_cam
-    scans, images = [], []
-    for i, placement in enumerate(sweep_poses(poses, rng)):
-        scene = world.with_board(DEFAULT_TARGET, T_map_lidar @ placement.T_lidar_board)
-        image = render_camera(scene, T_map_cam, rig.camera, rng)
-        for k in range(scans_per_pose):
-            stamp = (i * scans_per_pose + k) * SCAN_PERIOD_NS
-            cloud = scan_lidar(scene, T_map_lidar, rng)
-            xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=1).astype(np.float64)
-            scans.append(LidarScan.build(stamp, xyz, cloud["ring"]))
-            images.append(CameraImage(stamp, image))
-    return Recording(scans, images, rig.camera, None, f"sim sweep {extrinsic_seed}"), rig.T_cam_lidar
+    sweep = simulated_sweep(poses, extrinsic_seed, resolution=(1280, 720), scans_per_pose=4,
+                            seed=extrinsic_seed + 1000)
+    return sweep.recording, sweep.T_cam_lidar
 
 
 def _sim_rows(quick: bool) -> list[BenchRow]:

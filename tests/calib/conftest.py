@@ -2,56 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-import numpy as np
 import pytest
 
-from fusionloc.calib.frames import CameraImage, LidarScan, Recording
-from fusionloc.calib.target import DEFAULT_TARGET
-from fusionloc.tools.sim_camera import render_camera
-from fusionloc.tools.sim_lidar import scan_lidar
-from fusionloc.tools.sim_record import SWEEP_RIG_XY, rig_from_seed
-from fusionloc.tools.sim_trajectory import static_pose, sweep_poses
-from fusionloc.tools.sim_world import build_world
-
-SCAN_PERIOD_NS = 100_000_000
-
-
-@dataclass
-class Sweep:
-    recording: Recording
-    T_cam_lidar: np.ndarray
-    T_lidar_boards: list[np.ndarray]
-    scans_per_pose: int
-
-
-def make_sweep(poses: int, extrinsic_seed: int, *, resolution: tuple[int, int] = (640, 360),
-               scans_per_pose: int = 3, seed: int = 0, board: bool = True) -> Sweep:
-    """A static rig facing the board at ``poses`` placements, ``scans_per_pose`` scans and one
-    image per scan; stamps at 10 Hz."""
-    rng = np.random.default_rng(seed)
-    world = build_world(0, "train", pedestrians=0)
-    rig = rig_from_seed(extrinsic_seed, resolution)
-    T_map_base = static_pose(*SWEEP_RIG_XY)
-    T_map_lidar = T_map_base @ rig.T_base_lidar
-    T_map_cam = T_map_base @ rig.T_base_cam
-    scans, images, boards = [], [], []
-    for i, placement in enumerate(sweep_poses(poses, rng)):
-        scene = world.with_board(DEFAULT_TARGET, T_map_lidar @ placement.T_lidar_board) if board else world
-        boards.append(placement.T_lidar_board)
-        image = render_camera(scene, T_map_cam, rig.camera, rng)
-        for k in range(scans_per_pose):
-            stamp = (i * scans_per_pose + k) * SCAN_PERIOD_NS
-            cloud = scan_lidar(scene, T_map_lidar, rng)
-            xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=1).astype(np.float64)
-            scans.append(LidarScan.build(stamp, xyz, cloud["ring"]))
-            images.append(CameraImage(stamp, image))
-    return Sweep(Recording(scans, images, rig.camera, None, "test sweep"), rig.T_cam_lidar, boards, scans_per_pose)
+from fusionloc.tools.calib_inputs import SimulatedSweep
+from fusionloc.tools.calib_inputs import simulated_sweep as make_sweep
 
 
 @pytest.fixture(scope="session")
-def sweep() -> Sweep:
+def sweep() -> SimulatedSweep:
     return make_sweep(5, extrinsic_seed=3)
 
 

@@ -39,15 +39,22 @@ def copy_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str]) ->
             shutil.copyfile(src, tmp)
 
 
+def load_weights_only(path: str | os.PathLike[str], what: str) -> Any:
+    """``torch.load`` onto the CPU with ``weights_only=True`` (a file from elsewhere never runs code);
+    ``what`` names the file in errors ("checkpoint", "pretrained weights file")."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError as err:
+        raise TrainingError(f"{path}: {what} not found") from err
+    except Exception as err:  # unpickling errors have many types; all mean "not a weights-only file"
+        first = str(err).splitlines()[0] if str(err) else ""
+        raise TrainingError(f"{path}: {what} is not loadable with weights_only "
+                            f"({type(err).__name__}: {first})") from err
+
+
 def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Read a checkpoint written by :func:`save_checkpoint` onto the CPU (weights only)."""
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError as err:
-        raise TrainingError(f"{path}: checkpoint not found") from err
-    except Exception as err:  # unpickling errors have many types; all mean "not our checkpoint"
-        first = str(err).splitlines()[0] if str(err) else ""
-        raise TrainingError(f"{path}: not a loadable weights-only checkpoint ({type(err).__name__}: {first})") from err
+    data = load_weights_only(path, "checkpoint")
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise TrainingError(f"{path}: not a fusionloc PoseNet checkpoint (expected format {FORMAT!r})")
     return data

@@ -141,13 +141,9 @@ class GoogLeNet(nn.Module):
 
 def read_state_dict(path: str | os.PathLike[str]) -> dict[str, Tensor]:
     """Load a state dict file with ``weights_only=True`` (a file from elsewhere never runs code)."""
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError as err:
-        raise TrainingError(f"{path}: pretrained weights file not found") from err
-    except Exception as err:  # unpickling errors have many types; all mean "not a plain weights file"
-        raise TrainingError(f"{path}: not a plain torch state dict ({type(err).__name__}: "
-                            f"{str(err).splitlines()[0] if str(err) else ''})") from err
+    from fusionloc.reloc.checkpoint import load_weights_only
+
+    data = load_weights_only(path, "pretrained weights file")
     if isinstance(data, dict) and isinstance(data.get("state_dict"), dict):
         data = data["state_dict"]
     if not isinstance(data, dict) or not all(isinstance(v, Tensor) for v in data.values()):

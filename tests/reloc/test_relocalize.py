@@ -141,3 +141,22 @@ def test_missing_inputs_are_one_line_errors(drive: dict[str, Path], tmp_path: Pa
     assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]),
                        "--lidar-topic", "/nope", "-o", out]) == 1
     assert "/nope" in capsys.readouterr().err
+
+
+def test_intrinsics_come_from_the_recording_like_build_dataset(drive: dict[str, Path], tmp_path: Path) -> None:
+    """A calibration made at another resolution still relocalizes the bag: the CameraInfo topic wins."""
+    import dataclasses
+
+    from fusionloc.calib.formats import write_calibration
+
+    calib = read_calibration(drive["calib"])
+    other = tmp_path / "calib_2x.yaml"
+    write_calibration(other, dataclasses.replace(calib, camera=calib.camera.scaled(2 * calib.camera.width,
+                                                                                  2 * calib.camera.height)))
+    poses = {}
+    for name, path in (("same", drive["calib"]), ("2x", other)):
+        out = tmp_path / f"{name}.tum"
+        assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(path), "-o", str(out),
+                           "--no-pf", "--no-progress"]) == 0
+        poses[name] = read_tum(out)[1]
+    np.testing.assert_array_equal(poses["same"], poses["2x"])

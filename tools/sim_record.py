@@ -124,6 +124,13 @@ def _check_common(fmt: str, resolution: tuple[int, int], camera_hz: float, seeds
             raise SimulationError(f"{name}: expected a non-negative integer seed, got {value!r}")
 
 
+def _to_dict(config: Any) -> dict[str, Any]:
+    """A config dataclass as plain YAML-ready values (the resolution tuple as a list)."""
+    data = asdict(config)
+    data["resolution"] = list(data["resolution"])
+    return data
+
+
 def _from_dict(cls: type, data: dict[str, Any], source: str) -> Any:
     if not isinstance(data, dict):
         raise SimulationError(f"{source}: expected a mapping")
@@ -162,9 +169,7 @@ class DriveConfig:
                       {"seed": self.seed, "world_seed": self.world_seed, "extrinsic_seed": self.extrinsic_seed})
 
     def to_dict(self) -> dict[str, Any]:
-        data = asdict(self)
-        data["resolution"] = list(self.resolution)
-        return data
+        return _to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "drive config") -> DriveConfig:
@@ -205,9 +210,7 @@ class SweepConfig:
         return TargetBoard.from_dict(self.target, "target")
 
     def to_dict(self) -> dict[str, Any]:
-        data = asdict(self)
-        data["resolution"] = list(self.resolution)
-        return data
+        return _to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "sweep config") -> SweepConfig:

@@ -23,6 +23,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from fusionloc.calib.transforms import poses_from_tq, quat_wxyz_from_xyzw, quat_xyzw_from_wxyz, tq_from_poses
 from fusionloc.dataset.layout import Manifest, range_relpath_for, read_manifest
 from fusionloc.errors import DatasetError, TrainingError
+from fusionloc.reloc.augment import Augmentation
 
 CHANNELS = {"rgb": 3, "rgbd": 4}
 MM_PER_M = 1000.0
@@ -152,16 +153,19 @@ class FrameReader:
 
 
 class PoseDataset(Dataset):
-    """Samples of one split; ``train`` selects random crops (seeded by seed, epoch and index)."""
+    """Samples of one split; ``train`` selects random crops and applies ``augment`` (seeded by seed,
+    epoch and index)."""
 
     def __init__(self, root: str | os.PathLike[str], split: str, channels: str, resize_wh: tuple[int, int],
-                 crop: int, norm: Normalization, train: bool, seed: int = 0) -> None:
+                 crop: int, norm: Normalization, train: bool, seed: int = 0,
+                 augment: Augmentation | None = None) -> None:
         crop_offsets((resize_wh[1], resize_wh[0]), crop, None)
         self.reader = FrameReader(root, read_manifest(root, split), channels, resize_wh)
         self.crop = crop
         self.norm = norm
         self.train = train
         self.seed = seed
+        self.augment = augment if train and augment is not None and augment.active else None
         self.epoch = 0
         self.xyz, self.q_wxyz = labels_from_poses(self.reader.manifest.T_world_cam, norm.position_mean_m)
 
@@ -176,6 +180,8 @@ class PoseDataset(Dataset):
         rng = np.random.default_rng((self.seed, self.epoch, index)) if self.train else None
         row, col = crop_offsets(image.shape[:2], self.crop, rng)
         image = image[row:row + self.crop, col:col + self.crop]
+        if self.augment is not None and rng is not None:
+            image = self.augment.apply(image, rng, self.norm.mean)
         return to_tensor(image, self.norm), torch.from_numpy(self.xyz[index]), torch.from_numpy(self.q_wxyz[index])
 
 

@@ -39,6 +39,7 @@ from tqdm import tqdm
 from fusionloc.atomic import write_text_atomic
 from fusionloc.dataset.layout import read_manifest
 from fusionloc.errors import FormatError, OutputExistsError, TrainingError
+from fusionloc.reloc.augment import Augmentation
 from fusionloc.reloc.checkpoint import (
     BEST,
     LAST,
@@ -91,6 +92,8 @@ class TrainConfig:
     freeze_bn: bool = False  # batch norm uses running statistics (small batches, fine-tuning)
     dropout_aux: float = 0.7
     dropout: float = 0.5
+    color_jitter: float = 0.0  # strength of the random colour map (reloc/augment.py)
+    rgb_dropout: float = 0.0  # probability of training an RGB-D sample on range alone
     progress: bool = True
 
     def validate(self) -> TrainConfig:
@@ -109,6 +112,7 @@ class TrainConfig:
                 raise TrainingError(f"{name}: expected a positive integer, got {getattr(self, name)}")
         if not (self.lr > 0 and math.isfinite(self.lr)) or not self.beta > 0:
             raise TrainingError(f"lr, beta: expected positive finite values, got {self.lr}, {self.beta}")
+        Augmentation(self.color_jitter, self.rgb_dropout)  # raises on values outside [0, 1]
         if self.device not in ("cpu", "cuda"):
             raise TrainingError(f"device: expected 'cpu' or 'cuda', got {self.device!r}")
         if self.device == "cuda" and not torch.cuda.is_available():
@@ -296,7 +300,8 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
     else:
         norm = compute_normalization(cfg.dataset, cfg.train_split, cfg.channels, tuple(cfg.resize))
     resize_wh = (cfg.resize[0], cfg.resize[1])
-    train_set = PoseDataset(cfg.dataset, cfg.train_split, cfg.channels, resize_wh, cfg.crop, norm, True, cfg.seed)
+    train_set = PoseDataset(cfg.dataset, cfg.train_split, cfg.channels, resize_wh, cfg.crop, norm, True, cfg.seed,
+                            Augmentation(cfg.color_jitter, cfg.rgb_dropout))
     val_set = (PoseDataset(cfg.dataset, cfg.val_split, cfg.channels, resize_wh, cfg.crop, norm, False)
                if cfg.val_split else None)
     positions_m = torch.from_numpy(train_set.reader.manifest.T_world_cam[:, :3, 3].copy())

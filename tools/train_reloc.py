@@ -20,7 +20,8 @@ FIELD_OF = {"dataset": "dataset", "output": "run_dir", "channels": "channels", "
             "batch_size": "batch_size", "lr": "lr", "beta": "beta", "learn_weights": "learn_weights",
             "resize": "resize", "crop": "crop", "pretrained": "pretrained", "seed": "seed", "device": "device",
             "amp": "amp", "workers": "workers", "val_split": "val_split", "train_split": "train_split",
-            "freeze_bn": "freeze_bn", "threads": "threads", "progress": "progress", "weight_decay": "weight_decay"}
+            "freeze_bn": "freeze_bn", "threads": "threads", "progress": "progress", "weight_decay": "weight_decay",
+            "color_jitter": "color_jitter", "rgb_dropout": "rgb_dropout"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--threads", type=non_negative_int, help="torch threads per process (0 = auto)")
     parser.add_argument("--train-split", metavar="NAME", help="training split (default train)")
     parser.add_argument("--val-split", metavar="NAME", help="validation split for checkpoint_best.pt")
+    parser.add_argument("--color-jitter", type=float, metavar="S",
+                        help="random colour map of strength S in [0, 1] (light, season; default 0)")
+    parser.add_argument("--rgb-dropout", type=float, metavar="P",
+                        help="rgbd: train a sample on range alone with probability P (default 0)")
     parser.add_argument("--freeze-bn", action="store_true", help="batch norm uses running statistics")
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     parser.add_argument("--config", type=Path, metavar="FILE", help="YAML config (e.g. an earlier RUN/config.yaml)")

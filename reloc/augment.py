@@ -1,0 +1,80 @@
+"""Training-time augmentation for appearance change between recordings (light, season).
+
+Two independent options, both off by default (the paper trains with random crops only):
+
+* colour jitter of strength ``s``: the RGB values of a sample go through one random affine colour
+  map ``x' = c·(M·x − m) + m`` clipped to [0, 1], where ``M = b · H(θ) · S(a) · diag(g)`` combines
+  per-channel white-balance gains ``g_k = exp(U(−s/2, s/2))`` (the colour of the light), a
+  brightness gain ``b = exp(U(−s, s))``, a saturation blend ``S(a) = a·I + (1 − a)·1·wᵀ`` with the
+  Rec. 601 luma weights ``w`` and ``a ~ U(1 − s, 1 + s)``, a hue rotation ``H(θ)`` about the grey
+  axis by ``θ ~ U(−s·30°, s·30°)``, and a contrast ``c ~ U(1 − s, 1 + s)`` about the mean grey ``m``;
+* RGB dropout with probability ``p``: an RGB-D sample's colour channels are replaced by the
+  training mean colour, so the network must also localise from range alone (modality dropout,
+  Neverova et al. 2015, "ModDrop").
+
+Both act on (H,W,C) float32 images before normalisation (RGB in [0, 1], range in metres, which is
+never changed) and draw from the sample's generator, so training stays reproducible.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fusionloc.errors import TrainingError
+
+LUMA_WEIGHTS = np.array([0.299, 0.587, 0.114])  # Rec. 601
+MAX_HUE_RAD = np.radians(30.0)
+
+
+def hue_rotation(theta_rad: float) -> NDArray[np.float64]:
+    """3x3 rotation by ``theta_rad`` about the grey axis (1,1,1)/sqrt(3) (Rodrigues' formula)."""
+    k = np.ones(3) / np.sqrt(3.0)
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(theta_rad) * K + (1.0 - np.cos(theta_rad)) * (K @ K)
+
+
+def colour_matrix(strength: float, rng: np.random.Generator) -> tuple[NDArray[np.float64], float]:
+    """(M (3,3), contrast c) of one random colour map of the given strength."""
+    s = strength
+    gains = np.exp(rng.uniform(-s / 2, s / 2, 3))
+    brightness = np.exp(rng.uniform(-s, s))
+    a = rng.uniform(1 - s, 1 + s)
+    saturation = a * np.eye(3) + (1 - a) * np.outer(np.ones(3), LUMA_WEIGHTS)
+    hue = hue_rotation(rng.uniform(-s, s) * MAX_HUE_RAD)
+    contrast = rng.uniform(1 - s, 1 + s)
+    return brightness * hue @ saturation @ np.diag(gains), float(contrast)
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """Colour jitter strength in [0, 1] and RGB dropout probability in [0, 1]."""
+
+    color_jitter: float = 0.0
+    rgb_dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("color_jitter", "rgb_dropout"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise TrainingError(f"{name}: expected a value in [0, 1], got {value}")
+
+    @property
+    def active(self) -> bool:
+        return self.color_jitter > 0 or self.rgb_dropout > 0
+
+    def apply(self, image_hwc: NDArray[np.float32], rng: np.random.Generator,
+              mean_rgb: NDArray[np.float32]) -> NDArray[np.float32]:
+        """Augmented copy of ``image_hwc``; ``mean_rgb`` (3,) is the training split's mean colour."""
+        out = np.array(image_hwc, dtype=np.float32, copy=True)
+        rgb = out[..., :3]
+        if self.color_jitter > 0:
+            M, contrast = colour_matrix(self.color_jitter, rng)
+            mapped = rgb.reshape(-1, 3) @ M.T.astype(np.float32)
+            grey = np.float32(mapped.mean() if mapped.size else 0.0)
+            rgb[...] = np.clip(contrast * (mapped - grey) + grey, 0.0, 1.0).reshape(rgb.shape)
+        if self.rgb_dropout > 0 and out.shape[2] == 4 and rng.random() < self.rgb_dropout:
+            rgb[...] = mean_rgb[:3]
+        return out

@@ -1,0 +1,86 @@
+"""Colour jitter and RGB dropout: identities, ranges, reproducibility, range channel untouched."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from train_fixtures import write_tiny_dataset
+
+from fusionloc.errors import TrainingError
+from fusionloc.reloc.augment import Augmentation, colour_matrix, hue_rotation
+from fusionloc.reloc.data import PoseDataset, compute_normalization
+
+
+def _image(rng: np.random.Generator, channels: int = 4) -> np.ndarray:
+    image = rng.uniform(0.0, 1.0, (16, 20, channels)).astype(np.float32)
+    if channels == 4:
+        image[..., 3] = rng.uniform(0.0, 60.0, (16, 20))  # range in m
+    return image
+
+
+def test_hue_rotation_is_a_rotation_that_keeps_grey() -> None:
+    R = hue_rotation(0.7)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(R @ np.ones(3), np.ones(3), atol=1e-12)
+    assert not np.allclose(R @ np.array([1.0, 0.0, 0.0]), [1.0, 0.0, 0.0])
+
+
+def test_zero_strength_is_the_identity() -> None:
+    M, contrast = colour_matrix(0.0, np.random.default_rng(1))
+    np.testing.assert_allclose(M, np.eye(3), atol=1e-12)
+    assert contrast == 1.0
+    image = _image(np.random.default_rng(2))
+    out = Augmentation(color_jitter=0.0).apply(image, np.random.default_rng(3), np.zeros(4, np.float32))
+    np.testing.assert_array_equal(out, image)
+
+
+def test_jitter_changes_colour_within_range_and_keeps_range_channel() -> None:
+    image = _image(np.random.default_rng(4))
+    aug = Augmentation(color_jitter=0.8)
+    outs = [aug.apply(image, np.random.default_rng(s), np.zeros(4, np.float32)) for s in range(8)]
+    for out in outs:
+        assert out.dtype == np.float32 and out.shape == image.shape
+        assert out[..., :3].min() >= 0.0 and out[..., :3].max() <= 1.0
+        np.testing.assert_array_equal(out[..., 3], image[..., 3])
+    channel_means = np.array([out[..., :3].mean(axis=(0, 1)) for out in outs])
+    assert channel_means.std(axis=0).min() > 0.01  # the colour of the light varies between draws
+    again = aug.apply(image, np.random.default_rng(5), np.zeros(4, np.float32))
+    np.testing.assert_array_equal(again, outs[5])  # same generator state, same map
+
+
+def test_rgb_dropout_replaces_colour_by_the_mean_only_for_rgbd() -> None:
+    mean = np.array([0.2, 0.3, 0.4, 9.0], np.float32)
+    image = _image(np.random.default_rng(6))
+    out = Augmentation(rgb_dropout=1.0).apply(image, np.random.default_rng(0), mean)
+    np.testing.assert_array_equal(out[..., :3], np.broadcast_to(mean[:3], image[..., :3].shape))
+    np.testing.assert_array_equal(out[..., 3], image[..., 3])
+    rgb = _image(np.random.default_rng(7), channels=3)
+    np.testing.assert_array_equal(Augmentation(rgb_dropout=1.0).apply(rgb, np.random.default_rng(0), mean[:3]), rgb)
+    kept = [Augmentation(rgb_dropout=0.3).apply(image, np.random.default_rng(s), mean) for s in range(200)]
+    dropped = np.mean([np.array_equal(k[..., :3], np.broadcast_to(mean[:3], k[..., :3].shape)) for k in kept])
+    assert 0.2 < dropped < 0.4
+
+
+@pytest.mark.parametrize("field,value", [("color_jitter", 1.5), ("rgb_dropout", -0.1)])
+def test_out_of_range_options_are_refused(field: str, value: float) -> None:
+    with pytest.raises(TrainingError, match=field):
+        Augmentation(**{field: value})
+
+
+def test_dataset_augments_training_samples_only(tmp_path: Path) -> None:
+    root = write_tiny_dataset(tmp_path / "ds", {"train": 4, "val": 2})
+    norm = compute_normalization(root, "train", "rgbd", (80, 64))
+    aug = Augmentation(color_jitter=0.5, rgb_dropout=0.0)
+    plain = PoseDataset(root, "train", "rgbd", (80, 64), 64, norm, True, seed=3)
+    jittered = PoseDataset(root, "train", "rgbd", (80, 64), 64, norm, True, seed=3, augment=aug)
+    image_plain, xyz_plain, _ = plain[1]
+    image_jit, xyz_jit, _ = jittered[1]
+    assert not torch.equal(image_plain[:3], image_jit[:3])
+    assert torch.equal(image_plain[3], image_jit[3]) and torch.equal(xyz_plain, xyz_jit)
+    assert torch.equal(image_jit, jittered[1][0])  # seeded by (seed, epoch, index)
+    val_plain = PoseDataset(root, "val", "rgbd", (80, 64), 64, norm, False)
+    val_aug = PoseDataset(root, "val", "rgbd", (80, 64), 64, norm, False, augment=aug)
+    assert torch.equal(val_plain[0][0], val_aug[0][0])

@@ -1,18 +1,23 @@
 """Read ROS bags (ROS1 ``.bag``, rosbag2 sqlite3 or mcap folders) through ``rosbags.highlevel.AnyReader``.
 
 Messages stream lazily as ``(connection, t_ns, raw)``; only the topics asked for are read and only
-what a caller deserialises is deserialised. Topics are found by message type when unambiguous;
-every error is a one-line :class:`BagError` naming the bag and listing the topics present with their
-types. Bags are opened read-only.
+what a caller deserialises is deserialised. In a ROS1 bag whose chunks are stored uncompressed, the
+messages of chosen topics can stay in the file: they stream as :class:`MessageRef` (position, size
+and first bytes, enough for the header stamp), read in full only if a caller needs them. Topics are
+found by message type when unambiguous; every error is a one-line :class:`BagError` naming the bag
+and listing the topics present with their types. Bags are opened read-only.
 """
 
 from __future__ import annotations
 
+import functools
+import heapq
 import os
 import queue
 import struct
 import threading
 from collections.abc import Collection, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -58,6 +63,63 @@ def header_stamp_ns(raw: bytes | memoryview, is_ros2: bool) -> int:
     return int(sec) * 1_000_000_000 + int(nsec)
 
 
+HEAD_BYTES = 16  # first bytes of a message kept in a MessageRef (the header stamp is at bytes 4..12)
+_RECORD_PEEK = 128  # bytes read at a record: its header and the first bytes of its data
+_OP_MSGDATA, _OP_CONNECTION = 2, 7  # ROS1 bag record types
+
+
+@dataclass(frozen=True)
+class MessageRef:
+    """A serialised message left in place in an uncompressed ROS1 bag: ``size`` bytes at ``offset`` of
+    ``path``, and its first bytes ``head``. Picklable: a worker process can read the message itself."""
+
+    path: str
+    offset: int
+    size: int
+    head: bytes
+
+    def read(self) -> bytes:
+        with open(self.path, "rb", buffering=0) as f:
+            data = os.pread(f.fileno(), self.size, self.offset)
+        if len(data) != self.size:
+            raise BagError(f"{self.path}: message at byte {self.offset} is truncated "
+                           f"({len(data)} of {self.size} bytes)")
+        return data
+
+
+def message_bytes(raw: bytes | MessageRef) -> bytes:
+    """The serialised message of a ``(connection, t_ns, raw)`` item, read from the bag if left there."""
+    return raw.read() if isinstance(raw, MessageRef) else raw
+
+
+@functools.cache
+def _default_typestore(is_ros2: bool) -> Any:
+    from fusionloc.dataset.bagwrite import ros_typestore
+
+    return ros_typestore("ros2" if is_ros2 else "ros1")
+
+
+def deserialize_message(raw: bytes, msgtype: str, is_ros2: bool, source: str = "") -> Any:
+    """A standard message deserialised away from its bag (e.g. in a worker process), with the
+    default typestore of its serialisation (ROS1 or CDR)."""
+    store = _default_typestore(is_ros2)
+    try:
+        return store.deserialize_cdr(raw, msgtype) if is_ros2 else store.deserialize_ros1(raw, msgtype)
+    except Exception as err:
+        raise BagError(f"{source or 'bag'}: cannot decode a {msgtype} message ({_reason(err)})") from err
+
+
+def _record_fields(header: bytes) -> dict[bytes, bytes]:
+    """``name=value`` fields of a ROS1 record header (each prefixed by its uint32 length)."""
+    fields, pos = {}, 0
+    while pos + 4 <= len(header):
+        (size,) = struct.unpack_from("<I", header, pos)
+        name, _, value = header[pos + 4:pos + 4 + size].partition(b"=")
+        fields[name] = value
+        pos += 4 + size
+    return fields
+
+
 def _describe(topics: dict[str, str]) -> str:
     return ", ".join(f"{t} ({m})" for t, m in sorted(topics.items())) or "none"
 
@@ -68,6 +130,8 @@ class Bag:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = bag_root(path)
         self._reader: Any = None
+        self._fd: int | None = None  # for reading uncompressed ROS1 messages in place
+        self._plain: bool | None = None
 
     def __enter__(self) -> Bag:
         from rosbags.highlevel import AnyReader
@@ -89,6 +153,9 @@ class Bag:
                  tb: TracebackType | None) -> None:
         self._reader.close()
         self._reader = None
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
     @property
     def is_ros2(self) -> bool:
@@ -119,16 +186,22 @@ class Bag:
         raise BagError(f"{self.path}: {what} {role} topics of type {' or '.join(msgtypes)} "
                        f"(name one with the {role} topic option); topics: {_describe(present)}")
 
-    def messages(self, topics: Collection[str], prefetch: int = 0) -> Iterator[tuple[Any, int, bytes]]:
+    def messages(self, topics: Collection[str], prefetch: int = 0,
+                 refs: Collection[str] = ()) -> Iterator[tuple[Any, int, Any]]:
         """Lazy ``(connection, bag_time_ns, raw)`` of ``topics``, in bag time order.
 
         ``prefetch`` > 0 reads ahead in a thread (at most that many messages), so file reads
-        overlap the caller's work.
+        overlap the caller's work. Messages of the topics in ``refs`` come as :class:`MessageRef`
+        where the bag allows it (ROS1, uncompressed chunks), else as bytes: read them with
+        :func:`message_bytes`, their header stamps with :meth:`stamp_ns`.
         """
         conns = [c for c in self._reader.connections if c.topic in topics]
         if not conns:
             return
-        stream = self._reader.messages(connections=conns)
+        if self._in_place():
+            stream: Iterator[tuple[Any, int, Any]] = self._ros1_in_place(conns, set(refs))
+        else:
+            stream = self._reader.messages(connections=conns)
         try:
             yield from (_read_ahead(stream, prefetch) if prefetch > 0 else stream)
         except Exception as err:  # truncated or corrupt chunks surface here
@@ -147,12 +220,67 @@ class Bag:
         for conn, t_ns, raw in self.messages(topics):
             yield conn.topic, t_ns, self.deserialize(raw, conn.msgtype, conn.topic)
 
-    def stamp_ns(self, raw: bytes, topic: str) -> int:
-        """Header stamp of a raw Header-first message without deserialising it."""
+    def stamp_ns(self, raw: bytes | MessageRef, topic: str) -> int:
+        """Header stamp of a raw Header-first message (or a :class:`MessageRef`) without deserialising it."""
         try:
-            return header_stamp_ns(raw, self.is_ros2)
+            return header_stamp_ns(raw.head if isinstance(raw, MessageRef) else raw, self.is_ros2)
         except BagError as err:
             raise BagError(f"{self.path}: {topic}: {err}") from err
+
+
+    # ROS1 messages read in place ---------------------------------------------------------------
+    def _pread(self, size: int, offset: int) -> bytes:
+        assert self._fd is not None
+        data = os.pread(self._fd, size, offset)
+        if not data:
+            raise BagError(f"{self.path}: bag ends at byte {offset}, a record was expected there")
+        return data
+
+    def _record(self, pos: int) -> tuple[dict[bytes, bytes], int, int, bytes]:
+        """Fields, data position, data length and first data bytes of the ROS1 record at ``pos``."""
+        buf = self._pread(_RECORD_PEEK, pos)
+        if len(buf) < 8:
+            raise BagError(f"{self.path}: record at byte {pos} is truncated")
+        (hlen,) = struct.unpack_from("<I", buf)
+        if len(buf) < 8 + hlen + HEAD_BYTES:
+            buf = self._pread(8 + hlen + HEAD_BYTES, pos)
+        if len(buf) < 8 + hlen:
+            raise BagError(f"{self.path}: record at byte {pos} is truncated")
+        (dlen,) = struct.unpack_from("<I", buf, 4 + hlen)
+        return _record_fields(buf[4:4 + hlen]), pos + 8 + hlen, dlen, buf[8 + hlen:8 + hlen + HEAD_BYTES]
+
+    def _in_place(self) -> bool:
+        """Whether messages can be read in place: a ROS1 bag whose chunks are all uncompressed."""
+        if self._plain is None:
+            self._plain = False
+            if not self.is_ros2 and len(self._reader.readers) == 1:
+                self._fd = os.open(self.path, os.O_RDONLY)
+                self._plain = all(self._record(pos)[0].get(b"compression") == b"none"
+                                  for pos in self._reader.readers[0].chunks)
+        return self._plain
+
+    def _ros1_in_place(self, conns: list[Any], refs: set[str]) -> Iterator[tuple[Any, int, Any]]:
+        """rosbags' ROS1 index walk (the same order), each message record read from the file itself."""
+        reader = self._reader.readers[0]
+        indexes = [_tagged(reader.indexes[conn.id], conn) for conn in conns]
+        for entry, conn in heapq.merge(*indexes, key=lambda item: item[0].time):
+            pos = reader.chunks[entry.chunk_pos].datapos + entry.offset
+            fields, start, size, head = self._record(pos)
+            while fields.get(b"op") == bytes([_OP_CONNECTION]):  # connection records may precede it
+                fields, start, size, head = self._record(start + size)
+            if fields.get(b"op") != bytes([_OP_MSGDATA]):
+                raise BagError(f"{self.path}: expected a message record at byte {pos}")
+            if conn.topic in refs:
+                yield conn, entry.time, MessageRef(str(self.path), start, size, head)
+            else:
+                data = self._pread(size, start) if size else b""
+                if len(data) != size:
+                    raise BagError(f"{self.path}: message at byte {start} is truncated")
+                yield conn, entry.time, data
+
+
+def _tagged(entries: list[Any], conn: Any) -> Iterator[tuple[Any, Any]]:
+    return ((entry, conn) for entry in entries)
 
 
 _END = object()

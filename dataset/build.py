@@ -2,10 +2,12 @@
 
 Each bag is read once, as a stream in bag order (after a look at the first messages of the sensor
 topics and all of ``/tf_static``). Scans and images are paired by header stamp as they arrive
-(:mod:`fusionloc.dataset.associate`); a pair waits until the pose track has passed its image
-stamp, then gets its pose (linear + SLERP at the image stamp), a name, and goes to a worker
-process that writes ``rgb/<n>.png`` and ``range/<n>.png``. Buffers hold about one association
-window and old poses are pruned, so memory does not grow with the bag.
+(:mod:`fusionloc.dataset.associate`); in an uncompressed ROS1 bag they stream as references into
+the file (with their stamps), so only the images and scans that make samples are ever read. A pair
+waits until the pose track has passed its image stamp, then gets its pose (linear + SLERP at the
+image stamp), a name, and goes to a render thread (or worker process) that decodes and resizes the
+image and writes ``rgb/<n>.png`` and ``range/<n>.png``. Buffers hold about one association window
+and old poses are pruned, so memory does not grow with the bag.
 
 The split is written into ``OUT/.<split>.partial`` and renamed to ``OUT/<split>`` at the end, then
 the manifest and ``dataset.yaml`` are written; ``resume`` continues a partial folder.
@@ -37,15 +39,18 @@ from fusionloc.calib.formats import Calibration, calibration_to_dict
 from fusionloc.calib.projection import RangeMode
 from fusionloc.calib.transforms import invert, validate_transform
 from fusionloc.dataset.associate import Pair, SampleOn, StreamAssociator
-from fusionloc.dataset.bagread import CAMERA_INFO, COMPRESSED_IMAGE, IMAGE_TYPES, POINTCLOUD2, Bag
-from fusionloc.dataset.deskew import TIME_FIELDS, deskew_points, point_times_ns
-from fusionloc.dataset.images import (
-    camera_from_info,
-    decode_compressed_bytes,
-    decode_compressed_image,
-    decode_raw_image,
-    resize_rgb,
+from fusionloc.dataset.bagread import (
+    CAMERA_INFO,
+    COMPRESSED_IMAGE,
+    IMAGE_TYPES,
+    POINTCLOUD2,
+    Bag,
+    MessageRef,
+    deserialize_message,
+    message_bytes,
 )
+from fusionloc.dataset.deskew import TIME_FIELDS, deskew_points, point_times_ns
+from fusionloc.dataset.images import camera_from_info, decode_compressed_image, decode_image, resize_rgb
 from fusionloc.dataset.layout import manifest_path, read_dataset_yaml, rgb_relpath, write_dataset_yaml, write_manifest
 from fusionloc.dataset.pointcloud import decode_pointcloud2
 from fusionloc.dataset.poses import GrowingTrack, PoseSource, PoseTrack, StaticTransforms, read_static_transforms
@@ -83,7 +88,7 @@ class BuildOptions:
     deskew: bool = False
     densify: bool = False
     png_compression: int = 1
-    workers: int = 0  # render processes beside the reading one; 0 = render inline
+    workers: int = 0  # render processes beside the reading one; 0 = render threads in this process
 
 
 @dataclass(frozen=True)
@@ -260,11 +265,14 @@ def _write_png(path: Path, image: NDArray[Any], level: int) -> None:
 
 @dataclass(frozen=True)
 class SampleJob:
-    """One sample for a worker: the image (resized RGB or compressed bytes) and the scan."""
+    """One sample for a renderer: the serialised image message (or where it lies in the bag) and the scan."""
 
     context: RenderContext
     name: str
-    image: tuple[str, Any]  # ("raw", rgb (H,W,3) at the stored size) | ("compressed", (format, bytes))
+    image: bytes | MessageRef  # a serialised sensor_msgs/Image or CompressedImage
+    image_msgtype: str
+    is_ros2: bool
+    source: str  # "<bag>: <image topic>", for errors
     points_lidar: NDArray[np.float32]
     image_stamp_ns: int
     point_times_ns: NDArray[np.int64] | None = None  # with deskew
@@ -272,18 +280,21 @@ class SampleJob:
     T_body_lidar: NDArray[np.float64] | None = None
 
 
+def sample_rgb(job: SampleJob) -> NDArray[np.uint8]:
+    """The job's image decoded to RGB and resized to the stored size (checked against the intrinsics)."""
+    ctx = job.context
+    where = f"{job.source}: image at {job.image_stamp_ns} ns"
+    rgb = decode_image(deserialize_message(message_bytes(job.image), job.image_msgtype, job.is_ros2, where), where)
+    if (rgb.shape[1], rgb.shape[0]) != ctx.camera.size:
+        raise DatasetError(f"{where} is {rgb.shape[1]}x{rgb.shape[0]}, intrinsics are "
+                           f"{ctx.camera.width}x{ctx.camera.height}")
+    return resize_rgb(rgb, ctx.size_wh)
+
+
 def render_sample(job: SampleJob) -> str | None:
     """Write one sample's PNGs; returns a skip reason or None when written."""
     ctx = job.context
-    kind, payload = job.image
-    if kind == "compressed":
-        rgb = decode_compressed_bytes(payload[1], payload[0], f"sample {job.name}")
-        if (rgb.shape[1], rgb.shape[0]) != ctx.camera.size:
-            raise DatasetError(f"sample {job.name}: image is {rgb.shape[1]}x{rgb.shape[0]}, intrinsics are "
-                               f"{ctx.camera.width}x{ctx.camera.height}")
-        rgb = resize_rgb(rgb, ctx.size_wh)
-    else:
-        rgb = payload
+    rgb = sample_rgb(job)
     points = job.points_lidar
     if job.point_times_ns is not None:
         assert job.track is not None and job.T_body_lidar is not None
@@ -300,27 +311,35 @@ def render_sample(job: SampleJob) -> str | None:
     return None
 
 
-class _Runner:
-    """Runs :func:`render_sample` in ``workers`` processes with a bounded queue, or inline (0 workers).
+def render_threads() -> int:
+    """Render threads of a build without worker processes: one per CPU, at most 4."""
+    return max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
 
+
+class _Runner:
+    """Runs :func:`render_sample` in ``workers`` processes, or (0 workers) in threads of this process,
+    with a bounded queue of samples in flight.
+
+    Threads need no copies: decoding, resizing, PNG encoding and file writes release the GIL.
     Workers come from a fork server that has imported this module once (forking this process itself
     could inherit locks held by OpenCV's or numba's threads); they start when the runner is made.
     """
 
     def __init__(self, workers: int) -> None:
-        self.pool: cf.ProcessPoolExecutor | None = None
+        self.pool: cf.Executor
         self.inflight: deque[tuple[Any, cf.Future[str | None]]] = deque()
-        self.limit = 2 * workers
         if workers > 0:
             ctx = multiprocessing.get_context("forkserver")
             ctx.set_forkserver_preload([__name__])
             self.pool = cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker)
             for _ in range(workers):  # start every worker now
                 self.pool.submit(int)
+        else:
+            workers = render_threads()
+            self.pool = cf.ThreadPoolExecutor(workers, thread_name_prefix="render")
+        self.limit = 2 * workers
 
     def submit(self, key: Any, job: SampleJob) -> list[tuple[Any, str | None]]:
-        if self.pool is None:
-            return [(key, render_sample(job))]
         self.inflight.append((key, self.pool.submit(render_sample, job)))
         done = []
         while len(self.inflight) >= self.limit:
@@ -335,8 +354,7 @@ class _Runner:
         return [self._pop() for _ in range(len(self.inflight))]
 
     def close(self) -> None:
-        if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=True)
+        self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 # --- one bag, one pass ---------------------------------------------------------------------------
@@ -376,7 +394,8 @@ class _BagStream:
         topics = [self.report.lidar_topic, self.report.image_topic]
         if self.pose_source is not None:
             topics.append(self.pose_source.topic)
-        for conn, _, raw in self.bag.messages(topics, prefetch=READ_AHEAD):
+        refs = (self.report.lidar_topic, self.report.image_topic)
+        for conn, _, raw in self.bag.messages(topics, prefetch=READ_AHEAD, refs=refs):
             if conn.topic == self.report.lidar_topic:
                 stamp = self.bag.stamp_ns(raw, conn.topic)
                 self.report.scans += 1
@@ -404,7 +423,7 @@ class _BagStream:
     def _gate(self, pairs: list[Pair]) -> None:
         for pair in pairs:
             raw, msgtype = pair.scan
-            msg = self.bag.deserialize(raw, msgtype, self.report.lidar_topic)
+            msg = self.bag.deserialize(message_bytes(raw), msgtype, self.report.lidar_topic)
             tfield = _time_field([f.name for f in msg.fields]) if self.opts.deskew else None
             if self.opts.deskew and tfield is None:
                 raise DatasetError(f"{self.source}: --deskew needs a per-point time field ({', '.join(TIME_FIELDS)});"
@@ -452,19 +471,9 @@ class _BagStream:
             self.progress.update(1)
             return
         raw, msgtype = pair.image
-        if msgtype == COMPRESSED_IMAGE:
-            msg = self.bag.deserialize(raw, msgtype, self.report.image_topic)
-            image: tuple[str, Any] = ("compressed", (str(msg.format), np.asarray(msg.data, np.uint8).tobytes()))
-        else:
-            rgb = decode_raw_image(self.bag.deserialize(raw, msgtype, self.report.image_topic),
-                                   f"{self.bag.path}: {self.report.image_topic}")
-            if (rgb.shape[1], rgb.shape[0]) != self.camera.size:
-                raise DatasetError(f"{self.bag.path}: {self.report.image_topic} image at {pair.image_stamp_ns} ns is "
-                                   f"{rgb.shape[1]}x{rgb.shape[0]}, intrinsics are "
-                                   f"{self.camera.width}x{self.camera.height}")
-            image = ("raw", resize_rgb(rgb, self.size_wh))
         assert self.context is not None
-        job = SampleJob(self.context, name, image, ready.points, pair.image_stamp_ns, ready.times,
+        job = SampleJob(self.context, name, raw, msgtype, self.bag.is_ros2,
+                        f"{self.bag.path}: {self.report.image_topic}", ready.points, pair.image_stamp_ns, ready.times,
                         window if ready.times is not None else None,
                         self.report.T_body_lidar if ready.times is not None else None)
         _settle(self.runner.submit((name, self.report), job), self.written, self.progress)

@@ -187,20 +187,20 @@ def test_interrupted_build_leaves_no_split_and_resumes(drive, tmp_path, monkeypa
     root, truth = drive
     out = tmp_path / "ds"
     real = build_module.render_sample
-    calls = {"n": 0}
 
-    def flaky(*args):
-        calls["n"] += 1
-        if calls["n"] == 4:
+    def flaky(job):
+        if job.name == "000003.png":
             raise KeyboardInterrupt
-        return real(*args)
+        return real(job)
 
     monkeypatch.setattr(build_module, "render_sample", flaky)
     assert _build(root / "drive.bag", out, "train", root / "calib.yaml") == 130
     assert not (out / "train").exists() and not (out / "dataset_train.txt").exists()
     partial = out / ".train.partial"
     done = sorted(p.name for p in (partial / "rgb").glob("*.png"))
-    assert done == ["000000.png", "000001.png", "000002.png"]
+    # samples render in parallel threads: those before the interrupted one are written, it is not
+    assert done[:3] == ["000000.png", "000001.png", "000002.png"] and "000003.png" not in done
+    assert len(done) < 8
     stamp = (partial / "rgb" / "000001.png").stat().st_mtime_ns
     monkeypatch.setattr(build_module, "render_sample", real)
     assert _build(root / "drive.bag", out, "train", root / "calib.yaml", "--resume") == 0

@@ -52,6 +52,7 @@ from fusionloc.dataset.bagread import (
 from fusionloc.dataset.deskew import TIME_FIELDS, deskew_points, point_times_ns
 from fusionloc.dataset.images import camera_from_info, decode_compressed_image, decode_image, resize_rgb
 from fusionloc.dataset.layout import manifest_path, read_dataset_yaml, rgb_relpath, write_dataset_yaml, write_manifest
+from fusionloc.dataset.png import encode_png
 from fusionloc.dataset.pointcloud import decode_pointcloud2
 from fusionloc.dataset.poses import GrowingTrack, PoseSource, PoseTrack, StaticTransforms, read_static_transforms
 from fusionloc.dataset.rangechannel import MAX_RANGE_MM, densify_mm, range_channel_mm
@@ -243,24 +244,8 @@ def _init_worker() -> None:
     range_channel_mm(np.zeros((1, 3)), np.eye(4), pinhole(2, 2, 1.0, 1.0, 0.5, 0.5), (1, 1))
 
 
-def _png_params(level: int, photo: bool) -> list[int]:
-    """zlib ``level``; level 1 is the fast setting: photos with the SUB filter and Huffman-only
-    coding, sparse range images unfiltered with run-length coding (both also smaller than zlib's
-    default strategy at level 1)."""
-    if level != 1:
-        return [cv2.IMWRITE_PNG_COMPRESSION, level]
-    if photo:
-        return [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
-                cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
-    return [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE,
-            cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
-
-
 def _write_png(path: Path, image: NDArray[Any], level: int) -> None:
-    ok, buf = cv2.imencode(".png", image, _png_params(level, image.ndim == 3))
-    if not ok:
-        raise DatasetError(f"{path}: PNG encoding failed")
-    write_bytes_atomic(path, buf.tobytes())
+    write_bytes_atomic(path, encode_png(image, level))
 
 
 @dataclass(frozen=True)
@@ -307,7 +292,7 @@ def render_sample(job: SampleJob) -> str | None:
     _write_png(ctx.folder / "range" / job.name, range_mm, ctx.png_compression)
     if ctx.densify:
         _write_png(ctx.folder / "range_dense" / job.name, densify_mm(range_mm), ctx.png_compression)
-    _write_png(ctx.folder / "rgb" / job.name, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), ctx.png_compression)
+    _write_png(ctx.folder / "rgb" / job.name, rgb, ctx.png_compression)
     return None
 
 

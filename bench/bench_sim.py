@@ -1,8 +1,9 @@
 """Rig simulator speed: camera frames per second at 1280x720 with shading and shadows (target >= 10
 on 2 cores) and VLP-16 scans per second while driving (target >= 100). For context, the rate of the
 primary ray cast alone (Open3D ``create_rays_pinhole`` + ``cast_rays``, no shading) is reported too, and
-the rate of the two Open3D queries a frame needs, the primary cast and the shadow-ray occlusion test of
-the sun-facing hits, which bounds the frame rate from above whatever the shading costs."""
+the rate of the two Open3D queries a frame needs, the primary cast and the occlusion test of the shadow
+rays that the world's sun map leaves open (sun-facing hits near shadow edges or under pedestrians),
+which bounds the frame rate from above whatever the shading costs."""
 
 from __future__ import annotations
 
@@ -12,12 +13,11 @@ import numpy as np
 import open3d as o3d
 
 from fusionloc.bench.common import BenchRow, check
-from fusionloc.tools.sim_camera import SHADOW_OFFSET_M, _world_rays, render_camera
-from fusionloc.tools.sim_kernels import surface_pass
+from fusionloc.tools.sim_camera import _sensor_noise, _shade_first_pass, _world_rays, render_camera
 from fusionloc.tools.sim_lidar import scan_lidar
 from fusionloc.tools.sim_record import default_rig
 from fusionloc.tools.sim_trajectory import loop_drive
-from fusionloc.tools.sim_world import NOISE_TABLES, build_world
+from fusionloc.tools.sim_world import build_world
 
 CAMERA_TARGET_FPS = 10.0
 LIDAR_TARGET_SPS = 100.0
@@ -58,9 +58,10 @@ def rows(quick: bool) -> list[BenchRow]:
     cast_fps = _rate(lambda i: scene.raycaster.cast_rays(rays), n_frames)
     primary = _world_rays(drive.poses([1.0])[0] @ rig.T_base_cam, rig.camera)
     hits = scene.cast(primary)
-    sun = world.condition.sun_dir_map().astype(np.float32)
-    shadow_rays = surface_pass(primary, hits.t, hits.tri, hits.normal, scene.albedo, scene.texture, NOISE_TABLES,
-                               sun, SHADOW_OFFSET_M)[3]
+    out = np.empty((len(primary), 3), dtype=np.uint8)
+    noise = _sensor_noise(out.size, np.random.default_rng(0))
+    shadow_rays = _shade_first_pass(world, scene, primary, hits, world.condition, noise, out,
+                                    np.empty(len(primary), dtype=np.uint8))[1]
     shadow = o3d.core.Tensor.from_numpy(shadow_rays)
     primary_t = o3d.core.Tensor.from_numpy(primary)
     queries_fps = _rate(lambda i: (scene.raycaster.cast_rays(primary_t), scene.raycaster.test_occlusions(shadow)),
@@ -71,7 +72,7 @@ def rows(quick: bool) -> list[BenchRow]:
                  check(fps, ">=", CAMERA_TARGET_FPS)),
         BenchRow("sim-camera-raycast-only-frames-per-s", cast_fps, None, "frames/s (1280x720)", None),
         BenchRow("sim-camera-open3d-queries-frames-per-s", queries_fps, None,
-                 f"frames/s (primary + {len(shadow_rays)} shadow rays)", None),
+                 f"frames/s (primary + {len(shadow_rays)} open shadow rays)", None),
         BenchRow("sim-lidar-scans-per-s", sps, None, "scans/s (VLP-16)", None, f">= {LIDAR_TARGET_SPS:g}",
                  check(sps, ">=", LIDAR_TARGET_SPS)),
     ]

@@ -3,14 +3,17 @@
 API: ``render_camera(world, T_map_cam, camera, rng, *, t_s=0.0, condition=None) -> (H,W,3) uint8 RGB``.
 One ray per pixel centre through ``camera.unproject`` (so plumb_bob distortion is exact; rays are
 cached per camera), first hits from ``Scene.cast``, Lambert shading under the condition's sun with
-cast shadows (shadow rays only for lit-facing hit pixels), hemispherical ambient light, a sky
+cast shadows (from the world's exact sun map where it decides, exact shadow rays for the sun-facing
+pixels it leaves open and under pedestrians and the board), hemispherical ambient light, a sky
 gradient with a sun glow for misses, exposure, sRGB gamma and Gaussian sensor noise (a window of
 a fixed bank of normal draws at an offset drawn from ``rng``). ``depth_image(world, T_map_cam,
 camera)`` returns the ray-cast Euclidean range (H,W) in metres (inf = sky), the camera's view of
-the same surfaces the LiDAR measures.
+the same surfaces the LiDAR measures. ``render_frame`` also returns where the sun is visible.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,8 +21,8 @@ from numpy.typing import NDArray
 from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.transforms import check_shape, validate_transform
 from fusionloc.rng import RngLike, as_generator
-from fusionloc.tools.sim_kernels import shade_pass, surface_pass, world_rays
-from fusionloc.tools.sim_world import NOISE_TABLES, Condition, World
+from fusionloc.tools.sim_kernels import camera_pass, shade_pending, world_rays
+from fusionloc.tools.sim_world import NOISE_TABLES, Condition, Hits, Scene, World
 
 SHADOW_OFFSET_M = 2e-3
 NOISE_DN = 1.5              # sensor noise, standard deviation in 8-bit counts
@@ -78,23 +81,49 @@ def _sensor_noise(n: int, rng: np.random.Generator) -> NDArray[np.float32]:
     return bank[start:start + n]
 
 
-def render_camera(world: World, T_map_cam: NDArray[np.float64], camera: CameraModel, rng: RngLike = None,
-                  *, t_s: float = 0.0, condition: Condition | None = None) -> NDArray[np.uint8]:
-    """Render the image (H,W,3) uint8 RGB seen by ``camera`` at pose ``T_map_cam`` at time ``t_s``."""
+def _light(cond: Condition) -> tuple[NDArray[np.float32], ...]:
+    """Sun direction (3,) and sun, horizon and zenith radiance (3,) in gamma lookup-table steps (exposure)."""
+    scale = np.float32(cond.exposure * (GAMMA_LUT_SIZE - 1))
+    return (cond.sun_dir_map().astype(np.float32), *(np.asarray(c, dtype=np.float32) * scale for c in
+                                                     (cond.sun_rgb, cond.sky_horizon_rgb, cond.sky_zenith_rgb)))
+
+
+def _shade_first_pass(world: World, scene: Scene, rays: NDArray[np.float32], hits: Hits, cond: Condition,
+                      noise: NDArray[np.float32], out: NDArray[np.uint8], sunlit: NDArray[np.uint8]
+                      ) -> tuple[NDArray[Any], ...]:
+    """``camera_pass`` with the world's sun map: shades ``out`` (N,3) except the pending sun-facing pixels,
+    returned as (indices (K,), shadow rays (K,6), albedo (K,3), n.s (K,))."""
+    sun_map = world.sun_map(cond.sun_dir_map())
+    boxes = sun_map.boxes(scene.dynamic.lo, scene.dynamic.hi) if scene.dynamic is not None else np.zeros((0, 5))
+    sun, sun_rgb, horizon, zenith = _light(cond)
+    return camera_pass(rays, hits.t, hits.tri, hits.normal, scene.albedo, scene.texture, NOISE_TABLES, sun,
+                       SHADOW_OFFSET_M, sun_map.basis, sun_map.a0, sun_map.b0, 1.0 / sun_map.texel_m, sun_map.top,
+                       sun_map.bound, sun_map.plane, boxes, sun_rgb, horizon, zenith, np.float32(cond.ambient),
+                       _GAMMA_LUT, noise, out, sunlit)
+
+
+def render_frame(world: World, T_map_cam: NDArray[np.float64], camera: CameraModel, rng: RngLike = None,
+                 *, t_s: float = 0.0, condition: Condition | None = None
+                 ) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
+    """The image (H,W,3) uint8 RGB seen by ``camera`` at pose ``T_map_cam`` at time ``t_s``, and the
+    pixels (H,W) bool whose surface faces the sun and sees it."""
     cond = world.condition if condition is None else condition
     gen = as_generator(rng)
     scene = world.scene_at(t_s)
     rays = _world_rays(T_map_cam, camera)
     hits = scene.cast(rays)
-    sun = cond.sun_dir_map().astype(np.float32)
-    scale = np.float32(cond.exposure * (GAMMA_LUT_SIZE - 1))    # exposure, in lookup-table steps
-    # cast shadows: shadow rays only for hit pixels facing the sun
-    albedo, cos_sun, facing, shadow = surface_pass(rays, hits.t, hits.tri, hits.normal, scene.albedo, scene.texture,
-                                                   NOISE_TABLES, sun, SHADOW_OFFSET_M)
-    cos_sun[facing[scene.occluded(shadow)]] = 0.0
     image = np.empty((camera.height, camera.width, 3), dtype=np.uint8)
-    shade_pass(rays, hits.tri, hits.normal, albedo, cos_sun, sun, np.asarray(cond.sun_rgb, dtype=np.float32) * scale,
-               np.asarray(cond.sky_horizon_rgb, dtype=np.float32) * scale,
-               np.asarray(cond.sky_zenith_rgb, dtype=np.float32) * scale, np.float32(cond.ambient), _GAMMA_LUT,
-               _sensor_noise(image.size, gen), image.reshape(-1, 3))
-    return image
+    out = image.reshape(-1, 3)
+    noise = _sensor_noise(image.size, gen)
+    sunlit = np.empty(len(rays), dtype=np.uint8)
+    pending, shadow, albedo, cos_sun = _shade_first_pass(world, scene, rays, hits, cond, noise, out, sunlit)
+    _, sun_rgb, horizon, _ = _light(cond)
+    shade_pending(pending, albedo, cos_sun, scene.occluded(shadow), hits.normal, sun_rgb, horizon,
+                  np.float32(cond.ambient), _GAMMA_LUT, noise, out, sunlit)
+    return image, sunlit.view(np.bool_).reshape(camera.height, camera.width)
+
+
+def render_camera(world: World, T_map_cam: NDArray[np.float64], camera: CameraModel, rng: RngLike = None,
+                  *, t_s: float = 0.0, condition: Condition | None = None) -> NDArray[np.uint8]:
+    """Render the image (H,W,3) uint8 RGB seen by ``camera`` at pose ``T_map_cam`` at time ``t_s``."""
+    return render_frame(world, T_map_cam, camera, rng, t_s=t_s, condition=condition)[0]

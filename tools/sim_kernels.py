@@ -1,10 +1,14 @@
 """Compiled per-pixel loops (numba) of the rig simulator: procedural textures and camera shading.
 
 One implementation of the textures (value noise, lane paint, paving joints) serves both the
-vectorised ``Scene.albedo_at`` / ``reflectivity_at`` and the fused camera kernels, which turn the
-first hits of all pixel rays into shadow rays and then into 8-bit RGB in two passes without
-temporaries per pixel. The loops run on the calling thread: next to Open3D's own ray-casting threads,
-numba's parallel loops (workqueue layer) measured slower on a busy 2-core machine (3.2 vs 3.8 frames/s).
+vectorised ``Scene.albedo_at`` / ``reflectivity_at`` and the fused camera kernel, which turns the
+first hits of all pixel rays into 8-bit RGB in one pass. Cast shadows of the static world come from
+an exact sun-space height map (``sun_map_raster``, built once per world and sun direction): a texel
+that one triangle covers above all others tells the exact height of the highest surface on every sun
+ray through it, so a hit point clearly above or below it is lit or shadowed; the pixels it leaves
+open (near silhouette edges, under dynamic objects) get an exact shadow ray. The loops run on the
+calling thread: next to Open3D's own ray-casting threads, numba's parallel loops (workqueue layer)
+measured slower on a busy 2-core machine (3.2 vs 3.8 frames/s).
 """
 
 from __future__ import annotations
@@ -18,6 +22,10 @@ LANE_EDGE_M = 3.5
 PAINT_ALBEDO = 0.85
 NOISE_TABLE_SIZE = 256       # value-noise lattice, repeats every 256 cells
 NOISE_SALTS = (11, 12, 21, 31, 41)   # one lattice per texture layer, index = position in this tuple
+MAX_SUN_SLOPE = 1e3          # height change per metre across the sun plane (the surface within 0.06 deg of the sun)
+SUN_MAP_TOLERANCE_M = 1e-4   # float32 height rounding; far below the decision margin
+SUN_MARGIN_M = 1e-3          # decisions from the sun map need this clearance, the rest get an exact shadow ray
+SUN_LIT, SUN_SHADOW, SUN_UNKNOWN = 0, 1, 2
 
 
 def noise_tables() -> np.ndarray:
@@ -137,60 +145,184 @@ def world_rays(rays_cam: np.ndarray, R: np.ndarray, origin: np.ndarray) -> np.nd
     return out
 
 
+@njit(cache=True, inline="always")
+def _chord(xa: float, ya: float, xb: float, yb: float, xc: float, yc: float, y: float) -> tuple[float, float]:
+    """x-interval of triangle (a, b, c) on the line at height ``y``; (inf, -inf) where it misses."""
+    lo, hi = np.inf, -np.inf
+    for x0, y0, x1, y1 in ((xa, ya, xb, yb), (xb, yb, xc, yc), (xc, yc, xa, ya)):
+        if min(y0, y1) <= y <= max(y0, y1):
+            if y0 == y1:
+                lo, hi = min(lo, x0, x1), max(hi, x0, x1)
+            else:
+                x = x0 + (y - y0) * (x1 - x0) / (y1 - y0)
+                lo, hi = min(lo, x), max(hi, x)
+    return lo, hi
+
+
 @njit(cache=True)
-def surface_pass(rays: np.ndarray, t: np.ndarray, tri: np.ndarray, normal: np.ndarray, albedo: np.ndarray,
-                 texture: np.ndarray, tables: np.ndarray, sun: np.ndarray, shadow_offset_m: float
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """First pass over the pixels: textured albedo (N,3) and Lambert cosine n.s (N,) of each hit (0 for
-    misses and for surfaces facing away from the sun), and, for the K hits facing the sun, their pixel
-    indices (K,) and shadow rays (K,6) towards the sun from the hit point nudged along the normal."""
+def _raster_pass(ab: np.ndarray, h: np.ndarray, triangles: np.ndarray, plane: np.ndarray, valid: np.ndarray,
+                 a0: float, b0: float, texel: float, top: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                 conflict: np.ndarray, cover: bool) -> None:
+    """One pass over the triangles' texels (rows along b, columns along a). ``cover``: the highest lower
+    bound of the triangles that contain the whole texel into ``lower`` and their index into ``top``.
+    Otherwise the highest upper bound of every other triangle over its part of the texel into ``upper``,
+    and ``conflict`` where such a triangle may rise above the cover (neither its top vertex is below
+    the cover's lowest corner nor its plane below the cover's plane at all four corners)."""
+    nb, na = top.shape
+    for k in range(len(triangles)):
+        if cover and not valid[k]:
+            continue
+        ia, ib, ic = triangles[k, 0], triangles[k, 1], triangles[k, 2]
+        xa, ya, xb, yb, xc, yc = ab[ia, 0], ab[ia, 1], ab[ib, 0], ab[ib, 1], ab[ic, 0], ab[ic, 1]
+        h_max = max(h[ia], h[ib], h[ic])
+        c0, c1, c2 = plane[k, 0], plane[k, 1], plane[k, 2]
+        r0 = max(int(np.floor((min(ya, yb, yc) - b0) / texel)), 0)
+        r1 = min(int(np.floor((max(ya, yb, yc) - b0) / texel)), nb - 1)
+        for r in range(r0, r1 + 1):
+            y0 = b0 + r * texel
+            y1 = y0 + texel
+            lo0, hi0 = _chord(xa, ya, xb, yb, xc, yc, y0)
+            lo1, hi1 = _chord(xa, ya, xb, yb, xc, yc, y1)
+            if cover:      # the texel's four corners inside the triangle: within both chords
+                if lo0 > hi0 or lo1 > hi1:
+                    continue
+                c_lo = int(np.ceil((max(lo0, lo1) - a0) / texel))
+                c_hi = int(np.floor((min(hi0, hi1) - a0) / texel)) - 1
+            else:          # the triangle's part in the row: both chords and the vertices between them
+                lo, hi = min(lo0, lo1), max(hi0, hi1)
+                for x, y in ((xa, ya), (xb, yb), (xc, yc)):
+                    if y0 <= y <= y1:
+                        lo, hi = min(lo, x), max(hi, x)
+                if lo > hi:
+                    continue
+                c_lo = int(np.floor((lo - a0) / texel))
+                c_hi = int(np.floor((hi - a0) / texel))
+            for c in range(max(c_lo, 0), min(c_hi, na - 1) + 1):
+                x0 = a0 + c * texel
+                if cover:  # a plane's minimum over the texel is at a corner
+                    low = c0 + c1 * x0 + c2 * y0 + min(c1 * texel, 0.0) + min(c2 * texel, 0.0)
+                    if low > lower[r, c]:
+                        lower[r, c] = low
+                        top[r, c] = k
+                    continue
+                t = top[r, c]
+                if t == k:
+                    continue
+                high = h_max
+                if valid[k]:
+                    high = min(high, c0 + c1 * x0 + c2 * y0 + max(c1 * texel, 0.0) + max(c2 * texel, 0.0))
+                upper[r, c] = max(upper[r, c], high)
+                if t >= 0 and not conflict[r, c] and high > lower[r, c] + SUN_MAP_TOLERANCE_M:
+                    d0, d1, d2 = plane[t, 0] - c0, plane[t, 1] - c1, plane[t, 2] - c2
+                    gap = d0 + d1 * x0 + d2 * y0 + min(d1 * texel, 0.0) + min(d2 * texel, 0.0)
+                    conflict[r, c] = not valid[k] or gap < -SUN_MAP_TOLERANCE_M
+
+
+@njit(cache=True)
+def sun_map_raster(ab: np.ndarray, h: np.ndarray, triangles: np.ndarray, a0: float, b0: float, texel: float,
+                   na: int, nb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact height map of the triangles (T,3) seen from the sun: vertices at sun-plane coordinates ``ab``
+    (V,2) and height ``h`` (V,) towards the sun, texels of ``texel`` metres from (a0, b0).
+
+    Returns ``top`` (nb,na) int32, ``bound`` (nb,na) float32 and ``plane`` (T,3) float64 (height
+    h = c0 + c1 a + c2 b of each triangle). Where ``top >= 0`` one triangle covers the whole texel above
+    every other, so the highest surface of any sun ray through the texel is on its plane; elsewhere
+    every surface in the texel is below ``bound`` (-inf: none).
+    """
+    n = len(triangles)
+    plane = np.zeros((n, 3))
+    valid = np.zeros(n, dtype=np.bool_)
+    for k in range(n):
+        ia, ib, ic = triangles[k, 0], triangles[k, 1], triangles[k, 2]
+        ua, va = ab[ib, 0] - ab[ia, 0], ab[ib, 1] - ab[ia, 1]
+        ub, vb = ab[ic, 0] - ab[ia, 0], ab[ic, 1] - ab[ia, 1]
+        det = ua * vb - ub * va
+        if det == 0.0:
+            continue
+        dha, dhb = h[ib] - h[ia], h[ic] - h[ia]
+        c1, c2 = (dha * vb - dhb * va) / det, (ua * dhb - ub * dha) / det
+        if max(abs(c1), abs(c2)) > MAX_SUN_SLOPE:     # (nearly) edge-on to the sun: no usable plane
+            continue
+        plane[k, 0], plane[k, 1], plane[k, 2] = h[ia] - c1 * ab[ia, 0] - c2 * ab[ia, 1], c1, c2
+        valid[k] = True
+    top = np.full((nb, na), -1, dtype=np.int32)
+    lower = np.full((nb, na), -np.inf, dtype=np.float32)
+    upper = np.full((nb, na), -np.inf, dtype=np.float32)
+    conflict = np.zeros((nb, na), dtype=np.bool_)
+    _raster_pass(ab, h, triangles, plane, valid, a0, b0, texel, top, lower, upper, conflict, True)
+    _raster_pass(ab, h, triangles, plane, valid, a0, b0, texel, top, lower, upper, conflict, False)
+    for r in range(nb):
+        for c in range(na):
+            k = top[r, c]
+            if k < 0:
+                continue
+            x0, y0 = a0 + c * texel, b0 + r * texel   # every surface of the texel is below the cover's top corner
+            high = (plane[k, 0] + plane[k, 1] * x0 + plane[k, 2] * y0
+                    + max(plane[k, 1] * texel, 0.0) + max(plane[k, 2] * texel, 0.0))
+            upper[r, c] = max(upper[r, c], high)
+            if conflict[r, c]:
+                top[r, c] = -1
+    return top, upper, plane
+
+
+@njit(cache=True, inline="always")
+def sun_lookup(a: float, b: float, h: float, a0: float, b0: float, inv_texel: float, top: np.ndarray,
+               bound: np.ndarray, plane: np.ndarray) -> int:
+    """Static visibility of the sun from sun-space point (a, b, h): SUN_LIT, SUN_SHADOW or SUN_UNKNOWN."""
+    fc, fr = np.floor((a - a0) * inv_texel), np.floor((b - b0) * inv_texel)
+    if not (0 <= fr < top.shape[0] and 0 <= fc < top.shape[1]):
+        return SUN_UNKNOWN
+    r, c = int(fr), int(fc)
+    k = top[r, c]
+    if k >= 0:
+        surface = plane[k, 0] + plane[k, 1] * a + plane[k, 2] * b
+        if surface > h + SUN_MARGIN_M:
+            return SUN_SHADOW
+        if surface < h - SUN_MARGIN_M:
+            return SUN_LIT
+        return SUN_UNKNOWN
+    return SUN_LIT if h > bound[r, c] + SUN_MARGIN_M else SUN_UNKNOWN
+
+
+@njit(cache=True, inline="always")
+def _shade_hit(out: np.ndarray, noise: np.ndarray, i: int, r: float, g: float, b: float, cos_lit: float,
+               nz: float, sun_rgb: np.ndarray, horizon: np.ndarray, ambient: float, gamma_lut: np.ndarray) -> None:
+    """Lambert: L = albedo * (E_sun * max(n.s, 0) * visible + ambient * (0.6 + 0.4 n_z) * E_sky), then sRGB
+    gamma (lookup table in radiance steps) and sensor noise -> out[i] uint8."""
+    top = len(gamma_lut) - 1
+    sky = ambient * (0.6 + 0.4 * nz)
+    for c, alb in enumerate((r, g, b)):
+        level = alb * (cos_lit * sun_rgb[c] + sky * horizon[c])
+        value = gamma_lut[min(int(level), top)] + noise[3 * i + c]
+        out[i, c] = np.uint8(min(max(value, 0.0), 255.0))
+
+
+@njit(cache=True)
+def camera_pass(rays: np.ndarray, t: np.ndarray, tri: np.ndarray, normal: np.ndarray, albedo: np.ndarray,
+                texture: np.ndarray, tables: np.ndarray, sun: np.ndarray, shadow_offset_m: float,
+                sun_basis: np.ndarray, a0: float, b0: float, inv_texel: float, top: np.ndarray, bound: np.ndarray,
+                plane: np.ndarray, dynamic_boxes: np.ndarray, sun_rgb: np.ndarray, horizon: np.ndarray,
+                zenith: np.ndarray, ambient: float, gamma_lut: np.ndarray, noise: np.ndarray, out: np.ndarray,
+                sunlit: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Shade every pixel (N rays, first hits) into ``out`` (N,3) uint8 in one pass, except the K sun-facing
+    hits whose sun visibility the static sun map leaves open (near shadow edges, or under a dynamic
+    object's sun-space box ``dynamic_boxes`` (B,5) [a_lo a_hi b_lo b_hi h_hi]): their pixel indices (K,),
+    shadow rays (K,6) from the hit nudged along the normal, albedo (K,3) and n.s (K,) are returned for
+    :func:`shade_pending`. ``sunlit`` (N,) uint8 is set to 1 where the sun is visible and n.s > 0.
+
+    Sky where nothing is hit: horizon-to-zenith gradient by elevation^0.6 plus a sun glow (d.s)^64.
+    """
     n = len(t)
-    alb = np.zeros((n, 3), dtype=np.float32)
-    cos_sun = np.zeros(n, dtype=np.float32)
-    facing = np.empty(n, dtype=np.int64)
+    pending = np.empty(n, dtype=np.int64)
     shadow = np.empty((n, 6), dtype=np.float32)
+    pending_albedo = np.empty((n, 3), dtype=np.float32)
+    pending_cos = np.empty(n, dtype=np.float32)
+    top_level = len(gamma_lut) - 1
     k = 0
     for i in range(n):
+        sunlit[i] = 0
         g = tri[i]
         if g < 0:
-            continue
-        px = rays[i, 0] + t[i] * rays[i, 3]
-        py = rays[i, 1] + t[i] * rays[i, 4]
-        pz = rays[i, 2] + t[i] * rays[i, 5]
-        f = texture_factor(texture[g], px, py, pz, tables)
-        for c in range(3):
-            alb[i, c] = PAINT_ALBEDO if f < 0 else albedo[g, c] * f
-        cs = normal[i, 0] * sun[0] + normal[i, 1] * sun[1] + normal[i, 2] * sun[2]
-        if cs > 0:
-            cos_sun[i] = cs
-            facing[k] = i
-            shadow[k, 0] = px + shadow_offset_m * normal[i, 0]
-            shadow[k, 1] = py + shadow_offset_m * normal[i, 1]
-            shadow[k, 2] = pz + shadow_offset_m * normal[i, 2]
-            shadow[k, 3], shadow[k, 4], shadow[k, 5] = sun[0], sun[1], sun[2]
-            k += 1
-    return alb, cos_sun, facing[:k], shadow[:k]
-
-
-@njit(cache=True)
-def shade_pass(rays: np.ndarray, tri: np.ndarray, normal: np.ndarray, alb: np.ndarray, cos_sun: np.ndarray,
-               sun: np.ndarray, sun_rgb: np.ndarray, horizon: np.ndarray, zenith: np.ndarray, ambient: float,
-               gamma_lut: np.ndarray, noise: np.ndarray, out: np.ndarray) -> None:
-    """Second pass: radiance in lookup-table steps, sRGB gamma, sensor noise -> ``out`` (N,3) uint8.
-
-    ``cos_sun`` holds n.s for lit pixels and 0 in shadow. Lambert:
-    L = albedo * (E_sun * max(n.s, 0) * visible + ambient * (0.6 + 0.4 n_z) * E_sky); sky where
-    nothing is hit: horizon-to-zenith gradient by elevation^0.6 plus a sun glow (d.s)^64.
-    """
-    top = len(gamma_lut) - 1
-    for i in range(len(tri)):
-        if tri[i] >= 0:
-            sky = ambient * (0.6 + 0.4 * normal[i, 2])
-            for c in range(3):
-                level = alb[i, c] * (cos_sun[i] * sun_rgb[c] + sky * horizon[c])
-                value = gamma_lut[min(int(level), top)] + noise[3 * i + c]
-                out[i, c] = np.uint8(min(max(value, 0.0), 255.0))
-        else:
             dx, dy, dz = rays[i, 3], rays[i, 4], rays[i, 5]
             up = min(max(dz, 0.0), 1.0) ** 0.6
             glow = min(max(dx * sun[0] + dy * sun[1] + dz * sun[2], 0.0), 1.0)
@@ -198,8 +330,59 @@ def shade_pass(rays: np.ndarray, tri: np.ndarray, normal: np.ndarray, alb: np.nd
                 glow *= glow
             for c in range(3):
                 level = (1 - up) * horizon[c] + up * zenith[c] + glow * sun_rgb[c]
-                value = gamma_lut[min(int(level), top)] + noise[3 * i + c]
+                value = gamma_lut[min(int(level), top_level)] + noise[3 * i + c]
                 out[i, c] = np.uint8(min(max(value, 0.0), 255.0))
+            continue
+        px = rays[i, 0] + t[i] * rays[i, 3]
+        py = rays[i, 1] + t[i] * rays[i, 4]
+        pz = rays[i, 2] + t[i] * rays[i, 5]
+        f = texture_factor(texture[g], px, py, pz, tables)
+        r = np.float32(PAINT_ALBEDO if f < 0 else albedo[g, 0] * f)
+        gr = np.float32(PAINT_ALBEDO if f < 0 else albedo[g, 1] * f)
+        b = np.float32(PAINT_ALBEDO if f < 0 else albedo[g, 2] * f)
+        cs = normal[i, 0] * sun[0] + normal[i, 1] * sun[1] + normal[i, 2] * sun[2]
+        if cs <= 0:
+            _shade_hit(out, noise, i, r, gr, b, np.float32(0.0), normal[i, 2], sun_rgb, horizon, ambient, gamma_lut)
+            continue
+        qx = px + shadow_offset_m * normal[i, 0]
+        qy = py + shadow_offset_m * normal[i, 1]
+        qz = pz + shadow_offset_m * normal[i, 2]
+        sa = sun_basis[0, 0] * qx + sun_basis[0, 1] * qy + sun_basis[0, 2] * qz
+        sb = sun_basis[1, 0] * qx + sun_basis[1, 1] * qy + sun_basis[1, 2] * qz
+        sh = sun_basis[2, 0] * qx + sun_basis[2, 1] * qy + sun_basis[2, 2] * qz
+        state = sun_lookup(sa, sb, sh, a0, b0, inv_texel, top, bound, plane)
+        if state == SUN_LIT:
+            for j in range(dynamic_boxes.shape[0]):
+                if (dynamic_boxes[j, 0] <= sa <= dynamic_boxes[j, 1]
+                        and dynamic_boxes[j, 2] <= sb <= dynamic_boxes[j, 3] and sh <= dynamic_boxes[j, 4]):
+                    state = SUN_UNKNOWN
+                    break
+        if state == SUN_UNKNOWN:
+            pending[k] = i
+            shadow[k, 0], shadow[k, 1], shadow[k, 2] = qx, qy, qz
+            shadow[k, 3], shadow[k, 4], shadow[k, 5] = sun[0], sun[1], sun[2]
+            pending_albedo[k, 0], pending_albedo[k, 1], pending_albedo[k, 2] = r, gr, b
+            pending_cos[k] = cs
+            k += 1
+            continue
+        lit = state == SUN_LIT
+        sunlit[i] = lit
+        _shade_hit(out, noise, i, r, gr, b, cs if lit else np.float32(0.0), normal[i, 2], sun_rgb, horizon,
+                   ambient, gamma_lut)
+    return pending[:k], shadow[:k], pending_albedo[:k], pending_cos[:k]
+
+
+@njit(cache=True)
+def shade_pending(pending: np.ndarray, pending_albedo: np.ndarray, pending_cos: np.ndarray, occluded: np.ndarray,
+                  normal: np.ndarray, sun_rgb: np.ndarray, horizon: np.ndarray, ambient: float,
+                  gamma_lut: np.ndarray, noise: np.ndarray, out: np.ndarray, sunlit: np.ndarray) -> None:
+    """Shade the pixels :func:`camera_pass` left open, with their exact shadow-ray answers ``occluded`` (K,)."""
+    for k in range(len(pending)):
+        i = pending[k]
+        lit = not occluded[k]
+        sunlit[i] = lit
+        _shade_hit(out, noise, i, pending_albedo[k, 0], pending_albedo[k, 1], pending_albedo[k, 2],
+                   pending_cos[k] if lit else np.float32(0.0), normal[i, 2], sun_rgb, horizon, ambient, gamma_lut)
 
 
 @njit(cache=True)

@@ -16,6 +16,8 @@ API:
   ``Scene.albedo_at(tri, points_world)`` (linear RGB) and
   ``Scene.reflectivity_at(tri, points_world)`` (LiDAR) apply the procedural textures (grass,
   asphalt with lane markings, paving, plaster).
+- ``World.sun_map(sun_dir) -> SunMap``: the static parts' exact height map seen from the sun, built
+  once per world and sun direction, from which the camera takes the cast shadows it can decide.
 - ``CONDITIONS`` / ``get_condition(name)``: ``train`` (summer noon), ``test1`` (autumn afternoon),
   ``test2`` (winter morning).
 
@@ -45,6 +47,7 @@ from fusionloc.tools.sim_kernels import (
     noise_tables,
     rays_into_boxes,
     reflectivities,
+    sun_map_raster,
     textured_albedo,
 )
 
@@ -56,6 +59,8 @@ SIDEWALK_OUT_M = 9.5
 SIDEWALK_HEIGHT_M = 0.12
 FACADE_Y_M = 12.0
 FLOOR_HEIGHT_M = 3.2
+BUILT_MARGIN_M = 25.0     # the avenue's paved ends reach 20 m beyond it
+SUN_MAPS_KEPT = 2
 
 PAINT_REFLECTIVITY = 1.5  # > 1: retro-reflective
 
@@ -309,6 +314,60 @@ class Scene:
 NOISE_TABLES = noise_tables()
 
 
+SUN_TEXEL_M = 0.03
+SUN_MAP_MAX_TEXELS = 12_000_000  # coarser texels for long worlds
+
+
+@dataclass(frozen=True)
+class SunMap:
+    """Exact sun-space height map of static triangles (see ``sim_kernels.sun_map_raster``): rows of
+    ``basis`` (3,3) are the sun plane axes a, b and the unit vector towards the sun; texel (r, c) spans
+    a in a0 + c * texel_m, b in b0 + r * texel_m. ``plane`` is indexed by flat triangle index."""
+
+    basis: NDArray[np.float64]
+    a0: float
+    b0: float
+    texel_m: float
+    top: NDArray[np.int32]
+    bound: F32
+    plane: NDArray[np.float64]
+
+    def boxes(self, lo: F32, hi: F32) -> NDArray[np.float64]:
+        """Sun-space extent (B,5) ``[a_lo a_hi b_lo b_hi h_hi]`` of axis-aligned map boxes (B,3)..(B,3)."""
+        corners = np.stack([np.where(np.array([i & 1, i & 2, i & 4], dtype=bool), hi, lo) for i in range(8)], 1)
+        sun_space = corners.astype(np.float64) @ self.basis.T                      # (B,8,3)
+        return np.column_stack([sun_space[..., 0].min(1), sun_space[..., 0].max(1), sun_space[..., 1].min(1),
+                                sun_space[..., 1].max(1), sun_space[..., 2].max(1)]).reshape(-1, 5)
+
+
+def sun_basis(sun_dir: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Orthonormal rows (3,3): two axes of the plane across the sun direction, the first along the avenue
+    (map x) as seen from the sun so that the map of the long built strip has few empty texels, then
+    the sun direction."""
+    s = np.asarray(sun_dir, dtype=np.float64) / np.linalg.norm(sun_dir)
+    axis = np.array([1.0, 0.0, 0.0]) if abs(s[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = axis - (axis @ s) * s
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(s, e1), s])
+
+
+def build_sun_map(parts: list[Part], sun_dir: NDArray[np.float64], region_lo: NDArray[np.float64],
+                  region_hi: NDArray[np.float64]) -> SunMap:
+    """The sun map of ``parts`` over the sun-space shadow of the map box ``region_lo``..``region_hi`` (3,)."""
+    basis = sun_basis(sun_dir)
+    corners = np.array([[(region_lo, region_hi)[(i >> a) & 1][a] for a in range(3)] for i in range(8)])
+    ab = corners @ basis[:2].T
+    lo, hi = ab.min(axis=0), ab.max(axis=0)
+    texel = max(SUN_TEXEL_M, float(np.sqrt(np.prod(hi - lo) / SUN_MAP_MAX_TEXELS)))
+    na, nb = (int(np.ceil(e)) for e in (hi - lo) / texel)
+    first = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
+    triangles = np.concatenate([p.triangles.astype(np.int64) + f for p, f in zip(parts, first, strict=True)])
+    vertices = np.concatenate([p.vertices for p in parts]).astype(np.float64) @ basis.T
+    top, bound, plane = sun_map_raster(np.ascontiguousarray(vertices[:, :2]), np.ascontiguousarray(vertices[:, 2]),
+                                       triangles, float(lo[0]), float(lo[1]), texel, na, nb)
+    return SunMap(basis, float(lo[0]), float(lo[1]), texel, top, bound, plane)
+
+
 # --- world ---------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Walker:
@@ -337,7 +396,7 @@ class World:
     board: TargetBoard | None = None
     T_map_board: NDArray[np.float64] | None = None
     _cache: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
-    _static: dict[str, Layer] = field(default_factory=dict, compare=False, repr=False)  # kept by with_board
+    _static: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)  # kept by with_board
 
     @property
     def triangle_count(self) -> int:
@@ -358,6 +417,20 @@ class World:
         if self.board is not None and self.T_map_board is not None:
             parts.append(board_part(self.board, self.T_map_board))
         return parts
+
+    def sun_map(self, sun_dir: NDArray[np.float64]) -> SunMap:
+        """The sun map of the static parts for unit ``sun_dir`` (3,) over the built area (the avenue, its
+        ends and the buildings); cached per world and direction."""
+        key = "sun " + np.asarray(sun_dir, dtype=np.float64).tobytes().hex()
+        if key not in self._static:
+            vertices = np.concatenate([p.vertices for p in self.parts])
+            lo = np.maximum(vertices.min(axis=0), [-BUILT_MARGIN_M, -self.width_m / 2, -np.inf])
+            hi = np.minimum(vertices.max(axis=0), [self.length_m + BUILT_MARGIN_M, self.width_m / 2, np.inf])
+            kept = [k for k in self._static if k.startswith("sun ")]
+            if len(kept) >= SUN_MAPS_KEPT:
+                del self._static[kept[0]]
+            self._static[key] = build_sun_map(list(self.parts), sun_dir, lo, hi)
+        return self._static[key]
 
     def scene_at(self, t_s: float = 0.0) -> Scene:
         """The scene at time ``t_s`` (seconds from the start of the recording); cached per time, the static

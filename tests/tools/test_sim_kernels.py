@@ -1,27 +1,32 @@
 """Compiled loops of the rig simulator against plain numpy references: box culling, value noise and
-textures, the static + dynamic scene against one merged scene, and the fused camera shading."""
+textures, the static + dynamic scene against one merged scene, the fused camera shading, and the sun
+map's shadows against exact shadow rays."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+from numba import njit
 
 from fusionloc.calib.target import DEFAULT_TARGET
 from fusionloc.tools import sim_camera
 from fusionloc.tools.sim_kernels import (
     NOISE_TABLE_SIZE,
     PAINT_ALBEDO,
+    SUN_SHADOW,
+    SUN_UNKNOWN,
     TEX_ASPHALT,
     TEX_GRASS,
     TEX_PAVING,
     lane_marking,
     rays_into_boxes,
+    sun_lookup,
     textured_albedo,
     value_noise,
 )
 from fusionloc.tools.sim_record import default_rig
 from fusionloc.tools.sim_trajectory import static_pose
-from fusionloc.tools.sim_world import NOISE_TABLES, Scene, build_world
+from fusionloc.tools.sim_world import NOISE_TABLES, MeshBuilder, Scene, build_sun_map, build_world
 
 
 @pytest.fixture(scope="module")
@@ -175,3 +180,59 @@ def test_fused_shading_matches_numpy_reference():
     want = _reference_render(world, T_map_cam, rig.camera, 9)
     diff = np.abs(got.astype(int) - want)
     assert diff.max() <= 1 and (diff > 0).mean() < 0.01
+
+
+@njit
+def _lookups(points_sun, sun_map):
+    out = np.empty(len(points_sun), dtype=np.int64)
+    for i in range(len(points_sun)):
+        out[i] = sun_lookup(points_sun[i, 0], points_sun[i, 1], points_sun[i, 2], sun_map[0], sun_map[1], sun_map[2],
+                            sun_map[3], sun_map[4], sun_map[5])
+    return out
+
+
+def test_sun_map_decisions_match_exact_shadow_rays():
+    """Random boxes and tilted plates: wherever the sun map decides, its answer equals Open3D's shadow ray."""
+    rng = np.random.default_rng(5)
+    mb = MeshBuilder()
+    mb.quad([(-10, -10, 0), (10, -10, 0), (10, 10, 0), (-10, 10, 0)], (0.5, 0.5, 0.5), 0.3)
+    for _ in range(40):
+        lo = rng.uniform([-8, -8, 0], [6, 6, 2])
+        mb.box(lo, lo + rng.uniform(0.05, 2.5, 3), (0.5, 0.5, 0.5), 0.3)
+    for _ in range(4):
+        mb.oriented_box(rng.uniform([-8, -8, 1], [8, 8, 3]), (2.0, 0.03, 1.5), rng.uniform(0, np.pi), (0.5,) * 3, 0.3)
+    part = mb.part("blocks")
+    sun = np.array([0.5, -0.3, 0.8]) / np.linalg.norm([0.5, -0.3, 0.8])
+    sun_map = build_sun_map([part], sun, np.array([-10.0, -10.0, -0.1]), np.array([10.0, 10.0, 5.0]))
+    points = np.concatenate([rng.uniform([-9, -9, 0.002], [9, 9, 0.002], (20000, 3)),
+                             rng.uniform([-9, -9, 0.0], [9, 9, 4.0], (20000, 3))])
+    state = _lookups(points @ sun_map.basis.T, (sun_map.a0, sun_map.b0, 1.0 / sun_map.texel_m, sun_map.top,
+                                               sun_map.bound, sun_map.plane))
+    rays = np.column_stack([points, np.broadcast_to(sun, points.shape)]).astype(np.float32)
+    exact = Scene([part]).occluded(rays)
+    decided = state != SUN_UNKNOWN
+    assert decided.mean() > 0.8 and exact[decided].mean() > 0.15
+    np.testing.assert_array_equal(exact[decided], state[decided] == SUN_SHADOW)
+
+
+@pytest.mark.parametrize("condition", ["train", "test1", "test2"])
+def test_sun_map_shadows_equal_exact_shadow_rays(crowded, condition):
+    """A rendered frame's sun visibility (sun map + pending shadow rays, pedestrians and board included)
+    against an exact shadow ray for every sun-facing pixel."""
+    world = build_world(2, condition, pedestrians=40, length_m=60.0).with_board(crowded.board, crowded.T_map_board)
+    rig = default_rig((320, 180))
+    for x in (5.0, 20.0):
+        t_s = 3.0
+        T_map_cam = static_pose(x, -1.75) @ rig.T_base_cam
+        _, sunlit = sim_camera.render_frame(world, T_map_cam, rig.camera, 0, t_s=t_s)
+        scene = world.scene_at(t_s)
+        rays = sim_camera._world_rays(T_map_cam, rig.camera)
+        hits = scene.cast(rays)
+        sun = world.condition.sun_dir_map()
+        facing = (hits.tri >= 0) & (hits.normal @ sun > 0)
+        points = rays[:, :3] + np.where(facing, hits.t, 0.0)[:, None] * rays[:, 3:]
+        shadow = np.column_stack([points + sim_camera.SHADOW_OFFSET_M * hits.normal,
+                                  np.broadcast_to(sun, points.shape)]).astype(np.float32)
+        exact = facing & ~scene.occluded(shadow)
+        assert facing.sum() > 5000 and 0.05 < (facing & ~exact).sum() / facing.sum()
+        assert np.mean(sunlit.ravel() == exact) >= 0.999

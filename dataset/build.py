@@ -425,14 +425,16 @@ class _BagStream:
     # poses and dispatch -------------------------------------------------------------------------
     def _release(self, final: bool) -> None:
         latest = self.track.latest_ns if isinstance(self.track, GrowingTrack) else None
+        emitted = False
         while self.waiting:
             head = self.waiting[0]
             complete = not isinstance(self.track, GrowingTrack) or final
             if not complete and len(self.waiting) <= GATE_LIMIT and (latest is None or latest < head.need_ns):
-                return
+                break
             self.waiting.popleft()
             self._emit(head)
-        if isinstance(self.track, GrowingTrack) and self.written.stamps_ns:
+            emitted = True
+        if emitted and isinstance(self.track, GrowingTrack) and self.written.stamps_ns:  # not at every pose
             self.track.prune_before(self.written.stamps_ns[-1] - POSE_KEEP_NS)
 
     def _skip(self, reason: str) -> None:

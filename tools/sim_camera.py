@@ -13,34 +13,58 @@ the same surfaces the LiDAR measures. ``render_frame`` also returns where the su
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from fusionloc.calib.camera import CameraModel
-from fusionloc.calib.transforms import check_shape, validate_transform
+from fusionloc.calib.transforms import check_shape, invert, transform_points, validate_transform
 from fusionloc.rng import RngLike, as_generator
-from fusionloc.tools.sim_kernels import camera_pass, shade_pending, world_rays
-from fusionloc.tools.sim_world import NOISE_TABLES, Condition, Hits, Scene, World
+from fusionloc.tools.sim_kernels import camera_pass, pixels_in_rects, shade_pending, world_rays
+from fusionloc.tools.sim_world import NOISE_TABLES, Condition, Hits, Scene, World, box_corners
 
 SHADOW_OFFSET_M = 2e-3
 NOISE_DN = 1.5              # sensor noise, standard deviation in 8-bit counts
-_RAY_CACHE: dict[bytes, NDArray[np.float32]] = {}
-_RAY_CACHE_SIZE = 4
+_VIEW_CACHE: dict[bytes, _CameraView] = {}
+_VIEW_CACHE_SIZE = 4
+
+
+@dataclass(frozen=True)
+class _CameraView:
+    """Unit rays (H*W,3) of a camera, and where every ray points forward their normalised image
+    coordinates (H,W,2) with each row's y range (H,) and (H,)."""
+
+    rays: NDArray[np.float32]
+    image_xy: NDArray[np.float32] | None
+    row_lo: NDArray[np.float32] | None
+    row_hi: NDArray[np.float32] | None
+
+
+def _camera_view(camera: CameraModel) -> _CameraView:
+    key = repr((camera.model, camera.width, camera.height)).encode() + camera.K.tobytes() + camera.distortion.tobytes()
+    view = _VIEW_CACHE.get(key)
+    if view is None:
+        u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64), np.arange(camera.height, dtype=np.float64))
+        rays = camera.unproject(np.column_stack([u.ravel(), v.ravel()])).astype(np.float32)
+        view = _CameraView(rays, None, None, None)
+        if rays[:, 2].min() > FORWARD_MIN:
+            xy = (rays[:, :2] / rays[:, 2:]).reshape(camera.height, camera.width, 2)
+            view = _CameraView(rays, xy, xy[..., 1].min(axis=1), xy[..., 1].max(axis=1))
+        if len(_VIEW_CACHE) >= _VIEW_CACHE_SIZE:
+            _VIEW_CACHE.pop(next(iter(_VIEW_CACHE)))
+        _VIEW_CACHE[key] = view
+    return view
+
+
+FORWARD_MIN = 1e-6          # camera-frame z of a ray or box corner counted as in front of the camera
+RECT_SLACK = 1e-5           # widening of the boxes' image rectangles, for float32 rounding
 
 
 def camera_rays(camera: CameraModel) -> NDArray[np.float32]:
     """Unit rays (H*W,3) float32 through every pixel centre, row-major; cached per camera."""
-    key = repr((camera.model, camera.width, camera.height)).encode() + camera.K.tobytes() + camera.distortion.tobytes()
-    rays = _RAY_CACHE.get(key)
-    if rays is None:
-        u, v = np.meshgrid(np.arange(camera.width, dtype=np.float64), np.arange(camera.height, dtype=np.float64))
-        rays = camera.unproject(np.column_stack([u.ravel(), v.ravel()])).astype(np.float32)
-        if len(_RAY_CACHE) >= _RAY_CACHE_SIZE:
-            _RAY_CACHE.pop(next(iter(_RAY_CACHE)))
-        _RAY_CACHE[key] = rays
-    return rays
+    return _camera_view(camera).rays
 
 
 def _world_rays(T_map_cam: NDArray[np.float64], camera: CameraModel) -> NDArray[np.float32]:
@@ -49,10 +73,31 @@ def _world_rays(T_map_cam: NDArray[np.float64], camera: CameraModel) -> NDArray[
     return world_rays(camera_rays(camera), T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32))
 
 
+def _dynamic_candidates(scene: Scene, T_map_cam: NDArray[np.float64], camera: CameraModel
+                        ) -> NDArray[np.int64] | None:
+    """Pixels whose ray may enter a dynamic object's box: inside the bounding rectangle, in normalised
+    image coordinates, of each box in front of the camera (none for boxes behind it). None (every
+    pixel) when a box crosses the camera plane or the camera sees backwards."""
+    view = _camera_view(camera)
+    if scene.dynamic is None or view.image_xy is None:
+        return None
+    corners_cam = transform_points(invert(T_map_cam), box_corners(scene.dynamic.lo, scene.dynamic.hi).reshape(-1, 3))
+    corners_cam = corners_cam.reshape(-1, 8, 3)
+    z = corners_cam[..., 2]
+    if np.any((z.min(axis=1) <= FORWARD_MIN) & (z.max(axis=1) > 0.0)):
+        return None
+    ahead = corners_cam[z.min(axis=1) > FORWARD_MIN]
+    xy = ahead[..., :2] / ahead[..., 2:]
+    rects = np.column_stack([xy[..., 0].min(1) - RECT_SLACK, xy[..., 0].max(1) + RECT_SLACK,
+                             xy[..., 1].min(1) - RECT_SLACK, xy[..., 1].max(1) + RECT_SLACK]).reshape(-1, 4)
+    return pixels_in_rects(view.image_xy, view.row_lo, view.row_hi, rects)
+
+
 def depth_image(world: World, T_map_cam: NDArray[np.float64], camera: CameraModel,
                 t_s: float = 0.0) -> NDArray[np.float32]:
     """Ray-cast Euclidean range (H,W) float32 in metres from the camera centre; inf where nothing is hit."""
-    hits = world.scene_at(t_s).cast(_world_rays(T_map_cam, camera))
+    scene = world.scene_at(t_s)
+    hits = scene.cast(_world_rays(T_map_cam, camera), _dynamic_candidates(scene, T_map_cam, camera))
     return hits.t.reshape(camera.height, camera.width)
 
 
@@ -111,7 +156,7 @@ def render_frame(world: World, T_map_cam: NDArray[np.float64], camera: CameraMod
     gen = as_generator(rng)
     scene = world.scene_at(t_s)
     rays = _world_rays(T_map_cam, camera)
-    hits = scene.cast(rays)
+    hits = scene.cast(rays, _dynamic_candidates(scene, T_map_cam, camera))
     image = np.empty((camera.height, camera.width, 3), dtype=np.uint8)
     out = image.reshape(-1, 3)
     noise = _sensor_noise(image.size, gen)

@@ -436,3 +436,27 @@ def rays_into_boxes(rays: np.ndarray, t_max: np.ndarray, lo: np.ndarray, hi: np.
             t1 = _lesser(_lesser(_greater(x0, x1), _greater(y0, y1)), _lesser(_greater(z0, z1), t_max[i]))
             out[i] |= t0 <= t1
     return out.view(np.bool_)
+
+
+@njit(cache=True)
+def pixels_in_rects(image_xy: np.ndarray, row_lo: np.ndarray, row_hi: np.ndarray, rects: np.ndarray) -> np.ndarray:
+    """Flat indices, increasing, of the pixels whose normalised image coordinates ``image_xy`` (H,W,2) lie
+    in any rectangle (B,4) ``[x_lo x_hi y_lo y_hi]``; rows whose y range ``row_lo``..``row_hi`` (H,)
+    misses every rectangle are skipped."""
+    h, w = image_xy.shape[0], image_xy.shape[1]
+    out = np.empty(h * w, dtype=np.int64)
+    k = 0
+    for r in range(h):
+        near = False
+        for b in range(rects.shape[0]):
+            near |= row_hi[r] >= rects[b, 2] and row_lo[r] <= rects[b, 3]
+        if not near:
+            continue
+        for c in range(w):
+            x, y = image_xy[r, c, 0], image_xy[r, c, 1]
+            for b in range(rects.shape[0]):
+                if rects[b, 0] <= x <= rects[b, 1] and rects[b, 2] <= y <= rects[b, 3]:
+                    out[k] = r * w + c
+                    k += 1
+                    break
+    return out[:k]

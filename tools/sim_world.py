@@ -273,12 +273,18 @@ class Scene:
         self.part_names = [p.name for p in parts]
         self.triangle_count = len(self.texture)
 
-    def cast(self, rays: F32) -> Hits:
-        """First hits of rays (N,6) float32 ``[ox oy oz dx dy dz]``."""
+    def cast(self, rays: F32, dynamic_candidates: NDArray[np.int64] | None = None) -> Hits:
+        """First hits of rays (N,6) float32 ``[ox oy oz dx dy dz]``. ``dynamic_candidates``: indices of a
+        superset of the rays that enter a dynamic object's box (all rays when None)."""
         rays = np.ascontiguousarray(rays, dtype=np.float32)
         hits = self.static.cast(rays)
         if self.dynamic is not None:
-            near = np.flatnonzero(rays_into_boxes(rays, hits.t, self.dynamic.lo, self.dynamic.hi))
+            if dynamic_candidates is None:
+                near = np.flatnonzero(rays_into_boxes(rays, hits.t, self.dynamic.lo, self.dynamic.hi))
+            else:
+                subset = np.ascontiguousarray(rays[dynamic_candidates])
+                near = dynamic_candidates[rays_into_boxes(subset, hits.t[dynamic_candidates], self.dynamic.lo,
+                                                          self.dynamic.hi)]
             if len(near):
                 dyn = self.dynamic.cast(np.ascontiguousarray(rays[near]))
                 closer = dyn.t < hits.t[near]
@@ -334,10 +340,15 @@ class SunMap:
 
     def boxes(self, lo: F32, hi: F32) -> NDArray[np.float64]:
         """Sun-space extent (B,5) ``[a_lo a_hi b_lo b_hi h_hi]`` of axis-aligned map boxes (B,3)..(B,3)."""
-        corners = np.stack([np.where(np.array([i & 1, i & 2, i & 4], dtype=bool), hi, lo) for i in range(8)], 1)
-        sun_space = corners.astype(np.float64) @ self.basis.T                      # (B,8,3)
+        sun_space = box_corners(lo, hi) @ self.basis.T                             # (B,8,3)
         return np.column_stack([sun_space[..., 0].min(1), sun_space[..., 0].max(1), sun_space[..., 1].min(1),
                                 sun_space[..., 1].max(1), sun_space[..., 2].max(1)]).reshape(-1, 5)
+
+
+def box_corners(lo: NDArray[Any], hi: NDArray[Any]) -> NDArray[np.float64]:
+    """The 8 corners (B,8,3) of axis-aligned boxes between ``lo`` (B,3) and ``hi`` (B,3)."""
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    return np.stack([np.where(np.array([i & 1, i & 2, i & 4], dtype=bool), hi, lo) for i in range(8)], axis=1)
 
 
 def sun_basis(sun_dir: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -355,8 +366,7 @@ def build_sun_map(parts: list[Part], sun_dir: NDArray[np.float64], region_lo: ND
                   region_hi: NDArray[np.float64]) -> SunMap:
     """The sun map of ``parts`` over the sun-space shadow of the map box ``region_lo``..``region_hi`` (3,)."""
     basis = sun_basis(sun_dir)
-    corners = np.array([[(region_lo, region_hi)[(i >> a) & 1][a] for a in range(3)] for i in range(8)])
-    ab = corners @ basis[:2].T
+    ab = box_corners(region_lo[None], region_hi[None])[0] @ basis[:2].T
     lo, hi = ab.min(axis=0), ab.max(axis=0)
     texel = max(SUN_TEXEL_M, float(np.sqrt(np.prod(hi - lo) / SUN_MAP_MAX_TEXELS)))
     na, nb = (int(np.ceil(e)) for e in (hi - lo) / texel)

@@ -126,6 +126,11 @@ def test_static_and_dynamic_layers_match_one_merged_scene(crowded):
         T_map_cam = static_pose(x, -1.75) @ rig.T_base_cam
         rays = sim_camera._world_rays(T_map_cam, rig.camera)
         a, b = split.cast(rays), merged.cast(rays)
+        candidates = sim_camera._dynamic_candidates(split, T_map_cam, rig.camera)
+        assert candidates is not None and 0 < len(candidates) < len(rays)
+        c = split.cast(rays, candidates)
+        np.testing.assert_array_equal(a.t, c.t)
+        np.testing.assert_array_equal(a.tri, c.tri)
         np.testing.assert_array_equal(a.t, b.t)
         same = a.tri == b.tri
         assert same.mean() > 0.995

@@ -302,3 +302,75 @@ def test_read_ahead_yields_the_same_stream_and_its_errors(tmp_path):
     early = _read_ahead(iter(range(100)), 2)
     assert next(early) == 0
     early.close()  # the reading thread stops when the consumer does
+
+
+def _mixed_ros1(path, compression=None):
+    """Images, clouds and odometry in small chunks, the cloud connection first written mid-bag."""
+    from rosbags.rosbag1 import Writer
+
+    from fusionloc.dataset.bagwrite import ros_typestore
+
+    store, rng = ros_typestore("ros1"), np.random.default_rng(3)
+    with BagWriter(path.with_name("plain_" + path.name), "ros1") as plain:  # messages serialised by BagWriter
+        for k in range(12):
+            plain.add_image("/img", 1000 + 10 * k, "cam", rng.integers(0, 255, (6, 9, 3), dtype=np.uint8))
+            if k >= 4:
+                plain.add_pointcloud2("/cloud", 1001 + 10 * k, "lidar", _cloud(50, rng))
+            if k % 3 == 0:
+                plain.add_odometry("/odom", 1002 + 10 * k, "map", "base", np.eye(4))
+    writer = Writer(path)
+    if compression is not None:
+        writer.set_compression(compression)
+    writer.chunk_threshold = 3000  # several chunks
+    with Bag(path.with_name("plain_" + path.name)) as src, writer:
+        conns = {}
+        for conn, t_ns, raw in src.messages(list(src.topics)):
+            if conn.topic not in conns:
+                conns[conn.topic] = writer.add_connection(conn.topic, conn.msgtype, typestore=store)
+            writer.write(conns[conn.topic], t_ns, raw)
+
+
+def test_ros1_messages_read_in_place_match_rosbags(tmp_path):
+    import pickle
+
+    from fusionloc.dataset.bagread import MessageRef, message_bytes
+
+    path = tmp_path / "mixed.bag"
+    _mixed_ros1(path)
+    with Bag(path) as bag:
+        topics = sorted(bag.topics)
+        want = [(c.topic, t, bytes(r)) for c, t, r in bag._reader.messages(connections=bag._reader.connections)]
+        items = list(bag.messages(topics, refs=["/img", "/cloud"]))
+        assert [(c.topic, t, message_bytes(r)) for c, t, r in items] == want
+        refs = [(c, r) for c, _, r in items if c.topic in ("/img", "/cloud")]
+        assert refs and all(isinstance(r, MessageRef) for _, r in refs)
+        assert all(isinstance(r, bytes) for c, _, r in items if c.topic == "/odom")
+        for conn, ref in refs:
+            msg = bag.deserialize(ref.read(), conn.msgtype)
+            assert bag.stamp_ns(ref, conn.topic) == msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        copy = pickle.loads(pickle.dumps(refs[0][1]))  # a worker process reads it itself
+        assert copy.read() == refs[0][1].read()
+        assert [message_bytes(r) for _, _, r in bag.messages(["/cloud"], prefetch=2, refs=["/cloud"])] == \
+               [r for t, _, r in want if t == "/cloud"]
+
+
+def test_compressed_ros1_chunks_come_as_bytes(tmp_path):
+    from rosbags.rosbag1 import Writer
+
+    path = tmp_path / "lz4.bag"
+    _mixed_ros1(path, Writer.CompressionFormat.LZ4)
+    with Bag(path) as bag:
+        items = list(bag.messages(["/img", "/cloud"], refs=["/img", "/cloud"]))
+        assert len(items) == 20 and all(isinstance(r, bytes) for _, _, r in items)
+
+
+def test_in_place_read_of_a_truncated_message(tmp_path):
+    from fusionloc.dataset.bagread import MessageRef
+
+    path = tmp_path / "mixed.bag"
+    _mixed_ros1(path)
+    with Bag(path) as bag:
+        ref = next(r for _, _, r in bag.messages(["/img"], refs=["/img"]))
+    moved = MessageRef(ref.path, path.stat().st_size - 10, ref.size, ref.head)
+    with pytest.raises(BagError, match=r"mixed.bag: message at byte \d+ is truncated"):
+        moved.read()

@@ -289,6 +289,42 @@ def test_empty_nan_and_unsupported_scans(tmp_path, capsys):
     assert "--deskew needs a per-point time field" in capsys.readouterr().err
 
 
+def test_image_of_another_size_mid_bag_is_a_one_line_error(tmp_path, capsys):
+    camera = pinhole(32, 24, 25, 25, 15.5, 11.5)
+    dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+    with BagWriter(tmp_path / "b.bag", "ros1") as bag:
+        bag.add_camera_info("/info", 0, "cam", camera)
+        for k in range(5):
+            s = 1_000_000_000 + k * 100_000_000
+            bag.add_odometry("/odom", s - 1_000_000, "world", "velodyne", np.eye(4))
+            pts = np.zeros(50, dtype)
+            pts["x"] = 5.0
+            bag.add_pointcloud2("/points", s, "velodyne", pts)
+            bag.add_image("/img", s + 2_000_000, "cam", np.zeros((24, 40 if k == 3 else 32, 3), np.uint8))
+        bag.add_odometry("/odom", 1_600_000_000, "world", "velodyne", np.eye(4))
+    from fusionloc.calib.formats import Calibration, write_calibration
+
+    T = np.array([[0.0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
+    write_calibration(tmp_path / "c.yaml", Calibration(T, camera))
+    assert build_dataset.main([str(tmp_path / "b.bag"), "-o", str(tmp_path / "ds"), "--split", "s", "--calib",
+                               str(tmp_path / "c.yaml"), "--pose-topic", "/odom", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "b.bag: /img: image at 1302000000 ns is 40x24, intrinsics are 32x24" in err, err
+    assert len(err.strip().splitlines()) == 1 and not (tmp_path / "ds" / "s").exists()
+
+
+def test_worker_processes_write_what_threads_write(drive, tmp_path):
+    root, _ = drive
+    assert _build(root / "drive.bag", tmp_path / "a", "train", root / "calib.yaml") == 0
+    assert _build(root / "drive.bag", tmp_path / "b", "train", root / "calib.yaml", "--workers", "1") == 0
+    assert (tmp_path / "a" / "dataset_train.txt").read_text() == (tmp_path / "b" / "dataset_train.txt").read_text()
+    for sub in ("rgb", "range"):
+        for path in sorted((tmp_path / "a" / "train" / sub).glob("*.png")):
+            np.testing.assert_array_equal(cv2.imread(str(path), cv2.IMREAD_UNCHANGED),
+                                          cv2.imread(str(tmp_path / "b" / "train" / sub / path.name),
+                                                     cv2.IMREAD_UNCHANGED))
+
+
 def test_several_bags_make_one_split(drive, tmp_path):
     root, truth = drive
     second = tmp_path / "second.bag"

@@ -11,7 +11,7 @@ from fusionloc.tools.cli import add_verbose, non_negative_int, positive_float, r
 
 
 def default_workers() -> int:
-    """Render processes by default: CPUs - 2, at most 4 (0 on 2 cores: inline was measured faster)."""
+    """Render processes by default: CPUs - 2, at most 4 (0 on 2 cores: render threads in this process)."""
     return max(0, min(4, len(os.sched_getaffinity(0)) - 2))
 
 
@@ -61,8 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--overwrite", action="store_true", help="rebuild an existing split")
     out.add_argument("--resume", action="store_true", help="continue an interrupted build of this split")
     out.add_argument("--workers", type=non_negative_int, default=default_workers(),
-                     help="render processes beside the one reading the bags; 0 renders inline "
-                          "(default: CPUs - 2, at most 4: on 2 cores inlining was measured faster)")
+                     help="render processes beside the one reading the bags; 0 renders in threads of that "
+                          "process, one per CPU (default: CPUs - 2, at most 4; 0 on 2 cores)")
     out.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_verbose(parser)
     return parser

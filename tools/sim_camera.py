@@ -33,8 +33,8 @@ _VIEW_CACHE_SIZE = 4
 
 @dataclass(frozen=True)
 class _CameraView:
-    """Unit rays (H*W,3) of a camera, and where every ray points forward their normalised image
-    coordinates (H,W,2) with each row's y range (H,) and (H,)."""
+    """Unit rays (H*W,3) of a camera and, where every ray points forward, their normalised image
+    coordinates (H,W,2) (x/z, y/z) with the lowest and highest y of each row (H,)."""
 
     rays: NDArray[np.float32]
     image_xy: NDArray[np.float32] | None

@@ -320,8 +320,8 @@ class Scene:
 NOISE_TABLES = noise_tables()
 
 
-SUN_TEXEL_M = 0.03
-SUN_MAP_MAX_TEXELS = 12_000_000  # coarser texels for long worlds
+SUN_TEXEL_M = 0.05
+SUN_MAP_MAX_TEXELS = 6_000_000   # coarser texels for long worlds
 
 
 @dataclass(frozen=True)

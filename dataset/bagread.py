@@ -247,7 +247,7 @@ class Bag:
         if len(buf) < 8 + hlen:
             raise BagError(f"{self.path}: record at byte {pos} is truncated")
         (dlen,) = struct.unpack_from("<I", buf, 4 + hlen)
-        return _record_fields(buf[4:4 + hlen]), pos + 8 + hlen, dlen, buf[8 + hlen:8 + hlen + HEAD_BYTES]
+        return _record_fields(buf[4:4 + hlen]), pos + 8 + hlen, dlen, buf[8 + hlen:8 + hlen + min(dlen, HEAD_BYTES)]
 
     def _in_place(self) -> bool:
         """Whether messages can be read in place: a ROS1 bag whose chunks are all uncompressed."""

@@ -13,6 +13,8 @@ the same surfaces the LiDAR measures. ``render_frame`` also returns where the su
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -147,24 +149,59 @@ def _shade_first_pass(world: World, scene: Scene, rays: NDArray[np.float32], hit
                        _GAMMA_LUT, noise, out, sunlit)
 
 
+def _span_candidates(candidates: NDArray[np.int64] | None, span: slice) -> NDArray[np.int64] | None:
+    """The increasing pixel indices ``candidates`` that fall in ``span``, relative to its start."""
+    if candidates is None:
+        return None
+    lo, hi = np.searchsorted(candidates, [span.start, span.stop])
+    return candidates[lo:hi] - span.start
+
+
+def _worker() -> ThreadPoolExecutor:
+    """The shading thread of this process (a forked child gets its own)."""
+    pid = os.getpid()
+    if pid not in _WORKERS:
+        _WORKERS.clear()
+        _WORKERS[pid] = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-camera")
+    return _WORKERS[pid]
+
+
+CAMERA_SPANS = 4            # pixel spans of a frame: shading one overlaps the ray casts of the next
+_WORKERS: dict[int, ThreadPoolExecutor] = {}
+
+
 def render_frame(world: World, T_map_cam: NDArray[np.float64], camera: CameraModel, rng: RngLike = None,
                  *, t_s: float = 0.0, condition: Condition | None = None
                  ) -> tuple[NDArray[np.uint8], NDArray[np.bool_]]:
     """The image (H,W,3) uint8 RGB seen by ``camera`` at pose ``T_map_cam`` at time ``t_s``, and the
-    pixels (H,W) bool whose surface faces the sun and sees it."""
+    pixels (H,W) bool whose surface faces the sun and sees it.
+
+    The frame is cast in CAMERA_SPANS spans of pixels; a worker thread shades each span (compiled,
+    without the GIL) while Open3D casts the next one and tests the open shadow rays of the previous.
+    """
     cond = world.condition if condition is None else condition
     gen = as_generator(rng)
     scene = world.scene_at(t_s)
+    world.sun_map(cond.sun_dir_map())          # built here, not on the worker
     rays = _world_rays(T_map_cam, camera)
-    hits = scene.cast(rays, _dynamic_candidates(scene, T_map_cam, camera))
+    candidates = _dynamic_candidates(scene, T_map_cam, camera)
     image = np.empty((camera.height, camera.width, 3), dtype=np.uint8)
     out = image.reshape(-1, 3)
     noise = _sensor_noise(image.size, gen)
     sunlit = np.empty(len(rays), dtype=np.uint8)
-    pending, shadow, albedo, cos_sun = _shade_first_pass(world, scene, rays, hits, cond, noise, out, sunlit)
     _, sun_rgb, horizon, _ = _light(cond)
-    shade_pending(pending, albedo, cos_sun, scene.occluded(shadow), hits.normal, sun_rgb, horizon,
-                  np.float32(cond.ambient), _GAMMA_LUT, noise, out, sunlit)
+    n = len(rays)
+    spans = [slice(n * j // CAMERA_SPANS, n * (j + 1) // CAMERA_SPANS) for j in range(CAMERA_SPANS)]
+    jobs = []
+    for span in spans:
+        hits = scene.cast(rays[span], _span_candidates(candidates, span))
+        jobs.append((hits, _worker().submit(_shade_first_pass, world, scene, rays[span], hits, cond,
+                                            noise[3 * span.start:3 * span.stop], out[span], sunlit[span])))
+    for span, (hits, job) in zip(spans, jobs, strict=True):
+        pending, shadow, albedo, cos_sun = job.result()
+        shade_pending(pending, albedo, cos_sun, scene.occluded(shadow), hits.normal, sun_rgb, horizon,
+                      np.float32(cond.ambient), _GAMMA_LUT, noise[3 * span.start:3 * span.stop], out[span],
+                      sunlit[span])
     return image, sunlit.view(np.bool_).reshape(camera.height, camera.width)
 
 

@@ -8,7 +8,8 @@ that one triangle covers above all others tells the exact height of the highest 
 ray through it, so a hit point clearly above or below it is lit or shadowed; the pixels it leaves
 open (near silhouette edges, under dynamic objects) get an exact shadow ray. The loops run on the
 calling thread: next to Open3D's own ray-casting threads, numba's parallel loops (workqueue layer)
-measured slower on a busy 2-core machine (3.2 vs 3.8 frames/s).
+measured slower on a busy 2-core machine (3.2 vs 3.8 frames/s). The camera kernels release the GIL
+so that the camera shades one span of pixels while Open3D casts the next.
 """
 
 from __future__ import annotations
@@ -297,7 +298,7 @@ def _shade_hit(out: np.ndarray, noise: np.ndarray, i: int, r: float, g: float, b
         out[i, c] = np.uint8(min(max(value, 0.0), 255.0))
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def camera_pass(rays: np.ndarray, t: np.ndarray, tri: np.ndarray, normal: np.ndarray, albedo: np.ndarray,
                 texture: np.ndarray, tables: np.ndarray, sun: np.ndarray, shadow_offset_m: float,
                 sun_basis: np.ndarray, a0: float, b0: float, inv_texel: float, top: np.ndarray, bound: np.ndarray,
@@ -372,7 +373,7 @@ def camera_pass(rays: np.ndarray, t: np.ndarray, tri: np.ndarray, normal: np.nda
     return pending[:k], shadow[:k], pending_albedo[:k], pending_cos[:k]
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def shade_pending(pending: np.ndarray, pending_albedo: np.ndarray, pending_cos: np.ndarray, occluded: np.ndarray,
                   normal: np.ndarray, sun_rgb: np.ndarray, horizon: np.ndarray, ambient: float,
                   gamma_lut: np.ndarray, noise: np.ndarray, out: np.ndarray, sunlit: np.ndarray) -> None:

@@ -69,10 +69,11 @@ def camera_rays(camera: CameraModel) -> NDArray[np.float32]:
     return _camera_view(camera).rays
 
 
-def _world_rays(T_map_cam: NDArray[np.float64], camera: CameraModel) -> NDArray[np.float32]:
-    """Rays (N,6) ``[origin, direction]`` in the map frame through every pixel centre."""
+def _world_rays(T_map_cam: NDArray[np.float64], camera: CameraModel, span: slice = slice(None)
+                ) -> NDArray[np.float32]:
+    """Rays (N,6) ``[origin, direction]`` in the map frame through every pixel centre (of ``span``)."""
     T = validate_transform(check_shape(T_map_cam, (4, 4), "T_map_cam"), "T_map_cam")
-    return world_rays(camera_rays(camera), T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32))
+    return world_rays(camera_rays(camera)[span], T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32))
 
 
 def _dynamic_candidates(scene: Scene, T_map_cam: NDArray[np.float64], camera: CameraModel
@@ -183,19 +184,19 @@ def render_frame(world: World, T_map_cam: NDArray[np.float64], camera: CameraMod
     gen = as_generator(rng)
     scene = world.scene_at(t_s)
     world.sun_map(cond.sun_dir_map())          # built here, not on the worker
-    rays = _world_rays(T_map_cam, camera)
     candidates = _dynamic_candidates(scene, T_map_cam, camera)
     image = np.empty((camera.height, camera.width, 3), dtype=np.uint8)
     out = image.reshape(-1, 3)
     noise = _sensor_noise(image.size, gen)
-    sunlit = np.empty(len(rays), dtype=np.uint8)
+    n = len(out)
+    sunlit = np.empty(n, dtype=np.uint8)
     _, sun_rgb, horizon, _ = _light(cond)
-    n = len(rays)
     spans = [slice(n * j // CAMERA_SPANS, n * (j + 1) // CAMERA_SPANS) for j in range(CAMERA_SPANS)]
     jobs = []
     for span in spans:
-        hits = scene.cast(rays[span], _span_candidates(candidates, span))
-        jobs.append((hits, _worker().submit(_shade_first_pass, world, scene, rays[span], hits, cond,
+        rays = _world_rays(T_map_cam, camera, span)
+        hits = scene.cast(rays, _span_candidates(candidates, span))
+        jobs.append((hits, _worker().submit(_shade_first_pass, world, scene, rays, hits, cond,
                                             noise[3 * span.start:3 * span.stop], out[span], sunlit[span])))
     for span, (hits, job) in zip(spans, jobs, strict=True):
         pending, shadow, albedo, cos_sun = job.result()

@@ -253,10 +253,13 @@ class Bag:
         """Whether messages can be read in place: a ROS1 bag whose chunks are all uncompressed."""
         if self._plain is None:
             self._plain = False
-            if not self.is_ros2 and len(self._reader.readers) == 1:
+            # the chunk and index tables of rosbags' ROS1 reader; any other reader streams through rosbags
+            readers = getattr(self._reader, "readers", [])
+            if (not self.is_ros2 and len(readers) == 1 and hasattr(readers[0], "indexes")
+                    and hasattr(readers[0], "chunks")):
                 self._fd = os.open(self.path, os.O_RDONLY)
                 self._plain = all(self._record(pos)[0].get(b"compression") == b"none"
-                                  for pos in self._reader.readers[0].chunks)
+                                  for pos in readers[0].chunks)
         return self._plain
 
     def _ros1_in_place(self, conns: list[Any], refs: set[str]) -> Iterator[tuple[Any, int, Any]]:

@@ -175,7 +175,7 @@ def load_torchvision_weights(model: nn.Module, state_dict: dict[str, Tensor], so
     unexpected = sorted(k for k in incoming if k not in own)
     mismatched = [f"{k} {tuple(state_dict[k].shape)} vs model {tuple(own[k].shape)}"
                   for k, v in incoming.items() if k in own and v.shape != own[k].shape]
-    trunk_keys = [k for k in own if not k.startswith(("aux1.", "aux2.", "head.", "fc."))]
+    trunk_keys = [k for k in own if not k.startswith(("aux1.", "aux2.", "head.", "fc.", "position_scale_m"))]
     missing = [k for k in trunk_keys if k not in incoming]
     problems = []
     if mismatched:

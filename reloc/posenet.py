@@ -7,6 +7,11 @@ Heads (each regresses a position ``xyz`` (3) and a quaternion ``q`` (4, w x y z)
 * ``head`` on inception5b: adaptive avgpool 1x1 -> FC 2048 -> dropout 0.5 -> xyz, q.
 
 At evaluation only ``head`` runs. Pooling is adaptive, so crops of 64 px and up work.
+
+Every head's position is ``xyz_m = position_scale_m * fc_xyz(x)`` with a fixed per-axis scale (a
+buffer saved with the weights, set by training to the spread of the training positions): the
+loss stays in metres while the layer regresses values of order one, which Adam's per-parameter
+steps of about ``lr`` reach in a few hundred steps even on a drive hundreds of metres long.
 """
 
 from __future__ import annotations
@@ -65,10 +70,21 @@ class PoseNet(GoogLeNet):
         self.aux1 = PoseAux(512, dropout_aux)
         self.aux2 = PoseAux(528, dropout_aux)
         self.head = PoseFinal(1024, dropout)
+        self.register_buffer("position_scale_m", torch.ones(3))
+
+    def set_position_scale(self, scale_m: Tensor) -> None:
+        """Set the per-axis position scale (3,) in metres; values must be positive."""
+        scale_m = torch.as_tensor(scale_m, dtype=self.position_scale_m.dtype).reshape(3)
+        if not bool((scale_m > 0).all()):
+            raise ValueError(f"position scale must be positive, got {scale_m.tolist()}")
+        self.position_scale_m.copy_(scale_m)
+
+    def _scaled(self, pose: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+        return pose[0] * self.position_scale_m, pose[1]
 
     def forward(self, x: Tensor) -> list[tuple[Tensor, Tensor]] | tuple[Tensor, Tensor]:
         x4a, x4d, x5b = self.trunk(x)
-        final = self.head(x5b)
+        final = self._scaled(self.head(x5b))
         if not self.training:
             return final
-        return [self.aux1(x4a), self.aux2(x4d), final]
+        return [self._scaled(self.aux1(x4a)), self._scaled(self.aux2(x4d)), final]

@@ -62,6 +62,7 @@ CONFIG_FILE = "config.yaml"
 METRICS_FILE = "metrics.csv"
 METRIC_COLUMNS = ("epoch", "loss", *(f"loss_{h}" for h in HEAD_NAMES), "s_x", "s_q", "val_median_m",
                   "val_median_deg", "images_per_s", "epoch_s")
+MIN_POSITION_SCALE_M = 1.0
 # Fields that may change when a run is resumed; all others must match the checkpoint.
 RESUMABLE_FIELDS = ("epochs", "workers", "device", "threads", "progress", "dataset", "run_dir")
 
@@ -252,6 +253,11 @@ def _check_resume(cfg: TrainConfig, saved: dict[str, Any], path: Path) -> None:
         raise TrainingError(f"{path}: cannot resume with a different setup ({'; '.join(diff)})")
 
 
+def position_scale_m(positions_m: Tensor) -> Tensor:
+    """Per-axis spread (3,) of the training positions in m, at least MIN_POSITION_SCALE_M."""
+    return positions_m.std(dim=0, unbiased=False).clamp(min=MIN_POSITION_SCALE_M).float()
+
+
 def _set_train_mode(module: nn.Module, freeze_bn: bool) -> None:
     module.train()
     if freeze_bn:
@@ -309,6 +315,7 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
     if pretrained is not None:
         left = load_torchvision_weights(net, pretrained, source=str(cfg.pretrained))
         log.info("loaded %s; %d head tensors start from random init", cfg.pretrained, len(left))
+    net.set_position_scale(position_scale_m(positions_m))
     if ctx.is_main:
         _prepare_run_dir(cfg, resume, overwrite)
     if ctx.world_size > 1:

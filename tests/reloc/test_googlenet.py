@@ -402,11 +402,33 @@ def test_posenet_heads_train_and_eval() -> None:
     assert xyz.shape == (1, 3) and q.shape == (1, 4)
     spec = dict(TORCHVISION_GOOGLENET_SPEC)
     own = dict(_shapes(net))
-    trunk = {k: v for k, v in own.items() if not k.startswith(("aux1.", "aux2.", "head."))}
+    trunk = {k: v for k, v in own.items() if not k.startswith(("aux1.", "aux2.", "head.", "position_scale_m"))}
     assert all(spec[k] == v or k == "conv1.conv.weight" for k, v in trunk.items())
     assert own["conv1.conv.weight"] == (64, 4, 7, 7)
     assert own["aux1.fc1.weight"] == spec["aux1.fc1.weight"] and own["head.fc1.weight"] == (2048, 1024)
     assert own["aux2.fc_q.weight"] == (4, 1024) and own["head.fc_xyz.weight"] == (3, 2048)
+
+
+def test_position_scale_multiplies_every_head_and_is_saved() -> None:
+    torch.manual_seed(0)
+    net = PoseNet(in_channels=3).eval()
+    images = torch.randn(2, 3, 64, 64)
+    xyz, q = net(images)
+    net.set_position_scale(torch.tensor([40.0, 2.0, 1.0]))
+    xyz_scaled, q_scaled = net(images)
+    torch.testing.assert_close(xyz_scaled, xyz * torch.tensor([40.0, 2.0, 1.0]))
+    torch.testing.assert_close(q_scaled, q)
+    net.train()
+    torch.manual_seed(1)
+    heads = net(images)
+    net.set_position_scale(torch.ones(3))
+    torch.manual_seed(1)
+    unscaled = net(images)
+    for (x_s, _), (x_u, _) in zip(heads, unscaled, strict=True):
+        torch.testing.assert_close(x_s, x_u * torch.tensor([40.0, 2.0, 1.0]))
+    assert "position_scale_m" in net.state_dict()
+    with pytest.raises(ValueError, match="positive"):
+        net.set_position_scale(torch.tensor([1.0, 0.0, 1.0]))
 
 
 @pytest.fixture(scope="module")

@@ -53,6 +53,9 @@ def test_cli_tiny_run_end_to_end(dataset: Path, tmp_path: Path) -> None:
     # predictions live in map coordinates (training mean added back in float64)
     assert np.abs(T[:, :3, 3] - predictor.train_positions_m.mean(axis=0)).max() < 50
     assert predictor.train_positions_m.shape == (8, 3)
+    # the position output scale is the spread of the training positions (at least 1 m per axis)
+    spread_m = np.maximum(predictor.train_positions_m.std(axis=0), 1.0)
+    np.testing.assert_allclose(predictor.net.position_scale_m.numpy(), spread_m, rtol=1e-5)
     from train_fixtures import scene_frame  # a frame at the stored size
     rgb, range_mm = scene_frame(1.0, (96, 72), np.random.default_rng(0))
     single = predictor.predict(rgb, range_mm)

@@ -80,3 +80,14 @@ def test_range_png_must_be_uint16(tmp_path: Path) -> None:
     cv2.imwrite(str(path), np.zeros((4, 4), np.uint8))
     with pytest.raises(DatasetError, match="range.png: expected a single-channel uint16"):
         read_range_mm(path)
+
+
+def test_position_scale_is_the_per_axis_spread_with_a_floor() -> None:
+    from fusionloc.reloc.train import position_scale_m
+
+    rng = np.random.default_rng(0)
+    positions = torch.from_numpy(np.column_stack([rng.normal(5e5, 40.0, 4000), rng.normal(0, 0.2, 4000),
+                                                  np.full(4000, 30.0)]))
+    scale = position_scale_m(positions)
+    assert scale.dtype == torch.float32
+    assert abs(float(scale[0]) - 40.0) < 2.0 and float(scale[1]) == 1.0 and float(scale[2]) == 1.0

@@ -63,6 +63,8 @@ METRICS_FILE = "metrics.csv"
 METRIC_COLUMNS = ("epoch", "loss", *(f"loss_{h}" for h in HEAD_NAMES), "s_x", "s_q", "val_median_m",
                   "val_median_deg", "images_per_s", "epoch_s")
 MIN_POSITION_SCALE_M = 1.0
+LR_SCHEDULES = ("constant", "cosine")
+COSINE_FLOOR = 0.01
 # Fields that may change when a run is resumed; all others must match the checkpoint.
 RESUMABLE_FIELDS = ("epochs", "workers", "device", "threads", "progress", "dataset", "run_dir")
 
@@ -79,6 +81,7 @@ class TrainConfig:
     epochs: int = 30
     batch_size: int = 32
     lr: float = 1e-4
+    lr_schedule: str = "constant"  # or "cosine" (epoch_lr)
     weight_decay: float = 0.0
     beta: float = 500.0
     learn_weights: bool = False
@@ -114,6 +117,8 @@ class TrainConfig:
         if not (self.lr > 0 and math.isfinite(self.lr)) or not self.beta > 0:
             raise TrainingError(f"lr, beta: expected positive finite values, got {self.lr}, {self.beta}")
         Augmentation(self.color_jitter, self.rgb_dropout)  # raises on values outside [0, 1]
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise TrainingError(f"lr_schedule: expected one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if self.device not in ("cpu", "cuda"):
             raise TrainingError(f"device: expected 'cpu' or 'cuda', got {self.device!r}")
         if self.device == "cuda" and not torch.cuda.is_available():
@@ -253,6 +258,16 @@ def _check_resume(cfg: TrainConfig, saved: dict[str, Any], path: Path) -> None:
         raise TrainingError(f"{path}: cannot resume with a different setup ({'; '.join(diff)})")
 
 
+def epoch_lr(cfg: TrainConfig, epoch: int) -> float:
+    """Learning rate of ``epoch`` (0-based): constant, or cosine annealing (Loshchilov & Hutter 2017)
+    from ``lr`` to ``COSINE_FLOOR * lr`` over the run's epochs (a function of the epoch alone, so a
+    resumed run continues the same curve)."""
+    if cfg.lr_schedule == "constant":
+        return cfg.lr
+    floor = COSINE_FLOOR * cfg.lr
+    return floor + (cfg.lr - floor) * 0.5 * (1.0 + math.cos(math.pi * epoch / max(cfg.epochs - 1, 1)))
+
+
 def position_scale_m(positions_m: Tensor) -> Tensor:
     """Per-axis spread (3,) of the training positions in m, at least MIN_POSITION_SCALE_M."""
     return positions_m.std(dim=0, unbiased=False).clamp(min=MIN_POSITION_SCALE_M).float()
@@ -353,6 +368,8 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
     for epoch in range(start_epoch, cfg.epochs):
         sampler.set_epoch(epoch)
         train_set.set_epoch(epoch)
+        for group in optimizer.param_groups:
+            group["lr"] = epoch_lr(cfg, epoch)
         _set_train_mode(trained, cfg.freeze_bn)
         sums = torch.zeros(1 + len(HEAD_NAMES), dtype=torch.float64)
         seen = 0

@@ -21,7 +21,7 @@ FIELD_OF = {"dataset": "dataset", "output": "run_dir", "channels": "channels", "
             "resize": "resize", "crop": "crop", "pretrained": "pretrained", "seed": "seed", "device": "device",
             "amp": "amp", "workers": "workers", "val_split": "val_split", "train_split": "train_split",
             "freeze_bn": "freeze_bn", "threads": "threads", "progress": "progress", "weight_decay": "weight_decay",
-            "color_jitter": "color_jitter", "rgb_dropout": "rgb_dropout"}
+            "lr_schedule": "lr_schedule", "color_jitter": "color_jitter", "rgb_dropout": "rgb_dropout"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,6 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--epochs", type=positive_int, help="total epochs (default 30)")
     parser.add_argument("--batch-size", type=positive_int, help="global batch size (default 32)")
     parser.add_argument("--lr", type=positive_float, help="Adam learning rate (default 1e-4)")
+    parser.add_argument("--lr-schedule", choices=("constant", "cosine"),
+                        help="constant (default) or cosine annealing to 1%% of --lr at the last epoch")
     parser.add_argument("--weight-decay", type=float, help="Adam weight decay (default 0)")
     parser.add_argument("--beta", type=positive_float, help="quaternion loss weight (default 500)")
     parser.add_argument("--learn-weights", action="store_true", help="learned loss weights (Kendall 2017)")

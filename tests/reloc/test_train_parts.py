@@ -91,3 +91,17 @@ def test_position_scale_is_the_per_axis_spread_with_a_floor() -> None:
     scale = position_scale_m(positions)
     assert scale.dtype == torch.float32
     assert abs(float(scale[0]) - 40.0) < 2.0 and float(scale[1]) == 1.0 and float(scale[2]) == 1.0
+
+
+def test_cosine_schedule_runs_from_lr_to_the_floor() -> None:
+    from fusionloc.reloc.train import COSINE_FLOOR, TrainConfig, epoch_lr
+
+    cfg = TrainConfig(dataset="d", run_dir="r", lr=1e-3, epochs=10, lr_schedule="cosine")
+    rates = [epoch_lr(cfg, e) for e in range(cfg.epochs)]
+    assert rates[0] == pytest.approx(1e-3) and rates[-1] == pytest.approx(COSINE_FLOOR * 1e-3)
+    assert all(a > b for a, b in zip(rates, rates[1:], strict=False))
+    floor = COSINE_FLOOR * 1e-3
+    assert rates[5] == pytest.approx(floor + (1e-3 - floor) * 0.5 * (1 + math.cos(math.pi * 5 / 9)))
+    assert epoch_lr(TrainConfig(dataset="d", run_dir="r", lr=2e-4), 7) == 2e-4
+    with pytest.raises(TrainingError, match="lr_schedule"):
+        TrainConfig(dataset="d", run_dir="r", lr_schedule="step").validate()

@@ -73,6 +73,12 @@ def evaluation_of(stamps_ns: NDArray[np.int64], T_world_cam_pred: Array, T_world
 
 MEDIAN_CHI3 = 1.5382  # median of the norm of a 3-D standard normal vector
 GATE_SIGMAS = 4.0
+# Floor of the matched quaternion-distance sigma (about 1.1 deg of rotation). A regressor whose
+# orientation is much sharper than its position (0.05 deg vs metres) would otherwise give a
+# likelihood narrower than the particles' orientation spread between updates: the weights collapse
+# onto a few particles chosen for orientation alone (effective sample size ~2 % of 1000) and the
+# position and velocity estimates lag.
+MIN_SIGMA_ORIENTATION = 0.01
 
 
 def noise_matched_config(base: FilterConfig, T_world_cam_pred: ArrayLike, T_world_cam_gt: ArrayLike) -> FilterConfig:
@@ -81,14 +87,15 @@ def noise_matched_config(base: FilterConfig, T_world_cam_pred: ArrayLike, T_worl
 
     Robust per-axis scales: σ_p = median ‖Δt‖ / 1.5382 and σ_q = median ‖q̂ - q‖ / 1.5382 (the median
     of a 3-D Gaussian's norm is 1.5382 σ; ‖q̂ - q‖ = 2 sin(θ/4) on the nearer hemisphere, θ the
-    rotation error). The gates allow 4 σ of the innovation, whose scale is up to √2 σ while the
-    particles are as uncertain as one measurement (right after initialisation). The particles start
-    with the measurement's spread: σ_p in position, 2 σ_q rad per rotation axis.
+    rotation error), σ_q at least ``MIN_SIGMA_ORIENTATION``. The gates allow 4 σ of the innovation,
+    whose scale is up to √2 σ while the particles are as uncertain as one measurement (right after
+    initialisation). The particles start with the measurement's spread: σ_p in position, 2 σ_q rad
+    per rotation axis.
     """
     trans_m, rot_deg = pose_errors(T_world_cam_pred, T_world_cam_gt, "held-out predictions", "held-out truth")
     chord = 2.0 * np.sin(np.radians(rot_deg) / 4.0)
     sigma_p = max(float(np.median(trans_m)) / MEDIAN_CHI3, 1e-3)
-    sigma_q = max(float(np.median(chord)) / MEDIAN_CHI3, 1e-4)
+    sigma_q = max(float(np.median(chord)) / MEDIAN_CHI3, MIN_SIGMA_ORIENTATION)
     gate = GATE_SIGMAS * math.sqrt(2.0)
     gate_deg = math.degrees(4.0 * math.asin(min(1.0, gate * sigma_q / 2.0)))
     return replace(base, sigma_position_m=sigma_p, sigma_orientation=sigma_q, gate_position_m=gate * sigma_p,

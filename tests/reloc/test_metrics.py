@@ -149,6 +149,19 @@ def test_noise_matched_config_recovers_the_noise_scales() -> None:
     assert config.init_position_m == config.sigma_position_m
 
 
+def test_matched_orientation_sigma_has_a_floor_that_keeps_the_filter_useful() -> None:
+    from fusionloc.reloc.evaluate import MIN_SIGMA_ORIENTATION
+
+    stamps, T_true = vehicle_trajectory(200, rng=12)
+    T_meas, _ = noisy_measurements(T_true, 1.5, np.radians(0.03), rng=13)  # sharp orientation, metre positions
+    matched = noise_matched_config(FilterConfig(particles=1000), T_meas, T_true)
+    assert matched.sigma_orientation == MIN_SIGMA_ORIENTATION
+    filtered = filter_sequence(stamps, T_meas, matched, rng=2)
+    raw_m = np.median(pose_errors(T_meas, T_true)[0])
+    assert np.median(pose_errors(filtered.T_world_cam, T_true)[0]) < 0.9 * raw_m  # 1.9-3x raw_m without the floor
+    assert np.median(filtered.ess) > 100
+
+
 def test_filter_warning_when_sigma_is_too_small() -> None:
     stamps, T_true = vehicle_trajectory(60, rng=10)
     T_meas, _ = noisy_measurements(T_true, 3.0, 0.05, rng=11)

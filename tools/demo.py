@@ -40,8 +40,11 @@ class DemoConfig:
     camera_hz: float = 10.0
     dataset_size: str = "114x64"
     crop: int = 64
-    epochs: int = 24
+    epochs: int = 32
     lr: float = 1e-3
+    lr_schedule: str = "cosine"
+    color_jitter: float = 0.8   # both networks: random colour maps against the seasons' light
+    rgb_dropout: float = 0.5    # rgbd only: samples seen with range alone
     batch_size: int = 16
     particles: int = 1000
     world_seed: int = 7
@@ -175,9 +178,11 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     # 3. train rgb and rgbd, Table 2
     resize = c.dataset_size
     for channels in ("rgb", "rgbd"):
+        modality = ["--rgb-dropout", str(c.rgb_dropout)] if channels == "rgbd" else []
         demo.run(f"train PoseNet ({channels})", [
             "train-reloc", demo.path("dataset"), "-o", demo.path(f"run_{channels}"), "--channels", channels,
-            "--epochs", str(c.epochs), "--batch-size", str(c.batch_size), "--lr", str(c.lr), "--resize", resize,
+            "--epochs", str(c.epochs), "--batch-size", str(c.batch_size), "--lr", str(c.lr),
+            "--lr-schedule", c.lr_schedule, "--color-jitter", str(c.color_jitter), *modality, "--resize", resize,
             "--crop", str(c.crop), "--val-split", "val", "--workers", "0", "--overwrite"])
     # val (a second drive in the training season) shows the networks within the season they saw
     splits = ["val", *(s for s in c.drive_frames if s.startswith("test"))]
@@ -222,7 +227,9 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         "This is a demo scale, not the paper's setting: drives of "
         + ", ".join(f"{k} {v} scans" for k, v in c.drive_frames.items())
         + f" at {c.drive_resolution}, datasets stored at {c.dataset_size}, networks trained from scratch for "
-        f"{c.epochs} epochs on {c.crop}-px crops. The paper's scale (5 000-frame splits, 455x256 → 224 crops, "
+        f"{c.epochs} epochs on {c.crop}-px crops ({c.lr_schedule} learning rate from {c.lr:g}; colour jitter "
+        f"{c.color_jitter:g} for both networks and RGB dropout {c.rgb_dropout:g} for rgbd, which the paper does "
+        "not use: see docs/method.md). The paper's scale (5 000-frame splits, 455x256 → 224 crops, "
         "ImageNet-initialised GoogLeNet, GPU) is in docs/paper-scale.md.",
         "",
         "## 1. Calibration",

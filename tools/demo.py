@@ -16,6 +16,7 @@ import dataclasses
 import os
 import platform
 import shlex
+import shutil
 import subprocess
 import sys
 import time
@@ -160,7 +161,11 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     calib_line = calibration_error_text(out / "sweep" / "truth.yaml", out / "calib.yaml")
     print(calib_line, flush=True)
 
-    # 2. drives -> dataset with the estimated calibration
+    # 2. drives -> dataset with the estimated calibration; a dataset of an earlier demo run was built
+    # with that run's calibration, so it is replaced as a whole
+    if (out / "dataset" / "dataset.yaml").is_file():
+        print(f"replacing the earlier demo dataset in {out / 'dataset'}", flush=True)
+        shutil.rmtree(out / "dataset")
     for split, frames in c.drive_frames.items():
         demo.run(f"simulate the {split} drive", [
             "sim-rig", "drive", demo.path("drives", split), "--condition", DRIVE_CONDITIONS[split],

@@ -3,7 +3,10 @@
 The extrinsic is searched as ``T = Exp(delta) @ T_start`` with ``delta`` = (rotation vector, translation)
 in the camera frame, inside a box of +-``search_deg`` / +-``search_cm``. A joint grid over
 the three rotations, then levels of cyclic grid scans along each axis that shrink the box
-around the best point, then a local optimiser (Powell) finishes. The uncertainty per axis is
+around the best point, then a local optimiser (Powell) finishes. While a round raises the score
+by more than ``round_gain``, the search runs again in a box of the same size centred on its
+result (at most ``rounds`` rounds): from a start far off along several axes at once, one round
+can stop on a ridge of the score that the next one leaves. The uncertainty per axis is
 the half-width of the score peak at which the score falls by ``uncertainty_drop`` (from the
 curvature at the optimum), or the spread of re-optimised results over a bootstrap of frames.
 Pure numpy/scipy; no I/O.
@@ -45,6 +48,8 @@ class FineConfig:
     max_cycles: int = 4
     local_tol: float = 1e-4
     local_max_evals: int = 400
+    rounds: int = 3
+    round_gain: float = 1e-3
     curvature_step_deg: float = 0.05
     curvature_step_cm: float = 0.3
     uncertainty_drop: float = 0.01
@@ -54,6 +59,8 @@ class FineConfig:
     poor_cm: float = 3.0
 
     def __post_init__(self) -> None:
+        if self.rounds < 1:
+            raise InputError(f"fine config rounds: expected >= 1, got {self.rounds}")
         for name in ("search_deg", "search_cm", "shrink", "curvature_step_deg", "curvature_step_cm",
                      "uncertainty_drop", "flat_tol", "poor_deg", "poor_cm"):
             if not getattr(self, name) > 0:
@@ -198,16 +205,24 @@ def refine(scorer: EdgeScorer, T_start: ArrayLike, config: FineConfig | None = N
         raise CalibrationError("fine stage: no LiDAR edge point projects into the images at the start "
                                "extrinsic (check the initial calibration and the intrinsics)")
     half = np.array([cfg.search_deg] * 3 + [cfg.search_cm] * 3)
-    best, best_score, spread = _grid_search(objective, cfg, half, np.zeros(6))
-    if spread < cfg.flat_tol:
-        raise CalibrationError(f"fine stage: the score landscape is flat (relative variation {spread:.1e} over "
-                               f"+-{cfg.search_deg} deg / +-{cfg.search_cm} cm): refusing to claim a result")
-    best, best_score = _local(objective, best, cfg, half)
+    T_best, round_score, evaluations = T0, start_score, 0
+    for round_index in range(cfg.rounds):
+        best, best_score, spread = _grid_search(objective, cfg, half, np.zeros(6))
+        if round_index == 0 and spread < cfg.flat_tol:
+            raise CalibrationError(f"fine stage: the score landscape is flat (relative variation {spread:.1e} "
+                                   f"over +-{cfg.search_deg} deg / +-{cfg.search_cm} cm): refusing to claim a result")
+        best, best_score = _local(objective, best, cfg, half)
+        T_best = apply_delta(objective.T_start, best)
+        gained = best_score - round_score > cfg.round_gain * max(abs(round_score), 1e-300)
+        round_score = best_score
+        if not gained or round_index == cfg.rounds - 1:
+            break
+        evaluations += objective.evaluations
+        objective = _Objective(scorer, T_best)
     curvature, sigma = _curvature_uncertainty(objective, best, best_score, cfg)
     if np.all(curvature >= 0):
         raise CalibrationError("fine stage: the score has no peak on any axis (flat landscape): "
                                "refusing to claim a result")
-    T_best = apply_delta(T0, best)
     if cfg.bootstrap >= 2 and len(scorer.frames) >= 2:
         sigma = _bootstrap_uncertainty(scorer, T_best, cfg, rng)
     limits = np.array([cfg.poor_deg] * 3 + [cfg.poor_cm] * 3)
@@ -221,5 +236,5 @@ def refine(scorer: EdgeScorer, T_start: ArrayLike, config: FineConfig | None = N
                     ", ".join(f"{sigma[AXES.index(a)]:.3g}" for a in poorly))
     return FineResult(T_cam_lidar=T_best, score=best_score, frame_scores=scorer.frame_scores(T_best),
                       start_score=start_score, uncertainty={a: float(s) for a, s in zip(AXES, sigma, strict=True)},
-                      poorly_observed=poorly, evaluations=objective.evaluations,
+                      poorly_observed=poorly, evaluations=evaluations + objective.evaluations,
                       seconds=time.perf_counter() - t_start)

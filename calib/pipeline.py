@@ -229,8 +229,9 @@ def calibrate(recording: Recording, config: CalibConfig | None = None, *, target
                  coarse.kabsch_rms_m * 1e3, coarse.reprojection_rms_px)
     with _Stage(timings, "edge images"):
         frames = _edge_frames(recording, views, cfg, progress)
+    # after the target stage the start is close: one round in a small box
     fine_cfg = cfg.fine if targetless else replace(cfg.fine, search_deg=cfg.target_search_deg,
-                                                      search_cm=cfg.target_search_cm)
+                                                      search_cm=cfg.target_search_cm, rounds=1)
     with _Stage(timings, "fine"):
         scorer = EdgeScorer(frames, recording.camera)
         fine = refine(scorer, T_start, fine_cfg, rng=gen)

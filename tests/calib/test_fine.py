@@ -7,7 +7,7 @@ from fusionloc.calib.edge_score import EdgeScorer, make_edge_frame
 from fusionloc.calib.edges import edge_distance_image
 from fusionloc.calib.fine import FineConfig, refine
 from fusionloc.calib.transforms import from_rotvec, perturb, transform_error, transform_points
-from fusionloc.errors import CalibrationError
+from fusionloc.errors import CalibrationError, InputError
 
 CAMERA = pinhole(320, 240, 260.0, 260.0, 159.5, 119.5, (-0.05, 0.01, 0.0, 0.0, 0.0))
 T_CAM_LIDAR = from_rotvec(np.array([-1.2, 1.2, -1.2]) / np.sqrt(3) * 2.094, [0.05, -0.1, 0.02])
@@ -49,6 +49,21 @@ def test_refine_recovers_the_extrinsic(clutter):
     assert result.score > result.start_score
     assert result.frame_scores.shape == (3,)
     assert set(result.uncertainty) == {"rot_x_deg", "rot_y_deg", "rot_z_deg", "trans_x_cm", "trans_y_cm", "trans_z_cm"}
+
+
+def test_further_rounds_reach_an_optimum_beyond_one_box():
+    rng = np.random.default_rng(3)
+    scorer = EdgeScorer([synthetic_frame(rng) for _ in range(3)], CAMERA)
+    start = perturb(T_CAM_LIDAR, np.radians([0.3, -0.2, 0.2]), [0.08, -0.02, 0.0])  # 8 cm off, box 5 cm
+    one = refine(scorer, start, FineConfig(search_deg=1.0, search_cm=5.0, rounds=1))
+    more = refine(scorer, start, FineConfig(search_deg=1.0, search_cm=5.0, rounds=4))
+    x_error_m = [abs(r.T_cam_lidar[0, 3] - T_CAM_LIDAR[0, 3]) for r in (one, more)]
+    assert x_error_m[0] > 0.02 and x_error_m[1] < 0.01  # one round stops at the box edge along x
+    rot_deg, trans_m = transform_error(more.T_cam_lidar, T_CAM_LIDAR)
+    assert rot_deg < 0.2 and trans_m < 0.03  # depth is the weak axis of these frames, as above
+    assert more.score > one.score and more.evaluations > one.evaluations
+    with pytest.raises(InputError, match="rounds"):
+        FineConfig(rounds=0)
 
 
 def test_flat_landscape_is_refused():

@@ -49,12 +49,24 @@ def test_fisheye_matches_opencv(seed):
     np.testing.assert_allclose(cam.project(P), ref.reshape(-1, 2), atol=1e-6)
 
 
+def radial_fold_radius(dist: np.ndarray) -> float:
+    """Normalised radius where r (1 + k1 r^2 + k2 r^4 + k3 r^6) stops increasing (inf if it never does
+    below r = 3): beyond it two radii map to one pixel."""
+    k1, k2, _, _, k3 = dist
+    r = np.linspace(0.0, 3.0, 300_001)
+    slope = 1 + 3 * k1 * r**2 + 5 * k2 * r**4 + 7 * k3 * r**6
+    folded = np.flatnonzero(slope <= 0)
+    return float(r[folded[0]]) if len(folded) else np.inf
+
+
 @settings(max_examples=40, deadline=None)
 @given(seeds, st.sampled_from(["pinhole", "fisheye"]))
 def test_unproject_inverts_project(seed, model):
     rng = np.random.default_rng(seed)
     cam = random_camera(rng, model)
     P = random_points(rng, 200, 0.7)
+    if model == "pinhole":  # only where the radial distortion is one-to-one can it be inverted
+        P = P[np.hypot(P[:, 0], P[:, 1]) / P[:, 2] < 0.98 * radial_fold_radius(cam.distortion)]
     rays = cam.unproject(cam.project(P))
     np.testing.assert_allclose(rays, P / np.linalg.norm(P, axis=1, keepdims=True), atol=1e-8)
 
@@ -94,3 +106,12 @@ def test_invalid_intrinsics_are_named():
         CameraModel("orthographic", 640, 480, np.eye(3))  # type: ignore[arg-type]
     with pytest.raises(InputError, match="image: expected 640x480"):
         pinhole(640, 480, 500, 500, 320, 240, (0.1, 0, 0, 0, 0)).undistort_image(np.zeros((10, 10), np.uint8))
+
+
+def test_inverse_holds_up_to_the_fold_of_a_strong_distortion():
+    rng = np.random.default_rng(382)  # k1 = -0.28: the distortion folds at r = 0.967
+    cam = random_camera(rng, "pinhole")
+    assert 0.96 < radial_fold_radius(cam.distortion) < 0.97
+    P = np.array([[0.94, 0.0, 1.0], [0.0, 0.9, 1.0], [0.6, 0.6, 1.0]])
+    rays = cam.unproject(cam.project(P))
+    np.testing.assert_allclose(rays, P / np.linalg.norm(P, axis=1, keepdims=True), atol=1e-8)

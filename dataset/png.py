@@ -21,8 +21,8 @@ from fusionloc.errors import InputError
 
 try:
     from isal import isal_zlib
-except ImportError:  # optional: zlib writes the same format, slower
-    isal_zlib = None
+except ImportError:  # a platform without isal wheels: zlib writes the same format, slower
+    isal_zlib = None  # type: ignore[assignment]
 
 SIGNATURE = b"\x89PNG\r\n\x1a\n"
 ISAL_LEVEL = 2  # of ISA-L's 0-3: within 10% of the fastest and of the smallest on both photos and range images

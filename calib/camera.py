@@ -8,6 +8,7 @@ the centre of the top-left pixel at (0, 0), as in OpenCV. Results equal ``cv2.pr
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Literal
 
 import cv2
@@ -66,6 +67,29 @@ class CameraModel:
     @property
     def has_distortion(self) -> bool:
         return bool(np.any(self.distortion != 0))
+
+    @cached_property
+    def max_valid_r2(self) -> float:
+        """Squared normalised radius (x/z)^2 + (y/z)^2 up to which the radial distortion is one-to-one.
+
+        Strong distortion terms fold the mapping back: beyond the first zero of its slope,
+        d/dr [r (1 + k1 r^2 + k2 r^4 + k3 r^6)] = 1 + 3 k1 r^2 + 5 k2 r^4 + 7 k3 r^6 (plumb_bob; for the
+        equidistant model the same in theta with k1..k4 and r = tan theta), a point far outside the
+        field of view would land inside the image. :meth:`project` marks such points invalid. inf when
+        the mapping never folds.
+        """
+        d = self.distortion
+        if self.model == "fisheye":
+            roots = np.roots([9 * d[3], 7 * d[2], 5 * d[1], 3 * d[0], 1.0])  # in theta^2
+        else:
+            roots = np.roots([7 * d[4], 5 * d[1], 3 * d[0], 1.0])  # in r^2
+        positive = [float(r.real) for r in roots if abs(r.imag) < 1e-12 and r.real > 0]
+        if not positive:
+            return np.inf
+        if self.model == "fisheye":
+            theta = np.sqrt(min(positive))
+            return float(np.tan(theta) ** 2) if theta < np.pi / 2 else np.inf
+        return min(positive)
 
     # --- normalised image plane <-> pixels ---------------------------------------------------
     def _to_pixels(self, xy: Array) -> Array:
@@ -129,12 +153,15 @@ class CameraModel:
 
     # --- public API ------------------------------------------------------------------------
     def project(self, points_cam: ArrayLike) -> Array:
-        """Pixel coordinates (N,2) of camera-frame points (N,3); rows with z <= 0 are NaN."""
+        """Pixel coordinates (N,2) of camera-frame points (N,3); rows with z <= 0, or beyond the radius
+        where the distortion folds (:attr:`max_valid_r2`), are NaN."""
         P = check_shape(points_cam, (None, 3), "points_cam")
         z = P[:, 2]
         front = z > 0
         with np.errstate(divide="ignore", invalid="ignore"):
             xy = P[:, :2] / z[:, None]
+        if self.has_distortion:
+            front &= np.einsum("ij,ij->i", xy, xy) < self.max_valid_r2
         uv = self._to_pixels(self.distort(xy) if self.has_distortion else xy)
         uv[~front] = np.nan
         return uv

@@ -45,12 +45,13 @@ def distort_array(xy: np.ndarray, model: int, d: np.ndarray) -> np.ndarray:
 
 @njit(cache=True)
 def zbuffer_points_kernel(points: np.ndarray, T: np.ndarray, K: np.ndarray, model: int, d: np.ndarray,
-                          distorted: bool, width: int, height: int, min_depth: float, euclidean: bool,
+                          distorted: bool, max_r2: float, width: int, height: int, min_depth: float, euclidean: bool,
                           to_mm: bool, out: np.ndarray) -> None:
     """Transform, cull, project and z-buffer each point into ``out`` (zeros on entry), nearest wins.
 
     ``points`` (N,3) in the source frame, ``T`` (4,4) source -> camera, ``K``/``d`` the camera of
-    ``width`` x ``height``; pixel = floor(uv + 0.5). ``out`` (H_out,W_out) may be smaller than the
+    ``width`` x ``height`` (points beyond the normalised radius^2 ``max_r2`` where a distortion folds are
+    left out); pixel = floor(uv + 0.5). ``out`` (H_out,W_out) may be smaller than the
     camera: a pixel lands where its centre falls. Values: the range (Euclidean or z) in metres, or
     with ``to_mm`` rounded millimetres in 1..65535 (farther returns are left out).
     """
@@ -64,6 +65,8 @@ def zbuffer_points_kernel(points: np.ndarray, T: np.ndarray, K: np.ndarray, mode
         y = T[1, 0] * px + T[1, 1] * py + T[1, 2] * pz + T[1, 3]
         xn, yn = x / z, y / z
         if distorted:
+            if not xn * xn + yn * yn < max_r2:
+                continue
             xn, yn = distort_point(xn, yn, model, d)
         u = K[0, 0] * xn + K[0, 1] * yn + K[0, 2] + 0.5
         v = K[1, 1] * yn + K[1, 2] + 0.5

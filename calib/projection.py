@@ -115,8 +115,8 @@ def zbuffer_lidar_points(points_lidar: ArrayLike, T_cam_lidar: ArrayLike, camera
         raise InputError(f"range mode: expected 'euclidean' or 'z', got {mode!r}")
     T = check_shape(T_cam_lidar, (4, 4), "T_cam_lidar")
     zbuffer_points_kernel(np.ascontiguousarray(P), T, camera.K, camera.model_code, camera.distortion,
-                          camera.has_distortion, camera.width, camera.height, float(min_depth_m), mode == "euclidean",
-                          out.dtype == np.uint16, out)
+                          camera.has_distortion, camera.max_valid_r2, camera.width, camera.height, float(min_depth_m),
+                          mode == "euclidean", out.dtype == np.uint16, out)
 
 
 def lidar_range_image(points_lidar: ArrayLike, T_cam_lidar: ArrayLike, camera: CameraModel, *,

@@ -35,7 +35,10 @@ def test_plumb_bob_matches_opencv(seed):
     cam = random_camera(rng, "pinhole")
     P = random_points(rng, 200, 0.8)
     ref, _ = cv2.projectPoints(P, np.zeros(3), np.zeros(3), cam.K, cam.distortion)
-    np.testing.assert_allclose(cam.project(P), ref.reshape(-1, 2), atol=1e-6)
+    uv = cam.project(P)
+    one_to_one = np.hypot(P[:, 0], P[:, 1]) / P[:, 2] < np.sqrt(cam.max_valid_r2)
+    np.testing.assert_allclose(uv[one_to_one], ref.reshape(-1, 2)[one_to_one], atol=1e-6)
+    assert np.isnan(uv[~one_to_one]).all()  # folded back by the distortion: no valid pixel
 
 
 @settings(max_examples=40, deadline=None)
@@ -46,17 +49,10 @@ def test_fisheye_matches_opencv(seed):
     P = random_points(rng, 200, 1.5)
     ref, _ = cv2.fisheye.projectPoints(P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cam.K, cam.distortion,
                                        alpha=cam.K[0, 1] / cam.K[0, 0])
-    np.testing.assert_allclose(cam.project(P), ref.reshape(-1, 2), atol=1e-6)
-
-
-def radial_fold_radius(dist: np.ndarray) -> float:
-    """Normalised radius where r (1 + k1 r^2 + k2 r^4 + k3 r^6) stops increasing (inf if it never does
-    below r = 3): beyond it two radii map to one pixel."""
-    k1, k2, _, _, k3 = dist
-    r = np.linspace(0.0, 3.0, 300_001)
-    slope = 1 + 3 * k1 * r**2 + 5 * k2 * r**4 + 7 * k3 * r**6
-    folded = np.flatnonzero(slope <= 0)
-    return float(r[folded[0]]) if len(folded) else np.inf
+    uv = cam.project(P)
+    one_to_one = np.hypot(P[:, 0], P[:, 1]) / P[:, 2] < np.sqrt(cam.max_valid_r2)
+    np.testing.assert_allclose(uv[one_to_one], ref.reshape(-1, 2)[one_to_one], atol=1e-6)
+    assert np.isnan(uv[~one_to_one]).all()
 
 
 @settings(max_examples=40, deadline=None)
@@ -66,7 +62,7 @@ def test_unproject_inverts_project(seed, model):
     cam = random_camera(rng, model)
     P = random_points(rng, 200, 0.7)
     if model == "pinhole":  # only where the radial distortion is one-to-one can it be inverted
-        P = P[np.hypot(P[:, 0], P[:, 1]) / P[:, 2] < 0.98 * radial_fold_radius(cam.distortion)]
+        P = P[np.hypot(P[:, 0], P[:, 1]) / P[:, 2] < 0.98 * np.sqrt(cam.max_valid_r2)]
     rays = cam.unproject(cam.project(P))
     np.testing.assert_allclose(rays, P / np.linalg.norm(P, axis=1, keepdims=True), atol=1e-8)
 
@@ -108,10 +104,19 @@ def test_invalid_intrinsics_are_named():
         pinhole(640, 480, 500, 500, 320, 240, (0.1, 0, 0, 0, 0)).undistort_image(np.zeros((10, 10), np.uint8))
 
 
-def test_inverse_holds_up_to_the_fold_of_a_strong_distortion():
-    rng = np.random.default_rng(382)  # k1 = -0.28: the distortion folds at r = 0.967
+def test_strong_distortion_folds_and_folded_points_are_invalid():
+    rng = np.random.default_rng(382)  # k1 = -0.28, k3 = -0.013: the slope of r (1 + k1 r^2 + ...) ends at 0.967
     cam = random_camera(rng, "pinhole")
-    assert 0.96 < radial_fold_radius(cam.distortion) < 0.97
-    P = np.array([[0.94, 0.0, 1.0], [0.0, 0.9, 1.0], [0.6, 0.6, 1.0]])
-    rays = cam.unproject(cam.project(P))
-    np.testing.assert_allclose(rays, P / np.linalg.norm(P, axis=1, keepdims=True), atol=1e-8)
+    r_fold = np.sqrt(cam.max_valid_r2)
+    r = np.linspace(0.0, 1.2, 12001)
+    k1, k2, _, _, k3 = cam.distortion
+    slope = 1 + 3 * k1 * r**2 + 5 * k2 * r**4 + 7 * k3 * r**6
+    assert abs(r_fold - r[np.flatnonzero(slope <= 0)[0]]) < 2e-4
+    inside = np.array([[0.94, 0.0, 1.0], [0.0, 0.9, 1.0], [0.6, 0.6, 1.0]])
+    rays = cam.unproject(cam.project(inside))
+    np.testing.assert_allclose(rays, inside / np.linalg.norm(inside, axis=1, keepdims=True), atol=1e-8)
+    beyond = np.array([[1.05, 0.0, 1.0], [0.0, -2.0, 1.0]])
+    assert np.isnan(cam.project(beyond)).all()
+    assert pinhole(640, 480, 500, 500, 320, 240, (-0.37, 0.2, 0.0, 0.0, 0.0)).max_valid_r2 == np.inf  # KITTI-like
+    fisheye = CameraModel("fisheye", 640, 480, cam.K, np.array([0.05, -0.05, 0.02, -0.03]))
+    assert np.isfinite(fisheye.max_valid_r2) and np.isnan(fisheye.project(np.array([[3.0, 0.0, 1.0]]))).all()

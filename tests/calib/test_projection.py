@@ -99,3 +99,21 @@ def test_fused_lidar_kernel_equals_numpy_path():
             ref = range_image(transform_points(T, P.astype(np.float32).astype(np.float64)), cam, mode=mode)
             same = np.isclose(fused, ref, rtol=1e-6, atol=0)
             assert same.mean() > 0.999 and (ref > 0).sum() > 1000
+
+
+def test_points_beyond_the_fold_of_a_strong_distortion_never_reach_the_image():
+    # k1 = -0.6: r (1 + k1 r^2) peaks at r = 0.745 and maps r = 1.29 back onto the optical axis' side
+    cam = pinhole(320, 200, 180.0, 180.0, 160.0, 100.0, (-0.6, 0.0, 0.0, 0.0, 0.0))
+    assert cam.max_valid_r2 == pytest.approx(1 / 1.8)
+    r = np.linspace(0.05, 1.25, 400)  # normalised radius along x, at 10 m depth
+    P = np.column_stack([r * 10.0, np.zeros_like(r), np.full_like(r, 10.0)])
+    folded = r * r >= cam.max_valid_r2
+    assert folded.any() and (~folded).any()
+    u_plain = cam.K[0, 2] + cam.K[0, 0] * cam.distort(P[:, :2] / 10.0)[:, 0]
+    assert ((u_plain[folded] >= 0) & (u_plain[folded] < 320)).any()  # without the guard: ghosts in the image
+    proj = project_points(P, cam)
+    assert not proj.in_image[folded].any() and proj.in_image[~folded].any()
+    fused = lidar_range_image(P, np.eye(4), cam)
+    ref = range_image(P, cam)
+    np.testing.assert_array_equal(fused, ref)
+    assert (fused > 0).sum() == np.unique(proj.pixel_index[proj.in_image]).size

@@ -125,5 +125,18 @@ def read_dataset_yaml(root: str | os.PathLike[str]) -> dict[str, object]:
     return data
 
 
+def stored_frames(data: dict[str, object], source: str) -> dict[str, object] | None:
+    """``{"size_wh": [W, H], "range_mode": "euclidean" | "z"}``: how a dataset (its ``dataset.yaml``
+    mapping ``data``) stored its frames; None when it does not say."""
+    size = data.get("stored_size")
+    if not (isinstance(size, list) and len(size) == 2):
+        return None
+    range_info = data.get("range")
+    mode = range_info.get("mode", "euclidean") if isinstance(range_info, dict) else "euclidean"
+    if mode not in ("euclidean", "z"):
+        raise DatasetError(f"{source}: range mode {mode!r}, expected 'euclidean' or 'z'")
+    return {"size_wh": [int(size[0]), int(size[1])], "range_mode": mode}
+
+
 def write_dataset_yaml(root: str | os.PathLike[str], data: dict[str, object]) -> None:
     write_text_atomic(Path(root) / "dataset.yaml", yaml.safe_dump(data, sort_keys=False))

@@ -61,6 +61,7 @@ class Predictor:
         self.crop: int = int(cfg["crop"])
         self.norm = Normalization.from_state(checkpoint["normalization"])
         self.train_positions_m: NDArray[np.float64] = checkpoint["train_positions_m"].numpy().astype(np.float64)
+        self.stored_frames: dict[str, object] | None = checkpoint.get("stored_frames")  # see dataset.layout
         self.device = torch.device(device)
         self.net = PoseNet(channel_count(self.channels), cfg["dropout_aux"], cfg["dropout"])
         self.net.load_state_dict(checkpoint["model"])

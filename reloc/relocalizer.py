@@ -42,30 +42,29 @@ class RenderSettings:
     source: str
 
 
-def render_settings(run_dir: str | os.PathLike[str], fallback_size_wh: tuple[int, int]) -> RenderSettings:
-    """The stored size and range mode of the dataset a run was trained on (its ``dataset.yaml``).
-
-    When that dataset is not reachable the network's input size and Euclidean range are assumed.
-    """
-    from fusionloc.dataset.layout import read_dataset_yaml
+def render_settings(run_dir: str | os.PathLike[str], predictor: Any) -> RenderSettings:
+    """The stored size and range mode of the dataset a run was trained on: from its checkpoint, else
+    (runs saved without them) from the training dataset's ``dataset.yaml``; when neither says, the
+    network's input size and Euclidean range are assumed, with a warning."""
+    from fusionloc.dataset.layout import read_dataset_yaml, stored_frames
     from fusionloc.errors import DatasetError, TrainingError
     from fusionloc.reloc.train import CONFIG_FILE, read_config
 
-    try:
-        dataset = read_config(Path(run_dir) / CONFIG_FILE).get("dataset")
-        data = read_dataset_yaml(str(dataset)) if dataset else None
-    except (DatasetError, TrainingError, OSError):
-        data = None
-    if data and isinstance(data.get("stored_size"), list) and len(data["stored_size"]) == 2:
-        range_info = data.get("range") if isinstance(data.get("range"), dict) else {}
-        mode = range_info.get("mode", "euclidean")
-        if mode not in ("euclidean", "z"):
-            raise DatasetError(f"{dataset}/dataset.yaml: range mode {mode!r}, expected 'euclidean' or 'z'")
-        width, height = (int(v) for v in data["stored_size"])
-        return RenderSettings((width, height), mode, f"{dataset}/dataset.yaml")
+    frames, source = predictor.stored_frames, f"{predictor.source} (stored frames)"
+    if frames is None:
+        try:
+            dataset = read_config(Path(run_dir) / CONFIG_FILE).get("dataset")
+            source = f"{dataset}/dataset.yaml"
+            frames = stored_frames(read_dataset_yaml(str(dataset)), source) if dataset else None
+        except (DatasetError, TrainingError, OSError):
+            frames = None
+    if frames is not None:
+        width, height = frames["size_wh"]
+        return RenderSettings((int(width), int(height)), frames["range_mode"], source)
     log.warning("%s: training dataset not found; assuming %dx%d frames with euclidean range", run_dir,
-                *fallback_size_wh)
-    return RenderSettings((int(fallback_size_wh[0]), int(fallback_size_wh[1])), "euclidean", "network input size")
+                *predictor.resize_wh)
+    return RenderSettings((int(predictor.resize_wh[0]), int(predictor.resize_wh[1])), "euclidean",
+                          "network input size")
 
 
 @dataclass(frozen=True)
@@ -91,7 +90,7 @@ class Relocalizer:
             from fusionloc.reloc.inference import load_run
 
             self.predictor = load_run(run, device=device, which=which)
-            self.settings = settings or render_settings(run, self.predictor.resize_wh)
+            self.settings = settings or render_settings(run, self.predictor)
         else:  # an already loaded Predictor
             self.predictor = run
             size_wh = (int(run.resize_wh[0]), int(run.resize_wh[1]))

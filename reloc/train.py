@@ -37,7 +37,7 @@ from torch.utils.data import DistributedSampler
 from tqdm import tqdm
 
 from fusionloc.atomic import write_text_atomic
-from fusionloc.dataset.layout import read_manifest
+from fusionloc.dataset.layout import read_dataset_yaml, read_manifest, stored_frames
 from fusionloc.errors import FormatError, OutputExistsError, TrainingError
 from fusionloc.reloc.augment import Augmentation
 from fusionloc.reloc.checkpoint import (
@@ -326,6 +326,9 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
     val_set = (PoseDataset(cfg.dataset, cfg.val_split, cfg.channels, resize_wh, cfg.crop, norm, False)
                if cfg.val_split else None)
     positions_m = torch.from_numpy(train_set.reader.manifest.T_world_cam[:, :3, 3].copy())
+    # how the dataset stored its frames travels with the weights, for relocalizing raw recordings
+    dataset_yaml = Path(cfg.dataset) / "dataset.yaml"
+    frames = stored_frames(read_dataset_yaml(cfg.dataset), str(dataset_yaml)) if dataset_yaml.is_file() else None
     net = PoseNet(channel_count(cfg.channels), cfg.dropout_aux, cfg.dropout)
     if pretrained is not None:
         left = load_torchvision_weights(net, pretrained, source=str(cfg.pretrained))
@@ -419,7 +422,8 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
             payload = {"config": cfg.to_dict(), "epoch": epoch + 1, "model": net.state_dict(),
                        "criterion": criterion.state_dict(), "optimizer": optimizer.state_dict(),
                        "scaler": scaler.state_dict(), "normalization": norm.to_state(),
-                       "train_positions_m": positions_m, "metrics": rows, "best_epoch": best_epoch,
+                       "train_positions_m": positions_m, "stored_frames": frames, "metrics": rows,
+                       "best_epoch": best_epoch,
                        "best_value": best_value, "rng": capture_rng_state()}
             save_checkpoint(run_dir / LAST, payload)
             if is_best:

@@ -160,3 +160,27 @@ def test_intrinsics_come_from_the_recording_like_build_dataset(drive: dict[str, 
                            "--no-pf", "--no-progress"]) == 0
         poses[name] = read_tum(out)[1]
     np.testing.assert_array_equal(poses["same"], poses["2x"])
+
+
+def test_stored_frames_travel_in_the_checkpoint(drive: dict[str, Path], tmp_path: Path,
+                                                caplog: pytest.LogCaptureFixture) -> None:
+    import shutil
+
+    from fusionloc.reloc.inference import load_run
+    from fusionloc.reloc.relocalizer import render_settings
+
+    moved = tmp_path / "run_moved"
+    shutil.copytree(drive["rgbd"], moved)
+    config = yaml.safe_load((moved / "config.yaml").read_text())
+    config["dataset"] = str(tmp_path / "dataset-not-here")
+    (moved / "config.yaml").write_text(yaml.safe_dump(config))
+    predictor = load_run(moved)
+    assert predictor.stored_frames == {"size_wh": [80, 64], "range_mode": "euclidean"}
+    settings = render_settings(moved, predictor)
+    assert settings.size_wh == (80, 64) and "stored frames" in settings.source
+    # a run saved without them falls back to its dataset.yaml, then (dataset gone) to the input size
+    predictor.stored_frames = None
+    assert render_settings(drive["rgbd"], predictor).source.endswith("dataset.yaml")
+    with caplog.at_level("WARNING"):
+        assert render_settings(moved, predictor).source == "network input size"
+    assert "training dataset not found" in caplog.text

@@ -205,7 +205,7 @@ def refine(scorer: EdgeScorer, T_start: ArrayLike, config: FineConfig | None = N
         raise CalibrationError("fine stage: no LiDAR edge point projects into the images at the start "
                                "extrinsic (check the initial calibration and the intrinsics)")
     half = np.array([cfg.search_deg] * 3 + [cfg.search_cm] * 3)
-    T_best, round_score, evaluations = T0, start_score, 0
+    round_score, evaluations = start_score, 0
     for round_index in range(cfg.rounds):
         best, best_score, spread = _grid_search(objective, cfg, half, np.zeros(6))
         if round_index == 0 and spread < cfg.flat_tol:

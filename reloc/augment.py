@@ -73,7 +73,7 @@ class Augmentation:
         if self.color_jitter > 0:
             M, contrast = colour_matrix(self.color_jitter, rng)
             mapped = rgb.reshape(-1, 3) @ M.T.astype(np.float32)
-            grey = np.float32(mapped.mean() if mapped.size else 0.0)
+            grey = np.float32(mapped.mean())
             rgb[...] = np.clip(contrast * (mapped - grey) + grey, 0.0, 1.0).reshape(rgb.shape)
         if self.rgb_dropout > 0 and out.shape[2] == 4 and rng.random() < self.rgb_dropout:
             rgb[...] = mean_rgb[:3]

@@ -21,6 +21,8 @@ from fusionloc.errors import TrainingError
 FORMAT = "fusionloc-posenet-1"
 LAST = "checkpoint_last.pt"
 BEST = "checkpoint_best.pt"
+SWA = "checkpoint_swa.pt"
+CHECKPOINTS = {"best": BEST, "last": LAST, "swa": SWA}
 
 
 def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> None:

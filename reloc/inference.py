@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 from torch.utils.data import DataLoader
 
 from fusionloc.errors import TrainingError
-from fusionloc.reloc.checkpoint import BEST, LAST, load_checkpoint
+from fusionloc.reloc.checkpoint import CHECKPOINTS, load_checkpoint
 from fusionloc.reloc.data import (
     Normalization,
     PoseDataset,
@@ -106,9 +106,8 @@ class Predictor:
 
 
 def load_run(run_dir: str | os.PathLike[str], device: str = "cpu", which: str = "best") -> Predictor:
-    """Predictor from ``run_dir/checkpoint_<which>.pt`` (``which`` is 'best' or 'last')."""
-    names = {"best": BEST, "last": LAST}
-    if which not in names:
-        raise TrainingError(f"which: expected 'best' or 'last', got {which!r}")
-    path = Path(run_dir) / names[which]
+    """Predictor from ``run_dir/checkpoint_<which>.pt`` (``which``: 'best', 'last' or 'swa')."""
+    if which not in CHECKPOINTS:
+        raise TrainingError(f"which: expected one of {sorted(CHECKPOINTS)}, got {which!r}")
+    path = Path(run_dir) / CHECKPOINTS[which]
     return Predictor(load_checkpoint(path), device=device, source=str(path))

@@ -7,6 +7,9 @@ Run folder::
     RUN/checkpoint_last.pt    after every epoch (model, optimizer, RNG states, sampler epoch)
     RUN/checkpoint_best.pt    lowest validation median translation error (or training loss
                               when there is no validation split)
+    RUN/checkpoint_swa.pt     with ``swa_epochs`` N > 0: the mean of the weights after each of the
+                              last N epochs, batch-norm statistics re-estimated on the training
+                              split (stochastic weight averaging, Izmailov et al. 2018)
 
 Determinism: the sample order of epoch ``e`` is ``DistributedSampler``'s permutation seeded with
 ``seed + e`` (also with one process), random crops are seeded by (seed, epoch, index), and the
@@ -33,6 +36,7 @@ import torch
 import torch.distributed as dist
 import yaml
 from torch import Tensor, nn
+from torch.optim.swa_utils import AveragedModel, update_bn
 from torch.utils.data import DistributedSampler
 from tqdm import tqdm
 
@@ -43,6 +47,7 @@ from fusionloc.reloc.augment import Augmentation
 from fusionloc.reloc.checkpoint import (
     BEST,
     LAST,
+    SWA,
     capture_rng_state,
     copy_checkpoint,
     load_checkpoint,
@@ -98,6 +103,7 @@ class TrainConfig:
     dropout: float = 0.5
     color_jitter: float = 0.0  # strength of the random colour map (reloc/augment.py)
     rgb_dropout: float = 0.0  # probability of training an RGB-D sample on range alone
+    swa_epochs: int = 0  # average the weights of the last N epochs into checkpoint_swa.pt; 0 = off
     progress: bool = True
 
     def validate(self) -> TrainConfig:
@@ -117,6 +123,8 @@ class TrainConfig:
         if not (self.lr > 0 and math.isfinite(self.lr)) or not self.beta > 0:
             raise TrainingError(f"lr, beta: expected positive finite values, got {self.lr}, {self.beta}")
         Augmentation(self.color_jitter, self.rgb_dropout)  # raises on values outside [0, 1]
+        if not 0 <= self.swa_epochs <= self.epochs:
+            raise TrainingError(f"swa_epochs: expected 0 .. epochs ({self.epochs}), got {self.swa_epochs}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise TrainingError(f"lr_schedule: expected one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if self.device not in ("cpu", "cuda"):
@@ -223,6 +231,7 @@ class TrainResult:
     best_epoch: int
     best_value: float
     metrics: list[dict[str, Any]]
+    swa_value: float | None = None  # validation median (m) of the averaged weights, when averaged
 
 
 def _format_metrics(rows: list[dict[str, Any]]) -> str:
@@ -354,6 +363,9 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
         restore_rng_state(checkpoint["rng"])
         rows = list(checkpoint["metrics"])
         start_epoch, best_epoch, best_value = checkpoint["epoch"], checkpoint["best_epoch"], checkpoint["best_value"]
+    averaged = AveragedModel(net) if cfg.swa_epochs and ctx.is_main else None
+    if averaged is not None and checkpoint is not None and "swa" in checkpoint:
+        averaged.load_state_dict(checkpoint["swa"])
     trained: nn.Module = module
     if ctx.world_size > 1:
         device_ids = [device.index] if device.type == "cuda" else None
@@ -419,12 +431,16 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
             is_best = value < best_value
             if is_best:
                 best_epoch, best_value = epoch + 1, value
+            if averaged is not None and epoch >= cfg.epochs - cfg.swa_epochs:
+                averaged.update_parameters(net)   # running mean of the weights after each averaged epoch
             payload = {"config": cfg.to_dict(), "epoch": epoch + 1, "model": net.state_dict(),
                        "criterion": criterion.state_dict(), "optimizer": optimizer.state_dict(),
                        "scaler": scaler.state_dict(), "normalization": norm.to_state(),
                        "train_positions_m": positions_m, "stored_frames": frames, "metrics": rows,
                        "best_epoch": best_epoch,
                        "best_value": best_value, "rng": capture_rng_state()}
+            if averaged is not None:
+                payload["swa"] = averaged.state_dict()
             save_checkpoint(run_dir / LAST, payload)
             if is_best:
                 copy_checkpoint(run_dir / LAST, run_dir / BEST)
@@ -433,7 +449,30 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
                      row["loss"], _fmt(row["val_median_m"]), _fmt(row["val_median_deg"]), row["images_per_s"])
         if ctx.world_size > 1:
             dist.barrier()
-    return TrainResult(run_dir, cfg.epochs, best_epoch, best_value, rows)
+    swa_value = None
+    if averaged is not None and start_epoch < cfg.epochs:
+        swa_value = _finish_average(averaged, train_set, loader, val_loader, device, payload, run_dir, cfg.epochs)
+    if ctx.world_size > 1:
+        dist.barrier()
+    return TrainResult(run_dir, cfg.epochs, best_epoch, best_value, rows, swa_value)
+
+
+def _finish_average(averaged: AveragedModel, train_set: PoseDataset, loader: Any, val_loader: Any,
+                    device: torch.device, payload: dict[str, Any], run_dir: Path, epochs: int) -> float | None:
+    """Re-estimate the averaged network's batch-norm statistics with one pass over the training split
+    (the mean of weights has no running statistics of its own), validate it and write checkpoint_swa.pt."""
+    net = averaged.module
+    train_set.set_epoch(epochs)       # crops of their own, not those of any training epoch
+    update_bn(loader, net, device)
+    value = None
+    if val_loader is not None:
+        err_m, err_deg = pose_errors(*predict_labels(net, val_loader, device))
+        value = float(np.median(err_m))
+        log.info("weight average of the last epochs: val median %.3f m / %.3f deg", value, np.median(err_deg))
+    summary = {"swa_val_median_m": value}
+    save_checkpoint(run_dir / SWA, {**{k: v for k, v in payload.items() if k not in ("swa", "optimizer")},
+                                    "model": net.state_dict(), **summary})
+    return value
 
 
 def _fmt(value: float | None) -> str:

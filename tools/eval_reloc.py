@@ -52,7 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0, help="filter random seed (default 0)")
     parser.add_argument("--device", default="cpu", help="torch device for the network (default cpu)")
     parser.add_argument("--batch-size", type=positive_int, default=32, help="inference batch size")
-    parser.add_argument("--which", choices=("best", "last"), default="best", help="checkpoint to load")
+    parser.add_argument("--which", choices=("best", "last", "swa"), default="best",
+                        help="checkpoint to load (swa: the weight average of train-reloc --swa-epochs)")
     parser.add_argument("-o", "--output", type=Path, required=True, metavar="OUTDIR", help="output folder")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     add_verbose(parser)

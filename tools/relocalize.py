@@ -49,7 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--resample", choices=("always", "ess"), default="always", help="resampling policy")
     parser.add_argument("--seed", type=int, default=0, help="filter random seed")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    parser.add_argument("--which", choices=("best", "last"), default="best", help="checkpoint to load")
+    parser.add_argument("--which", choices=("best", "last", "swa"), default="best",
+                        help="checkpoint to load (swa: the weight average of train-reloc --swa-epochs)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     add_verbose(parser)

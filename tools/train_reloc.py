@@ -21,7 +21,8 @@ FIELD_OF = {"dataset": "dataset", "output": "run_dir", "channels": "channels", "
             "resize": "resize", "crop": "crop", "pretrained": "pretrained", "seed": "seed", "device": "device",
             "amp": "amp", "workers": "workers", "val_split": "val_split", "train_split": "train_split",
             "freeze_bn": "freeze_bn", "threads": "threads", "progress": "progress", "weight_decay": "weight_decay",
-            "lr_schedule": "lr_schedule", "color_jitter": "color_jitter", "rgb_dropout": "rgb_dropout"}
+            "lr_schedule": "lr_schedule", "color_jitter": "color_jitter", "rgb_dropout": "rgb_dropout",
+            "swa_epochs": "swa_epochs"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -52,6 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="random colour map of strength S in [0, 1] (light, season; default 0)")
     parser.add_argument("--rgb-dropout", type=float, metavar="P",
                         help="rgbd: train a sample on range alone with probability P (default 0)")
+    parser.add_argument("--swa-epochs", type=non_negative_int, metavar="N",
+                        help="also write checkpoint_swa.pt, the mean of the weights after each of the last N "
+                             "epochs (stochastic weight averaging; default 0 = off)")
     parser.add_argument("--freeze-bn", action="store_true", help="batch norm uses running statistics")
     parser.add_argument("--no-progress", dest="progress", action="store_false", help="no progress bar")
     parser.add_argument("--config", type=Path, metavar="FILE", help="YAML config (e.g. an earlier RUN/config.yaml)")

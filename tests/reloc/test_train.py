@@ -183,3 +183,42 @@ def test_checkpoint_channels_mismatch_and_resume_checks(dataset: Path, tmp_path:
         load_run(tmp_path / "run").predict_split(dataset, "absent")
     with pytest.raises(TrainingError, match="nothing to resume"):
         train(replace(cfg, run_dir=str(tmp_path / "empty")), resume=True)
+
+
+def test_weight_average_of_the_last_epochs(dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg = tiny_config(dataset, tmp_path / "swa", epochs=3, swa_epochs=2, train_split="val", batch_size=2,
+                      val_split="val")
+    result = train(cfg)
+    assert result.swa_value is not None and result.swa_value > 0
+    two = train(replace(cfg, run_dir=str(tmp_path / "two"), epochs=2, swa_epochs=0))
+    assert two.swa_value is None and not (tmp_path / "two" / "checkpoint_swa.pt").exists()
+    w2 = load_checkpoint(tmp_path / "two" / "checkpoint_last.pt")["model"]
+    w3 = load_checkpoint(tmp_path / "swa" / "checkpoint_last.pt")["model"]
+    swa = load_checkpoint(tmp_path / "swa" / "checkpoint_swa.pt")
+    assert swa["swa_val_median_m"] == result.swa_value and "optimizer" not in swa
+    for key, value in swa["model"].items():
+        if "running_" in key or "num_batches" in key:
+            continue   # batch-norm statistics are re-estimated, not averaged
+        torch.testing.assert_close(value, (w2[key] + w3[key]) / 2, rtol=1e-5, atol=1e-6, msg=key)
+    bn = next(k for k in swa["model"] if k.endswith("running_mean"))
+    assert not torch.equal(swa["model"][bn], w3[bn])
+    # the running average travels in checkpoint_last.pt: a run stopped after epoch 2 and resumed
+    # averages the same weights
+    from fusionloc.reloc import train as train_module
+
+    def stop_at_third(cfg: TrainConfig, epoch: int) -> float:
+        if epoch == 2:
+            raise KeyboardInterrupt
+        return cfg.lr
+
+    with monkeypatch.context() as patch:
+        patch.setattr(train_module, "epoch_lr", stop_at_third)
+        with pytest.raises(KeyboardInterrupt):
+            train(replace(cfg, run_dir=str(tmp_path / "resumed")))
+    train(replace(cfg, run_dir=str(tmp_path / "resumed")), resume=True)
+    again = load_checkpoint(tmp_path / "resumed" / "checkpoint_swa.pt")["model"]
+    for key, value in swa["model"].items():
+        assert torch.equal(value, again[key]), key
+    assert load_run(tmp_path / "swa", which="swa").channels == "rgbd"
+    with pytest.raises(TrainingError, match="swa_epochs: expected 0 .. epochs"):
+        train(replace(cfg, swa_epochs=4))

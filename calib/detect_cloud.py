@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import logging
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,6 +71,19 @@ class CloudDetection:
     hole_radius_m: float = 0.0
 
 
+@contextmanager
+def _open3d_single_thread() -> Iterator[None]:
+    """Open3D's plane RANSAC runs its iterations as parallel tasks whose order, and so the samples
+    drawn from the seeded generator and the iteration at which it stops early, change from run to
+    run; on one thread the result is a function of the seed. The previous thread limit is restored."""
+    previous = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
+    try:
+        yield
+    finally:
+        o3d.utility.set_max_threads(previous)
+
+
 def _board_cluster(points: NDArray[np.float64], all_points: NDArray[np.float64], target: TargetBoard,
                    cfg: CloudDetectConfig) -> tuple[NDArray[np.int64], str]:
     """Indices into ``all_points`` of the board's points and, when none fits, the reason. Planes and
@@ -83,7 +98,8 @@ def _board_cluster(points: NDArray[np.float64], all_points: NDArray[np.float64],
         if len(remaining) < cfg.min_board_points:
             break
         sub = cloud.select_by_index(remaining.tolist())
-        _, plane_inliers = sub.segment_plane(cfg.plane_threshold_m, 3, cfg.plane_iterations)
+        with _open3d_single_thread():
+            _, plane_inliers = sub.segment_plane(cfg.plane_threshold_m, 3, cfg.plane_iterations)
         inliers = remaining[np.asarray(plane_inliers, dtype=np.int64)]
         if len(inliers) < cfg.min_board_points:
             break

@@ -105,7 +105,7 @@ def _region_holes(grey: NDArray[np.uint8], cfg: ImageDetectConfig, min_area_px: 
     smooth = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), cfg.flat_blur_px)
     gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0)
     gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1)
-    flat = (cv2.magnitude(gx, gy) / 8.0 < cfg.flat_gradient).astype(np.uint8)
+    flat = (np.sqrt(gx * gx + gy * gy) / 8.0 < cfg.flat_gradient).astype(np.uint8)
     count, labels, stats, _ = cv2.connectedComponentsWithStats(flat, connectivity=4)
     circles, rims = [], []
     for c in range(1, count):

@@ -115,7 +115,8 @@ class EdgeScorer:
             a, b = self.bounds[i], self.bounds[i + 1]
             if b > a:
                 sampled = self._sample(frame.distance_image, u[a:b], v[a:b])
-                scores[i] = float(np.dot(sampled, self.weights[a:b]))
+                # einsum's own single-threaded loop: a fixed summation order, unlike a threaded BLAS dot
+                scores[i] = float(np.einsum("i,i->", sampled, self.weights[a:b]))
         return scores
 
     def score(self, T_cam_lidar: ArrayLike) -> float:

@@ -41,7 +41,8 @@ def sobel_edges(image: NDArray[np.generic]) -> NDArray[np.float32]:
     grey = grey_float(image)
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
-    magnitude = np.asarray(cv2.magnitude(gx, gy), dtype=np.float32)
+    # elementwise IEEE float32 arithmetic: the same bits on every run (cv2.magnitude's are not)
+    magnitude = np.sqrt(gx * gx + gy * gy)
     peak = float(magnitude.max(initial=0.0))
     return magnitude / np.float32(peak) if peak > 0 else magnitude
 

@@ -145,8 +145,8 @@ def _shade_first_pass(world: World, scene: Scene, rays: NDArray[np.float32], hit
     boxes = sun_map.boxes(scene.dynamic.lo, scene.dynamic.hi) if scene.dynamic is not None else np.zeros((0, 5))
     sun, sun_rgb, horizon, zenith = _light(cond)
     return camera_pass(rays, hits.t, hits.tri, hits.normal, scene.albedo, scene.texture, NOISE_TABLES, sun,
-                       SHADOW_OFFSET_M, sun_map.basis, sun_map.a0, sun_map.b0, 1.0 / sun_map.texel_m, sun_map.top,
-                       sun_map.bound, sun_map.plane, boxes, sun_rgb, horizon, zenith, np.float32(cond.ambient),
+                       SHADOW_OFFSET_M, sun_map.basis, sun_map.a0, sun_map.b0, 1.0 / sun_map.texel_m,
+                       sun_map.texels, sun_map.plane, boxes, sun_rgb, horizon, zenith, np.float32(cond.ambient),
                        _GAMMA_LUT, noise, out, sunlit)
 
 

@@ -267,14 +267,15 @@ def sun_map_raster(ab: np.ndarray, h: np.ndarray, triangles: np.ndarray, a0: flo
 
 
 @njit(cache=True, inline="always")
-def sun_lookup(a: float, b: float, h: float, a0: float, b0: float, inv_texel: float, top: np.ndarray,
-               bound: np.ndarray, plane: np.ndarray) -> int:
-    """Static visibility of the sun from sun-space point (a, b, h): SUN_LIT, SUN_SHADOW or SUN_UNKNOWN."""
+def sun_lookup(a: float, b: float, h: float, a0: float, b0: float, inv_texel: float, texels: np.ndarray,
+               plane: np.ndarray) -> int:
+    """Static visibility of the sun from sun-space point (a, b, h): SUN_LIT, SUN_SHADOW or SUN_UNKNOWN.
+    ``texels`` (nb,na,2) float32 holds each texel's bound and covering triangle (see ``SunMap``)."""
     fc, fr = np.floor((a - a0) * inv_texel), np.floor((b - b0) * inv_texel)
-    if not (0 <= fr < top.shape[0] and 0 <= fc < top.shape[1]):
+    if not (0 <= fr < texels.shape[0] and 0 <= fc < texels.shape[1]):
         return SUN_UNKNOWN
     r, c = int(fr), int(fc)
-    k = top[r, c]
+    k = int(texels[r, c, 1])
     if k >= 0:
         surface = plane[k, 0] + plane[k, 1] * a + plane[k, 2] * b
         if surface > h + SUN_MARGIN_M:
@@ -282,7 +283,7 @@ def sun_lookup(a: float, b: float, h: float, a0: float, b0: float, inv_texel: fl
         if surface < h - SUN_MARGIN_M:
             return SUN_LIT
         return SUN_UNKNOWN
-    return SUN_LIT if h > bound[r, c] + SUN_MARGIN_M else SUN_UNKNOWN
+    return SUN_LIT if h > texels[r, c, 0] + SUN_MARGIN_M else SUN_UNKNOWN
 
 
 @njit(cache=True, inline="always")
@@ -301,7 +302,7 @@ def _shade_hit(out: np.ndarray, noise: np.ndarray, i: int, r: float, g: float, b
 @njit(cache=True, nogil=True)
 def camera_pass(rays: np.ndarray, t: np.ndarray, tri: np.ndarray, normal: np.ndarray, albedo: np.ndarray,
                 texture: np.ndarray, tables: np.ndarray, sun: np.ndarray, shadow_offset_m: float,
-                sun_basis: np.ndarray, a0: float, b0: float, inv_texel: float, top: np.ndarray, bound: np.ndarray,
+                sun_basis: np.ndarray, a0: float, b0: float, inv_texel: float, texels: np.ndarray,
                 plane: np.ndarray, dynamic_boxes: np.ndarray, sun_rgb: np.ndarray, horizon: np.ndarray,
                 zenith: np.ndarray, ambient: float, gamma_lut: np.ndarray, noise: np.ndarray, out: np.ndarray,
                 sunlit: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -351,7 +352,7 @@ def camera_pass(rays: np.ndarray, t: np.ndarray, tri: np.ndarray, normal: np.nda
         sa = sun_basis[0, 0] * qx + sun_basis[0, 1] * qy + sun_basis[0, 2] * qz
         sb = sun_basis[1, 0] * qx + sun_basis[1, 1] * qy + sun_basis[1, 2] * qz
         sh = sun_basis[2, 0] * qx + sun_basis[2, 1] * qy + sun_basis[2, 2] * qz
-        state = sun_lookup(sa, sb, sh, a0, b0, inv_texel, top, bound, plane)
+        state = sun_lookup(sa, sb, sh, a0, b0, inv_texel, texels, plane)
         if state == SUN_LIT:
             for j in range(dynamic_boxes.shape[0]):
                 if (dynamic_boxes[j, 0] <= sa <= dynamic_boxes[j, 1]

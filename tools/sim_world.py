@@ -334,8 +334,7 @@ class SunMap:
     a0: float
     b0: float
     texel_m: float
-    top: NDArray[np.int32]
-    bound: F32
+    texels: F32                   # (nb,na,2): bound and covering triangle (-1: none) of each texel
     plane: NDArray[np.float64]
 
     def boxes(self, lo: F32, hi: F32) -> NDArray[np.float64]:
@@ -362,6 +361,17 @@ def sun_basis(sun_dir: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.stack([e1, np.cross(s, e1), s])
 
 
+MAX_PACKED_TRIANGLE = 1 << 24   # triangle indices below this are exact in float32
+
+
+def pack_texels(top: NDArray[np.int32], bound: F32) -> F32:
+    """``bound`` (nb,na) and ``top`` (nb,na) side by side in one (nb,na,2) float32 array, so that a
+    lookup reads one cache line instead of two."""
+    if top.size and int(top.max()) >= MAX_PACKED_TRIANGLE:
+        raise SimulationError(f"sun map: {int(top.max()) + 1} triangles, at most {MAX_PACKED_TRIANGLE} fit")
+    return np.stack([bound.astype(np.float32), top.astype(np.float32)], axis=-1)
+
+
 def build_sun_map(parts: list[Part], sun_dir: NDArray[np.float64], region_lo: NDArray[np.float64],
                   region_hi: NDArray[np.float64]) -> SunMap:
     """The sun map of ``parts`` over the sun-space shadow of the map box ``region_lo``..``region_hi`` (3,)."""
@@ -375,7 +385,7 @@ def build_sun_map(parts: list[Part], sun_dir: NDArray[np.float64], region_lo: ND
     vertices = np.concatenate([p.vertices for p in parts]).astype(np.float64) @ basis.T
     top, bound, plane = sun_map_raster(np.ascontiguousarray(vertices[:, :2]), np.ascontiguousarray(vertices[:, 2]),
                                        triangles, float(lo[0]), float(lo[1]), texel, na, nb)
-    return SunMap(basis, float(lo[0]), float(lo[1]), texel, top, bound, plane)
+    return SunMap(basis, float(lo[0]), float(lo[1]), texel, pack_texels(top, bound), plane)
 
 
 # --- world ---------------------------------------------------------------------------------------

@@ -192,7 +192,7 @@ def _lookups(points_sun, sun_map):
     out = np.empty(len(points_sun), dtype=np.int64)
     for i in range(len(points_sun)):
         out[i] = sun_lookup(points_sun[i, 0], points_sun[i, 1], points_sun[i, 2], sun_map[0], sun_map[1], sun_map[2],
-                            sun_map[3], sun_map[4], sun_map[5])
+                            sun_map[3], sun_map[4])
     return out
 
 
@@ -211,8 +211,8 @@ def test_sun_map_decisions_match_exact_shadow_rays():
     sun_map = build_sun_map([part], sun, np.array([-10.0, -10.0, -0.1]), np.array([10.0, 10.0, 5.0]))
     points = np.concatenate([rng.uniform([-9, -9, 0.002], [9, 9, 0.002], (20000, 3)),
                              rng.uniform([-9, -9, 0.0], [9, 9, 4.0], (20000, 3))])
-    state = _lookups(points @ sun_map.basis.T, (sun_map.a0, sun_map.b0, 1.0 / sun_map.texel_m, sun_map.top,
-                                               sun_map.bound, sun_map.plane))
+    state = _lookups(points @ sun_map.basis.T, (sun_map.a0, sun_map.b0, 1.0 / sun_map.texel_m, sun_map.texels,
+                                               sun_map.plane))
     rays = np.column_stack([points, np.broadcast_to(sun, points.shape)]).astype(np.float32)
     exact = Scene([part]).occluded(rays)
     decided = state != SUN_UNKNOWN

@@ -160,18 +160,25 @@ def _chord(xa: float, ya: float, xb: float, yb: float, xc: float, yc: float, y: 
     return lo, hi
 
 
+RASTER_COVER, RASTER_BOUNDS, RASTER_BELOW = range(3)   # the passes of sun_map_raster
+
+
 @njit(cache=True)
 def _raster_pass(ab: np.ndarray, h: np.ndarray, triangles: np.ndarray, plane: np.ndarray, valid: np.ndarray,
                  a0: float, b0: float, texel: float, top: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                 conflict: np.ndarray, cover: bool) -> None:
-    """One pass over the triangles' texels (rows along b, columns along a). ``cover``: the highest lower
-    bound of the triangles that contain the whole texel into ``lower`` and their index into ``top``.
-    Otherwise the highest upper bound of every other triangle over its part of the texel into ``upper``,
-    and ``conflict`` where such a triangle may rise above the cover (neither its top vertex is below
-    the cover's lowest corner nor its plane below the cover's plane at all four corners)."""
+                 conflict: np.ndarray, highest: np.ndarray, highest_high: np.ndarray, stage: int) -> None:
+    """One pass over the triangles' texels (rows along b, columns along a).
+
+    RASTER_COVER: the highest lower bound of the triangles that contain the whole texel into ``lower``
+    and their index into ``top``. RASTER_BOUNDS: the highest upper bound of every other triangle over
+    its part of the texel into ``upper``, ``conflict`` where such a triangle may rise above the cover
+    (neither its top vertex is below the cover's lowest corner nor its plane below the cover's plane
+    at all four corners), and the triangle with a plane and the highest upper bound into ``highest``.
+    RASTER_BELOW (texels without a cover): ``highest`` is cleared (-1) where another triangle may rise
+    above its plane, so that a kept plane bounds every surface of the texel from above."""
     nb, na = top.shape
     for k in range(len(triangles)):
-        if cover and not valid[k]:
+        if stage == RASTER_COVER and not valid[k]:
             continue
         ia, ib, ic = triangles[k, 0], triangles[k, 1], triangles[k, 2]
         xa, ya, xb, yb, xc, yc = ab[ia, 0], ab[ia, 1], ab[ib, 0], ab[ib, 1], ab[ic, 0], ab[ic, 1]
@@ -184,7 +191,7 @@ def _raster_pass(ab: np.ndarray, h: np.ndarray, triangles: np.ndarray, plane: np
             y1 = y0 + texel
             lo0, hi0 = _chord(xa, ya, xb, yb, xc, yc, y0)
             lo1, hi1 = _chord(xa, ya, xb, yb, xc, yc, y1)
-            if cover:      # the texel's four corners inside the triangle: within both chords
+            if stage == RASTER_COVER:   # the texel's four corners inside the triangle: within both chords
                 if lo0 > hi0 or lo1 > hi1:
                     continue
                 c_lo = int(np.ceil((max(lo0, lo1) - a0) / texel))
@@ -200,18 +207,35 @@ def _raster_pass(ab: np.ndarray, h: np.ndarray, triangles: np.ndarray, plane: np
                 c_hi = int(np.floor((hi - a0) / texel))
             for c in range(max(c_lo, 0), min(c_hi, na - 1) + 1):
                 x0 = a0 + c * texel
-                if cover:  # a plane's minimum over the texel is at a corner
+                if stage == RASTER_COVER:  # a plane's minimum over the texel is at a corner
                     low = c0 + c1 * x0 + c2 * y0 + min(c1 * texel, 0.0) + min(c2 * texel, 0.0)
                     if low > lower[r, c]:
                         lower[r, c] = low
                         top[r, c] = k
                     continue
                 t = top[r, c]
-                if t == k:
+                if stage == RASTER_BELOW:
+                    p = highest[r, c]
+                    if t >= 0 or p < 0 or p == k:
+                        continue
+                    # min over the texel of (plane p - surface k) must not be negative
+                    if valid[k]:
+                        d0, d1, d2 = plane[p, 0] - c0, plane[p, 1] - c1, plane[p, 2] - c2
+                        gap = d0 + d1 * x0 + d2 * y0 + min(d1 * texel, 0.0) + min(d2 * texel, 0.0)
+                    else:
+                        gap = (plane[p, 0] + plane[p, 1] * x0 + plane[p, 2] * y0 + min(plane[p, 1] * texel, 0.0)
+                               + min(plane[p, 2] * texel, 0.0)) - h_max
+                    if gap < -SUN_MAP_TOLERANCE_M:
+                        highest[r, c] = -1
                     continue
                 high = h_max
                 if valid[k]:
                     high = min(high, c0 + c1 * x0 + c2 * y0 + max(c1 * texel, 0.0) + max(c2 * texel, 0.0))
+                    if high > highest_high[r, c]:
+                        highest_high[r, c] = high
+                        highest[r, c] = k
+                if t == k:
+                    continue
                 upper[r, c] = max(upper[r, c], high)
                 if t >= 0 and not conflict[r, c] and high > lower[r, c] + SUN_MAP_TOLERANCE_M:
                     d0, d1, d2 = plane[t, 0] - c0, plane[t, 1] - c1, plane[t, 2] - c2
@@ -221,14 +245,15 @@ def _raster_pass(ab: np.ndarray, h: np.ndarray, triangles: np.ndarray, plane: np
 
 @njit(cache=True)
 def sun_map_raster(ab: np.ndarray, h: np.ndarray, triangles: np.ndarray, a0: float, b0: float, texel: float,
-                   na: int, nb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   na: int, nb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Exact height map of the triangles (T,3) seen from the sun: vertices at sun-plane coordinates ``ab``
     (V,2) and height ``h`` (V,) towards the sun, texels of ``texel`` metres from (a0, b0).
 
-    Returns ``top`` (nb,na) int32, ``bound`` (nb,na) float32 and ``plane`` (T,3) float64 (height
-    h = c0 + c1 a + c2 b of each triangle). Where ``top >= 0`` one triangle covers the whole texel above
-    every other, so the highest surface of any sun ray through the texel is on its plane; elsewhere
-    every surface in the texel is below ``bound`` (-inf: none).
+    Returns ``top`` (nb,na) int32, ``bound`` (nb,na) float32, ``below`` (nb,na) int32 and ``plane``
+    (T,3) float64 (height h = c0 + c1 a + c2 b of each triangle). Where ``top >= 0`` one triangle
+    covers the whole texel above every other, so the highest surface of any sun ray through the texel
+    is on its plane; elsewhere every surface in the texel is below ``bound`` (-inf: none) and, where
+    ``below >= 0``, below the plane of triangle ``below`` (e.g. coplanar triangles meeting in the texel).
     """
     n = len(triangles)
     plane = np.zeros((n, 3))
@@ -250,8 +275,11 @@ def sun_map_raster(ab: np.ndarray, h: np.ndarray, triangles: np.ndarray, a0: flo
     lower = np.full((nb, na), -np.inf, dtype=np.float32)
     upper = np.full((nb, na), -np.inf, dtype=np.float32)
     conflict = np.zeros((nb, na), dtype=np.bool_)
-    _raster_pass(ab, h, triangles, plane, valid, a0, b0, texel, top, lower, upper, conflict, True)
-    _raster_pass(ab, h, triangles, plane, valid, a0, b0, texel, top, lower, upper, conflict, False)
+    highest = np.full((nb, na), -1, dtype=np.int32)
+    highest_high = np.full((nb, na), -np.inf)
+    for stage in (RASTER_COVER, RASTER_BOUNDS):
+        _raster_pass(ab, h, triangles, plane, valid, a0, b0, texel, top, lower, upper, conflict, highest,
+                     highest_high, stage)
     for r in range(nb):
         for c in range(na):
             k = top[r, c]
@@ -263,14 +291,16 @@ def sun_map_raster(ab: np.ndarray, h: np.ndarray, triangles: np.ndarray, a0: flo
             upper[r, c] = max(upper[r, c], high)
             if conflict[r, c]:
                 top[r, c] = -1
-    return top, upper, plane
+    _raster_pass(ab, h, triangles, plane, valid, a0, b0, texel, top, lower, upper, conflict, highest,
+                 highest_high, RASTER_BELOW)
+    return top, upper, highest, plane
 
 
 @njit(cache=True, inline="always")
 def sun_lookup(a: float, b: float, h: float, a0: float, b0: float, inv_texel: float, texels: np.ndarray,
                plane: np.ndarray) -> int:
     """Static visibility of the sun from sun-space point (a, b, h): SUN_LIT, SUN_SHADOW or SUN_UNKNOWN.
-    ``texels`` (nb,na,2) float32 holds each texel's bound and covering triangle (see ``SunMap``)."""
+    ``texels`` (nb,na,2) float32 holds each texel's bound and triangle code (see ``SunMap``)."""
     fc, fr = np.floor((a - a0) * inv_texel), np.floor((b - b0) * inv_texel)
     if not (0 <= fr < texels.shape[0] and 0 <= fc < texels.shape[1]):
         return SUN_UNKNOWN
@@ -283,6 +313,10 @@ def sun_lookup(a: float, b: float, h: float, a0: float, b0: float, inv_texel: fl
         if surface < h - SUN_MARGIN_M:
             return SUN_LIT
         return SUN_UNKNOWN
+    if k <= -2:             # every surface of the texel is below the plane of triangle -k - 2
+        p = -k - 2
+        if h > plane[p, 0] + plane[p, 1] * a + plane[p, 2] * b + SUN_MARGIN_M:
+            return SUN_LIT
     return SUN_LIT if h > texels[r, c, 0] + SUN_MARGIN_M else SUN_UNKNOWN
 
 

@@ -334,7 +334,7 @@ class SunMap:
     a0: float
     b0: float
     texel_m: float
-    texels: F32                   # (nb,na,2): bound and covering triangle (-1: none) of each texel
+    texels: F32                   # (nb,na,2): bound and triangle code of each texel (see pack_texels)
     plane: NDArray[np.float64]
 
     def boxes(self, lo: F32, hi: F32) -> NDArray[np.float64]:
@@ -364,12 +364,14 @@ def sun_basis(sun_dir: NDArray[np.float64]) -> NDArray[np.float64]:
 MAX_PACKED_TRIANGLE = 1 << 24   # triangle indices below this are exact in float32
 
 
-def pack_texels(top: NDArray[np.int32], bound: F32) -> F32:
-    """``bound`` (nb,na) and ``top`` (nb,na) side by side in one (nb,na,2) float32 array, so that a
-    lookup reads one cache line instead of two."""
-    if top.size and int(top.max()) >= MAX_PACKED_TRIANGLE:
-        raise SimulationError(f"sun map: {int(top.max()) + 1} triangles, at most {MAX_PACKED_TRIANGLE} fit")
-    return np.stack([bound.astype(np.float32), top.astype(np.float32)], axis=-1)
+def pack_texels(top: NDArray[np.int32], bound: F32, below: NDArray[np.int32]) -> F32:
+    """``bound`` (nb,na) and a triangle code side by side in one (nb,na,2) float32 array, so that a
+    lookup reads one cache line: ``top`` where a triangle covers the texel, else ``-below - 2`` where
+    a plane bounds it from above, else -1."""
+    if top.size and int(max(top.max(), below.max())) >= MAX_PACKED_TRIANGLE:
+        raise SimulationError(f"sun map: more than {MAX_PACKED_TRIANGLE} triangles")
+    code = np.where(top >= 0, top, np.where(below >= 0, -below - 2, -1))
+    return np.stack([bound.astype(np.float32), code.astype(np.float32)], axis=-1)
 
 
 def build_sun_map(parts: list[Part], sun_dir: NDArray[np.float64], region_lo: NDArray[np.float64],
@@ -383,9 +385,10 @@ def build_sun_map(parts: list[Part], sun_dir: NDArray[np.float64], region_lo: ND
     first = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
     triangles = np.concatenate([p.triangles.astype(np.int64) + f for p, f in zip(parts, first, strict=True)])
     vertices = np.concatenate([p.vertices for p in parts]).astype(np.float64) @ basis.T
-    top, bound, plane = sun_map_raster(np.ascontiguousarray(vertices[:, :2]), np.ascontiguousarray(vertices[:, 2]),
-                                       triangles, float(lo[0]), float(lo[1]), texel, na, nb)
-    return SunMap(basis, float(lo[0]), float(lo[1]), texel, pack_texels(top, bound), plane)
+    top, bound, below, plane = sun_map_raster(np.ascontiguousarray(vertices[:, :2]),
+                                              np.ascontiguousarray(vertices[:, 2]), triangles, float(lo[0]),
+                                              float(lo[1]), texel, na, nb)
+    return SunMap(basis, float(lo[0]), float(lo[1]), texel, pack_texels(top, bound, below), plane)
 
 
 # --- world ---------------------------------------------------------------------------------------

@@ -218,6 +218,11 @@ def test_sun_map_decisions_match_exact_shadow_rays():
     decided = state != SUN_UNKNOWN
     assert decided.mean() > 0.8 and exact[decided].mean() > 0.15
     np.testing.assert_array_equal(exact[decided], state[decided] == SUN_SHADOW)
+    # some decisions come from texels that no triangle covers but a plane bounds from above
+    ab = (points @ sun_map.basis.T)[:, :2]
+    col, row = ((ab - [sun_map.a0, sun_map.b0]) / sun_map.texel_m).astype(int).T
+    code = sun_map.texels[row.clip(0, sun_map.texels.shape[0] - 1), col.clip(0, sun_map.texels.shape[1] - 1), 1]
+    assert (decided & (code <= -2)).sum() > 100
 
 
 @pytest.mark.parametrize("condition", ["train", "test1", "test2"])

@@ -14,6 +14,7 @@ the same surfaces the LiDAR measures. ``render_frame`` also returns where the su
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
@@ -137,13 +138,16 @@ def _light(cond: Condition) -> tuple[NDArray[np.float32], ...]:
 
 
 def _shade_first_pass(world: World, scene: Scene, rays: NDArray[np.float32], hits: Hits, cond: Condition,
-                      noise: NDArray[np.float32], out: NDArray[np.uint8], sunlit: NDArray[np.uint8]
-                      ) -> tuple[NDArray[Any], ...]:
+                      noise: NDArray[np.float32], out: NDArray[np.uint8], sunlit: NDArray[np.uint8],
+                      entering: threading.Event | None = None) -> tuple[NDArray[Any], ...]:
     """``camera_pass`` with the world's sun map: shades ``out`` (N,3) except the pending sun-facing pixels,
-    returned as (indices (K,), shadow rays (K,6), albedo (K,3), n.s (K,))."""
+    returned as (indices (K,), shadow rays (K,6), albedo (K,3), n.s (K,)). ``entering`` is set just
+    before the compiled pass, which releases the GIL once it has read its arguments."""
     sun_map = world.sun_map(cond.sun_dir_map())
     boxes = sun_map.boxes(scene.dynamic.lo, scene.dynamic.hi) if scene.dynamic is not None else np.zeros((0, 5))
     sun, sun_rgb, horizon, zenith = _light(cond)
+    if entering is not None:
+        entering.set()
     return camera_pass(rays, hits.t, hits.tri, hits.normal, scene.albedo, scene.texture, NOISE_TABLES, sun,
                        SHADOW_OFFSET_M, sun_map.basis, sun_map.a0, sun_map.b0, 1.0 / sun_map.texel_m,
                        sun_map.texels, sun_map.plane, boxes, sun_rgb, horizon, zenith, np.float32(cond.ambient),
@@ -193,11 +197,17 @@ def render_frame(world: World, T_map_cam: NDArray[np.float64], camera: CameraMod
     _, sun_rgb, horizon, _ = _light(cond)
     spans = [slice(n * j // CAMERA_SPANS, n * (j + 1) // CAMERA_SPANS) for j in range(CAMERA_SPANS)]
     jobs = []
+    entering = None
     for span in spans:
         rays = _world_rays(T_map_cam, camera, span)
+        if entering is not None:
+            # Open3D keeps the GIL while it casts: let the shading thread into its compiled pass first
+            entering.wait()
         hits = scene.cast(rays, _span_candidates(candidates, span))
+        entering = threading.Event()
         jobs.append((hits, _worker().submit(_shade_first_pass, world, scene, rays, hits, cond,
-                                            noise[3 * span.start:3 * span.stop], out[span], sunlit[span])))
+                                            noise[3 * span.start:3 * span.stop], out[span], sunlit[span],
+                                            entering)))
     for span, (hits, job) in zip(spans, jobs, strict=True):
         pending, shadow, albedo, cos_sun = job.result()
         shade_pending(pending, albedo, cos_sun, scene.occluded(shadow), hits.normal, sun_rgb, horizon,

@@ -178,7 +178,8 @@ class CameraModel:
         return CameraModel("pinhole", self.width, self.height, self.K.copy(), np.zeros(5))
 
     def undistort_image(self, image: NDArray[np.generic], interpolation: int = cv2.INTER_LINEAR) -> NDArray[np.generic]:
-        """Resample ``image`` (H,W[,C]) to :meth:`undistorted` (same K, no distortion)."""
+        """Resample ``image`` (H,W[,C]) to :meth:`undistorted` (same K, no distortion); pixels with no
+        source in ``image`` are 0."""
         h, w = image.shape[:2]
         if (w, h) != self.size:
             raise InputError(f"image: expected {self.width}x{self.height} for these intrinsics, got {w}x{h}")
@@ -189,7 +190,14 @@ class CameraModel:
                 self.K, self.distortion, np.eye(3), self.K, self.size, cv2.CV_32FC1)
         else:
             map1, map2 = cv2.initUndistortRectifyMap(self.K, self.distortion, None, self.K, self.size, cv2.CV_32FC1)
-        return cv2.remap(np.asarray(image), map1, map2, interpolation)
+        if np.isfinite(self.max_valid_r2):
+            # pixels whose ray lies beyond the fold of the distortion have no source: empty (0)
+            u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+            xy = self._from_pixels(np.column_stack([u.ravel(), v.ravel()]))
+            folded = (np.einsum("ij,ij->i", xy, xy) >= self.max_valid_r2).reshape(h, w)
+            map1[folded] = -1.0
+            map2[folded] = -1.0
+        return cv2.remap(np.asarray(image), map1, map2, interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
     def scaled(self, width: int, height: int) -> CameraModel:
         """This camera resampled to ``width`` x ``height`` (pixel-centre convention kept)."""

@@ -86,6 +86,17 @@ def test_undistort_image_moves_features_to_pinhole_positions():
     assert abs(xs.mean() - expected[0]) < 1.0 and abs(ys.mean() - expected[1]) < 1.0
 
 
+def test_undistort_image_leaves_folded_pixels_empty():
+    cam = pinhole(320, 240, 150, 150, 159.5, 119.5, (-0.6, 0.0, 0.0, 0.0, 0.0))  # folds at r = 0.745
+    und = cam.undistort_image(np.full((240, 320), 255, np.uint8), cv2.INTER_NEAREST)
+    u, v = np.meshgrid(np.arange(320.0), np.arange(240.0))
+    r2 = ((u - 159.5) ** 2 + (v - 119.5) ** 2) / 150.0**2
+    beyond = r2 >= cam.max_valid_r2
+    assert beyond.sum() > 1000 and np.all(und[beyond] == 0)
+    # inside the fold every pixel has its source in the image
+    assert np.all(und[r2 < 0.9 * cam.max_valid_r2] == 255)
+
+
 def test_scaled_camera_keeps_pixel_centres():
     cam = pinhole(1280, 720, 700, 700, 639.5, 359.5)
     half = cam.scaled(640, 360)

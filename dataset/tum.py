@@ -32,8 +32,12 @@ def _seconds_text_to_ns(text: str) -> int:
     return sign * (int(whole or "0") * 1_000_000_000 + int(frac))
 
 
+QUATERNION_NORM_TOLERANCE = 1e-3
+
+
 def read_tum(path: str | os.PathLike[str]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-    """Read a TUM file: (stamps_ns (N,), T_world_body (N,4,4)). Quaternions are normalised."""
+    """Read a TUM file: (stamps_ns (N,), T_world_body (N,4,4)). Quaternions within
+    QUATERNION_NORM_TOLERANCE of unit length (rounding in the text) are normalised; others are an error."""
     p = Path(path)
     try:
         lines = p.read_text(encoding="utf-8").splitlines()
@@ -60,8 +64,11 @@ def read_tum(path: str | os.PathLike[str]) -> tuple[NDArray[np.int64], NDArray[n
         bad = int(np.flatnonzero(~np.isfinite(arr).all(axis=1))[0])
         raise FormatError(f"{p}: pose {bad} has NaN or inf")
     norms = np.linalg.norm(arr[:, 3:], axis=1)
-    if np.any(norms < 1e-9):
-        raise FormatError(f"{p}: pose {int(np.argmin(norms))} has a zero quaternion")
+    off = np.abs(norms - 1.0)
+    if np.any(off > QUATERNION_NORM_TOLERANCE):
+        bad = int(np.argmax(off))
+        raise FormatError(f"{p}: pose {bad} has a quaternion of norm {norms[bad]:.6g}, expected 1 (columns "
+                          "'t tx ty tz qx qy qz qw')")
     return np.asarray(stamps, dtype=np.int64), poses_from_tq(arr[:, :3], arr[:, 3:] / norms[:, None])
 
 

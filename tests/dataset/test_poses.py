@@ -11,7 +11,7 @@ from fusionloc.dataset.bagread import Bag
 from fusionloc.dataset.deskew import deskew_points, point_times_ns
 from fusionloc.dataset.poses import GrowingTrack, PoseTrack, read_pose_track, read_static_transforms
 from fusionloc.dataset.tum import read_tum
-from fusionloc.errors import InputError
+from fusionloc.errors import FormatError, InputError
 from fusionloc.tools import export_poses
 
 
@@ -164,3 +164,15 @@ def test_slerp_matrices_matches_scipy_including_large_angles():
         np.testing.assert_allclose(got[i], want, atol=1e-9)
     want_all = (R_a * Rotation.from_rotvec((R_a.inv() * R_b).as_rotvec() * frac[:, None])).as_matrix()
     np.testing.assert_allclose(got, want_all, atol=1e-9)
+
+
+def test_read_tum_normalises_rounding_and_rejects_non_unit_quaternions(tmp_path):
+    path = tmp_path / "poses.tum"
+    path.write_text("1.0 0 0 0 0 0 0.7071 0.7071\n2.0 1 0 0 0 0 0 1\n")
+    stamps, T = read_tum(path)
+    assert stamps.tolist() == [1_000_000_000, 2_000_000_000]
+    np.testing.assert_allclose(T[0, :3, :3] @ T[0, :3, :3].T, np.eye(3), atol=1e-12)
+    # a quaternion that is not close to unit length is a wrong file (e.g. columns in another order)
+    path.write_text("1.0 0 0 0 0 0 0 1\n2.0 1 2 3 0.5 0.5 0.5 0.2\n")
+    with pytest.raises(FormatError, match=r"poses.tum: pose 1 has a quaternion of norm 0\.8888"):
+        read_tum(path)

@@ -1,4 +1,8 @@
-"""``projection-vs-open3d``: project + z-buffer a VLP-16-like scan into a 1280x720 range image."""
+"""``projection-vs-open3d``: project + z-buffer a VLP-16-like scan into a 1280x720 range image.
+
+The reference is Open3D's ``project_to_depth_image`` at its faster thread setting: its parallel
+z-buffer runs about 2.5x slower on this machine's 2 threads than on one, so both are timed and
+the better one is compared."""
 
 from __future__ import annotations
 
@@ -50,7 +54,13 @@ def rows(quick: bool) -> list[BenchRow]:
     both = (a > 0) & (b > 0)
     agree = bool(both.sum() > 0.95 * (b > 0).sum() and np.abs(a[both] - b[both]).max() < 1e-4)
     t_ours = median_seconds(ours, repeats)
+    default_threads = o3d.utility.get_max_threads()
     t_ref = median_seconds(reference, repeats)
+    try:
+        o3d.utility.set_max_threads(1)
+        t_ref = min(t_ref, median_seconds(reference, repeats))
+    finally:
+        o3d.utility.set_max_threads(default_threads)
     ratio = t_ref / t_ours
     return [BenchRow("projection-vs-open3d", t_ours * 1e3, t_ref * 1e3, "ms", ratio, ">= 1.5",
                      bool(check(ratio, ">=", 1.5)) and agree)]

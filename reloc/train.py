@@ -469,9 +469,8 @@ def _finish_average(averaged: AveragedModel, train_set: PoseDataset, loader: Any
         err_m, err_deg = pose_errors(*predict_labels(net, val_loader, device))
         value = float(np.median(err_m))
         log.info("weight average of the last epochs: val median %.3f m / %.3f deg", value, np.median(err_deg))
-    summary = {"swa_val_median_m": value}
     save_checkpoint(run_dir / SWA, {**{k: v for k, v in payload.items() if k not in ("swa", "optimizer")},
-                                    "model": net.state_dict(), **summary})
+                                    "model": net.state_dict(), "swa_val_median_m": value})
     return value
 
 

@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fusionloc.calib.camera import CameraModel
+from fusionloc.calib.edges import sobel_magnitude
 from fusionloc.calib.target import TargetBoard
 from fusionloc.calib.transforms import make_transform, transform_points
 from fusionloc.errors import CalibrationError
@@ -103,9 +104,7 @@ def _region_holes(grey: NDArray[np.uint8], cfg: ImageDetectConfig, min_area_px: 
     hole, whatever shows through it (sky, a facade, textured asphalt of the same grey), is a hole
     in that region. Returns ellipse circles (M,3) x, y, r and their contour pixels (K,2)."""
     smooth = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), cfg.flat_blur_px)
-    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0)
-    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1)
-    flat = (np.sqrt(gx * gx + gy * gy) / 8.0 < cfg.flat_gradient).astype(np.uint8)
+    flat = (sobel_magnitude(smooth) / 8.0 < cfg.flat_gradient).astype(np.uint8)
     count, labels, stats, _ = cv2.connectedComponentsWithStats(flat, connectivity=4)
     circles, rims = [], []
     for c in range(1, count):

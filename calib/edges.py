@@ -36,13 +36,17 @@ def grey_float(image: NDArray[np.generic]) -> NDArray[np.float32]:
     return img.astype(np.float32)
 
 
-def sobel_edges(image: NDArray[np.generic]) -> NDArray[np.float32]:
-    """Edge image E (H,W) float32: Sobel gradient magnitude of the grey image, scaled to max 1."""
-    grey = grey_float(image)
+def sobel_magnitude(grey: NDArray[np.float32]) -> NDArray[np.float32]:
+    """3x3 Sobel gradient magnitude sqrt(gx^2 + gy^2) (H,W) float32 of a float32 image."""
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
     # elementwise IEEE float32 arithmetic: the same bits on every run (cv2.magnitude's are not)
-    magnitude = np.sqrt(gx * gx + gy * gy)
+    return np.sqrt(gx * gx + gy * gy)
+
+
+def sobel_edges(image: NDArray[np.generic]) -> NDArray[np.float32]:
+    """Edge image E (H,W) float32: Sobel gradient magnitude of the grey image, scaled to max 1."""
+    magnitude = sobel_magnitude(grey_float(image))
     peak = float(magnitude.max(initial=0.0))
     return magnitude / np.float32(peak) if peak > 0 else magnitude
 

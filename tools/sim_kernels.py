@@ -5,8 +5,10 @@ vectorised ``Scene.albedo_at`` / ``reflectivity_at`` and the fused camera kernel
 first hits of all pixel rays into 8-bit RGB in one pass. Cast shadows of the static world come from
 an exact sun-space height map (``sun_map_raster``, built once per world and sun direction): a texel
 that one triangle covers above all others tells the exact height of the highest surface on every sun
-ray through it, so a hit point clearly above or below it is lit or shadowed; the pixels it leaves
-open (near silhouette edges, under dynamic objects) get an exact shadow ray. The loops run on the
+ray through it, so a hit point clearly above or below it is lit or shadowed; elsewhere a point
+clearly above a plane that bounds every surface of its texel (e.g. where coplanar triangles meet)
+is lit. The pixels it leaves open (near silhouette edges, under dynamic objects) get an exact
+shadow ray. The loops run on the
 calling thread: next to Open3D's own ray-casting threads, numba's parallel loops (workqueue layer)
 measured slower on a busy 2-core machine (3.2 vs 3.8 frames/s). The camera kernels release the GIL
 so that the camera shades one span of pixels while Open3D casts the next.

@@ -8,10 +8,10 @@ that one triangle covers above all others tells the exact height of the highest 
 ray through it, so a hit point clearly above or below it is lit or shadowed; elsewhere a point
 clearly above a plane that bounds every surface of its texel (e.g. where coplanar triangles meet)
 is lit. The pixels it leaves open (near silhouette edges, under dynamic objects) get an exact
-shadow ray. The loops run on the
-calling thread: next to Open3D's own ray-casting threads, numba's parallel loops (workqueue layer)
-measured slower on a busy 2-core machine (3.2 vs 3.8 frames/s). The camera kernels release the GIL
-so that the camera shades one span of pixels while Open3D casts the next.
+shadow ray. The loops run on the calling thread: next to Open3D's own ray-casting threads,
+numba's parallel loops (workqueue layer) measured slower on a busy 2-core machine (3.2 vs 3.8
+frames/s). The camera kernels release the GIL so that the camera shades one span of pixels while
+Open3D casts the next.
 """
 
 from __future__ import annotations
@@ -165,6 +165,18 @@ def _chord(xa: float, ya: float, xb: float, yb: float, xc: float, yc: float, y: 
 RASTER_COVER, RASTER_BOUNDS, RASTER_BELOW = range(3)   # the passes of sun_map_raster
 
 
+@njit(cache=True, inline="always")
+def _plane_min(c0: float, c1: float, c2: float, x0: float, y0: float, texel: float) -> float:
+    """Minimum of the plane c0 + c1 a + c2 b over the texel [x0, x0 + texel] x [y0, y0 + texel] (a corner)."""
+    return c0 + c1 * x0 + c2 * y0 + min(c1 * texel, 0.0) + min(c2 * texel, 0.0)
+
+
+@njit(cache=True, inline="always")
+def _plane_max(c0: float, c1: float, c2: float, x0: float, y0: float, texel: float) -> float:
+    """Maximum of the plane c0 + c1 a + c2 b over the texel [x0, x0 + texel] x [y0, y0 + texel] (a corner)."""
+    return c0 + c1 * x0 + c2 * y0 + max(c1 * texel, 0.0) + max(c2 * texel, 0.0)
+
+
 @njit(cache=True)
 def _raster_pass(ab: np.ndarray, h: np.ndarray, triangles: np.ndarray, plane: np.ndarray, valid: np.ndarray,
                  a0: float, b0: float, texel: float, top: np.ndarray, lower: np.ndarray, upper: np.ndarray,
@@ -209,8 +221,8 @@ def _raster_pass(ab: np.ndarray, h: np.ndarray, triangles: np.ndarray, plane: np
                 c_hi = int(np.floor((hi - a0) / texel))
             for c in range(max(c_lo, 0), min(c_hi, na - 1) + 1):
                 x0 = a0 + c * texel
-                if stage == RASTER_COVER:  # a plane's minimum over the texel is at a corner
-                    low = c0 + c1 * x0 + c2 * y0 + min(c1 * texel, 0.0) + min(c2 * texel, 0.0)
+                if stage == RASTER_COVER:
+                    low = _plane_min(c0, c1, c2, x0, y0, texel)
                     if low > lower[r, c]:
                         lower[r, c] = low
                         top[r, c] = k
@@ -222,17 +234,15 @@ def _raster_pass(ab: np.ndarray, h: np.ndarray, triangles: np.ndarray, plane: np
                         continue
                     # min over the texel of (plane p - surface k) must not be negative
                     if valid[k]:
-                        d0, d1, d2 = plane[p, 0] - c0, plane[p, 1] - c1, plane[p, 2] - c2
-                        gap = d0 + d1 * x0 + d2 * y0 + min(d1 * texel, 0.0) + min(d2 * texel, 0.0)
+                        gap = _plane_min(plane[p, 0] - c0, plane[p, 1] - c1, plane[p, 2] - c2, x0, y0, texel)
                     else:
-                        gap = (plane[p, 0] + plane[p, 1] * x0 + plane[p, 2] * y0 + min(plane[p, 1] * texel, 0.0)
-                               + min(plane[p, 2] * texel, 0.0)) - h_max
+                        gap = _plane_min(plane[p, 0], plane[p, 1], plane[p, 2], x0, y0, texel) - h_max
                     if gap < -SUN_MAP_TOLERANCE_M:
                         highest[r, c] = -1
                     continue
                 high = h_max
                 if valid[k]:
-                    high = min(high, c0 + c1 * x0 + c2 * y0 + max(c1 * texel, 0.0) + max(c2 * texel, 0.0))
+                    high = min(high, _plane_max(c0, c1, c2, x0, y0, texel))
                     if high > highest_high[r, c]:
                         highest_high[r, c] = high
                         highest[r, c] = k
@@ -240,8 +250,7 @@ def _raster_pass(ab: np.ndarray, h: np.ndarray, triangles: np.ndarray, plane: np
                     continue
                 upper[r, c] = max(upper[r, c], high)
                 if t >= 0 and not conflict[r, c] and high > lower[r, c] + SUN_MAP_TOLERANCE_M:
-                    d0, d1, d2 = plane[t, 0] - c0, plane[t, 1] - c1, plane[t, 2] - c2
-                    gap = d0 + d1 * x0 + d2 * y0 + min(d1 * texel, 0.0) + min(d2 * texel, 0.0)
+                    gap = _plane_min(plane[t, 0] - c0, plane[t, 1] - c1, plane[t, 2] - c2, x0, y0, texel)
                     conflict[r, c] = not valid[k] or gap < -SUN_MAP_TOLERANCE_M
 
 
@@ -288,9 +297,7 @@ def sun_map_raster(ab: np.ndarray, h: np.ndarray, triangles: np.ndarray, a0: flo
             if k < 0:
                 continue
             x0, y0 = a0 + c * texel, b0 + r * texel   # every surface of the texel is below the cover's top corner
-            high = (plane[k, 0] + plane[k, 1] * x0 + plane[k, 2] * y0
-                    + max(plane[k, 1] * texel, 0.0) + max(plane[k, 2] * texel, 0.0))
-            upper[r, c] = max(upper[r, c], high)
+            upper[r, c] = max(upper[r, c], _plane_max(plane[k, 0], plane[k, 1], plane[k, 2], x0, y0, texel))
             if conflict[r, c]:
                 top[r, c] = -1
     _raster_pass(ab, h, triangles, plane, valid, a0, b0, texel, top, lower, upper, conflict, highest,

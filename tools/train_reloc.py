@@ -81,7 +81,11 @@ def resolve_config(args: argparse.Namespace) -> Any:
     for dest, name in FIELD_OF.items():
         if dest in given:
             value = given[dest]
-            setattr(cfg, name, list(value) if name == "resize" else value)
+            if name == "resize":
+                value = list(value)
+            elif name == "dataset":     # absolute, so the run's config.yaml works from any folder
+                value = str(Path(value).absolute())
+            setattr(cfg, name, value)
     return cfg
 
 

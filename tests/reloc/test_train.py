@@ -18,6 +18,7 @@ from fusionloc.reloc.checkpoint import load_checkpoint
 from fusionloc.reloc.data import labels_from_poses, poses_from_labels
 from fusionloc.reloc.inference import load_run
 from fusionloc.reloc.train import TrainConfig, read_config, train
+from fusionloc.tools.eval_reloc import run_dataset
 from fusionloc.tools.train_reloc import build_parser, main, resolve_config
 
 TINY = ["--resize", "80x64", "--crop", "64", "--batch-size", "4", "--workers", "0", "--threads", "1",
@@ -35,7 +36,7 @@ def tiny_config(dataset: Path, run_dir: Path, **changes: object) -> TrainConfig:
     return replace(cfg, **changes)
 
 
-def test_cli_tiny_run_end_to_end(dataset: Path, tmp_path: Path) -> None:
+def test_cli_tiny_run_end_to_end(dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     run = tmp_path / "run"
     assert main([str(dataset), "-o", str(run), "--epochs", "1", "--val-split", "val", *TINY, "--workers", "1"]) == 0
     assert sorted(p.name for p in run.iterdir()) == ["checkpoint_best.pt", "checkpoint_last.pt", "config.yaml",
@@ -62,6 +63,15 @@ def test_cli_tiny_run_end_to_end(dataset: Path, tmp_path: Path) -> None:
     assert single.shape == (4, 4) and np.allclose(single[:3, :3] @ single[:3, :3].T, np.eye(3), atol=1e-9)
     with pytest.raises(TrainingError, match="range_mm_uint16 is missing"):
         predictor.predict(rgb, None)
+
+    # a relative dataset path is stored absolute: eval-reloc finds it from another working folder
+    monkeypatch.chdir(dataset.parent)
+    relative_run = tmp_path / "relative"
+    assert main([dataset.name, "-o", str(relative_run), "--epochs", "1", *TINY]) == 0
+    stored = Path(read_config(relative_run / "config.yaml")["dataset"])
+    assert stored.is_absolute() and stored.resolve() == dataset.resolve()
+    monkeypatch.chdir(tmp_path)
+    assert run_dataset(relative_run, None).resolve() == dataset.resolve()
 
     # the saved config reloads: --config gives the same setup; the output exists without --overwrite
     reloaded = resolve_config(build_parser().parse_args(["--config", str(run / "config.yaml"), "-o", "other"]))

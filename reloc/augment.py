@@ -1,6 +1,6 @@
 """Training-time augmentation for appearance change between recordings (light, season).
 
-Two independent options, both off by default (the paper trains with random crops only):
+Three independent options, all off by default (the paper trains with random crops only):
 
 * colour jitter of strength ``s``: the RGB values of a sample go through one random affine colour
   map ``x' = c·(M·x − m) + m`` clipped to [0, 1], where ``M = b · H(θ) · S(a) · diag(g)`` combines
@@ -8,6 +8,9 @@ Two independent options, both off by default (the paper trains with random crops
   brightness gain ``b = exp(U(−s, s))``, a saturation blend ``S(a) = a·I + (1 − a)·1·wᵀ`` with the
   Rec. 601 luma weights ``w`` and ``a ~ U(1 − s, 1 + s)``, a hue rotation ``H(θ)`` about the grey
   axis by ``θ ~ U(−s·30°, s·30°)``, and a contrast ``c ~ U(1 − s, 1 + s)`` about the mean grey ``m``;
+* random shadows with probability ``p_s``: one to three random convex polygons of the sample are
+  darkened or brightened by a factor ``f = exp(U(−1, 0.4))`` (sun and shadow move with the time of
+  day and the season, so a shadow edge of the training drive is no landmark);
 * RGB dropout with probability ``p``: an RGB-D sample's colour channels are replaced by the
   training mean colour, so the network must also localise from range alone (modality dropout,
   Neverova et al. 2015, "ModDrop").
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -48,22 +52,41 @@ def colour_matrix(strength: float, rng: np.random.Generator) -> tuple[NDArray[np
     return brightness * hue @ saturation @ np.diag(gains), float(contrast)
 
 
+SHADOW_LOG_GAIN = (-1.0, 0.4)   # range of log f for a shadow (f < 1) or sun patch (f > 1)
+SHADOW_MAX_POLYGONS = 3
+
+
+def shadow_gain(shape_hw: tuple[int, int], rng: np.random.Generator) -> NDArray[np.float32]:
+    """(H,W,1) multiplicative gain of one to SHADOW_MAX_POLYGONS random convex polygons: the convex hull
+    of 3-6 points drawn over the image widened by half its size on each side, each with its own gain."""
+    height, width = shape_hw
+    gain = np.ones((height, width), dtype=np.float32)
+    for _ in range(int(rng.integers(1, SHADOW_MAX_POLYGONS + 1))):
+        points = rng.uniform(-0.5, 1.5, (int(rng.integers(3, 7)), 2)) * np.array([width, height])
+        hull = cv2.convexHull(np.round(points).astype(np.int32))
+        mask = np.zeros((height, width), dtype=np.uint8)
+        cv2.fillConvexPoly(mask, hull, 1)
+        gain[mask.astype(bool)] *= np.float32(np.exp(rng.uniform(*SHADOW_LOG_GAIN)))
+    return gain[..., None]
+
+
 @dataclass(frozen=True)
 class Augmentation:
-    """Colour jitter strength in [0, 1] and RGB dropout probability in [0, 1]."""
+    """Colour jitter strength in [0, 1], shadow and RGB dropout probabilities in [0, 1]."""
 
     color_jitter: float = 0.0
     rgb_dropout: float = 0.0
+    shadows: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("color_jitter", "rgb_dropout"):
+        for name in ("color_jitter", "rgb_dropout", "shadows"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise TrainingError(f"{name}: expected a value in [0, 1], got {value}")
 
     @property
     def active(self) -> bool:
-        return self.color_jitter > 0 or self.rgb_dropout > 0
+        return self.color_jitter > 0 or self.rgb_dropout > 0 or self.shadows > 0
 
     def apply(self, image_hwc: NDArray[np.float32], rng: np.random.Generator,
               mean_rgb: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -75,6 +98,8 @@ class Augmentation:
             mapped = rgb.reshape(-1, 3) @ M.T.astype(np.float32)
             grey = np.float32(mapped.mean())
             rgb[...] = np.clip(contrast * (mapped - grey) + grey, 0.0, 1.0).reshape(rgb.shape)
+        if self.shadows > 0 and rng.random() < self.shadows:
+            np.clip(rgb * shadow_gain(rgb.shape[:2], rng), 0.0, 1.0, out=rgb)
         if self.rgb_dropout > 0 and out.shape[2] == 4 and rng.random() < self.rgb_dropout:
             rgb[...] = mean_rgb[:3]
         return out

@@ -103,6 +103,7 @@ class TrainConfig:
     dropout: float = 0.5
     color_jitter: float = 0.0  # strength of the random colour map (reloc/augment.py)
     rgb_dropout: float = 0.0  # probability of training an RGB-D sample on range alone
+    shadows: float = 0.0  # probability of random shadow polygons on a sample's RGB
     swa_epochs: int = 0  # average the weights of the last N epochs into checkpoint_swa.pt; 0 = off
     progress: bool = True
 
@@ -122,7 +123,7 @@ class TrainConfig:
                 raise TrainingError(f"{name}: expected a positive integer, got {getattr(self, name)}")
         if not (self.lr > 0 and math.isfinite(self.lr)) or not self.beta > 0:
             raise TrainingError(f"lr, beta: expected positive finite values, got {self.lr}, {self.beta}")
-        Augmentation(self.color_jitter, self.rgb_dropout)  # raises on values outside [0, 1]
+        Augmentation(self.color_jitter, self.rgb_dropout, self.shadows)  # raises on values outside [0, 1]
         if not 0 <= self.swa_epochs <= self.epochs:
             raise TrainingError(f"swa_epochs: expected 0 .. epochs ({self.epochs}), got {self.swa_epochs}")
         if self.lr_schedule not in LR_SCHEDULES:
@@ -331,7 +332,7 @@ def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
         norm = compute_normalization(cfg.dataset, cfg.train_split, cfg.channels, tuple(cfg.resize))
     resize_wh = (cfg.resize[0], cfg.resize[1])
     train_set = PoseDataset(cfg.dataset, cfg.train_split, cfg.channels, resize_wh, cfg.crop, norm, True, cfg.seed,
-                            Augmentation(cfg.color_jitter, cfg.rgb_dropout))
+                            Augmentation(cfg.color_jitter, cfg.rgb_dropout, cfg.shadows))
     val_set = (PoseDataset(cfg.dataset, cfg.val_split, cfg.channels, resize_wh, cfg.crop, norm, False)
                if cfg.val_split else None)
     positions_m = torch.from_numpy(train_set.reader.manifest.T_world_cam[:, :3, 3].copy())

@@ -22,7 +22,7 @@ FIELD_OF = {"dataset": "dataset", "output": "run_dir", "channels": "channels", "
             "amp": "amp", "workers": "workers", "val_split": "val_split", "train_split": "train_split",
             "freeze_bn": "freeze_bn", "threads": "threads", "progress": "progress", "weight_decay": "weight_decay",
             "lr_schedule": "lr_schedule", "color_jitter": "color_jitter", "rgb_dropout": "rgb_dropout",
-            "swa_epochs": "swa_epochs"}
+            "shadows": "shadows", "swa_epochs": "swa_epochs"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -51,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--val-split", metavar="NAME", help="validation split for checkpoint_best.pt")
     parser.add_argument("--color-jitter", type=float, metavar="S",
                         help="random colour map of strength S in [0, 1] (light, season; default 0)")
+    parser.add_argument("--shadows", type=float, metavar="P",
+                        help="darken or brighten random polygons of a sample's RGB with probability P (default 0)")
     parser.add_argument("--rgb-dropout", type=float, metavar="P",
                         help="rgbd: train a sample on range alone with probability P (default 0)")
     parser.add_argument("--swa-epochs", type=non_negative_int, metavar="N",

@@ -1,4 +1,4 @@
-"""Colour jitter and RGB dropout: identities, ranges, reproducibility, range channel untouched."""
+"""Colour jitter, random shadows and RGB dropout: identities, ranges, reproducibility, range channel untouched."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import torch
 from train_fixtures import write_tiny_dataset
 
 from fusionloc.errors import TrainingError
-from fusionloc.reloc.augment import Augmentation, colour_matrix, hue_rotation
+from fusionloc.reloc.augment import SHADOW_LOG_GAIN, Augmentation, colour_matrix, hue_rotation, shadow_gain
 from fusionloc.reloc.data import PoseDataset, compute_normalization
 
 
@@ -64,7 +64,33 @@ def test_rgb_dropout_replaces_colour_by_the_mean_only_for_rgbd() -> None:
     assert 0.2 < dropped < 0.4
 
 
-@pytest.mark.parametrize("field,value", [("color_jitter", 1.5), ("rgb_dropout", -0.1)])
+def test_shadows_scale_polygons_of_the_colour_only() -> None:
+    image = _image(np.random.default_rng(8))
+    image[..., :3] = 0.5
+    gains = []
+    for s in range(20):
+        gain = shadow_gain(image.shape[:2], np.random.default_rng(s))
+        assert gain.shape == (16, 20, 1) and gain.dtype == np.float32
+        lo, hi = np.exp(SHADOW_MAX_LOG_SPAN)
+        assert lo <= gain.min() and gain.max() <= hi
+        gains.append(gain)
+        out = Augmentation(shadows=1.0).apply(image, np.random.default_rng(s), np.zeros(4, np.float32))
+        np.testing.assert_array_equal(out[..., 3], image[..., 3])
+        # a shadow has one gain per region: all three channels scale alike, clipped to [0, 1]
+        np.testing.assert_allclose(out[..., 0], out[..., 2])
+        assert out[..., :3].min() >= 0.0 and out[..., :3].max() <= 1.0
+    changed = np.mean([np.mean(g != 1.0) for g in gains])
+    assert 0.05 < changed < 0.95          # polygons cover part of the image, not all of it
+    np.testing.assert_array_equal(shadow_gain((16, 20), np.random.default_rng(3)), gains[3])
+    kept = [Augmentation(shadows=0.25).apply(image, np.random.default_rng(s), np.zeros(4, np.float32))
+            for s in range(200)]
+    assert 0.15 < np.mean([not np.array_equal(k, image) for k in kept]) < 0.35
+
+
+SHADOW_MAX_LOG_SPAN = (3 * SHADOW_LOG_GAIN[0], 3 * SHADOW_LOG_GAIN[1])   # up to three polygons overlap
+
+
+@pytest.mark.parametrize("field,value", [("color_jitter", 1.5), ("rgb_dropout", -0.1), ("shadows", 2.0)])
 def test_out_of_range_options_are_refused(field: str, value: float) -> None:
     with pytest.raises(TrainingError, match=field):
         Augmentation(**{field: value})

@@ -4,7 +4,8 @@ Each particle carries a position (m), an orientation quaternion (x y z w), a lin
 (m/s) and an angular velocity (rad/s), all in the world frame. One step:
 
 1. predict: constant-velocity motion (Algorithm 1, line 6) driven by white linear and angular
-   acceleration noise, so the position and orientation process noise are set separately;
+   acceleration noise, so the position and orientation process noise are set separately, plus an
+   optional random walk of the position itself (``position_noise_m``);
 2. weight: wᵢ ∝ exp(-‖P̂ₜ - xᵢ‖² / 2σ²) with the regressed pose P̂ₜ (line 7), in log space;
    the position and quaternion parts may have separate scales;
 3. estimate: weighted mean position, Markley quaternion average, 6x6 covariance;
@@ -47,6 +48,9 @@ class FilterConfig:
 
     Process noise is a random walk of the velocities: ``velocity_noise_m_s`` and
     ``angular_velocity_noise_rad_s`` are their standard deviations after one second (per √s).
+    ``position_noise_m`` adds a random walk of the position (m per √s) beyond the constant-velocity
+    motion: with a regressor whose errors persist for a second or more, it lets the filter follow
+    the measurements instead of extrapolating a velocity learnt from a biased stretch.
     """
 
     particles: int = 1000
@@ -55,6 +59,7 @@ class FilterConfig:
     sigma_orientation: float | None = None  # quaternion distance ‖q̂ - q‖ (≈ half-angle, rad); None: sigma
     velocity_noise_m_s: float = 1.0
     angular_velocity_noise_rad_s: float = 0.2
+    position_noise_m: float = 0.0
     init_position_m: float = 0.5
     init_orientation_rad: float = 0.05
     init_velocity_m_s: float = 2.0
@@ -76,7 +81,8 @@ class FilterConfig:
             value = getattr(self, name)
             if value is not None and not (value > 0 and math.isfinite(value)):
                 raise FilterError(f"{name}: expected a finite value > 0, got {value}")
-        for name in ("velocity_noise_m_s", "angular_velocity_noise_rad_s", "init_position_m", "init_orientation_rad",
+        for name in ("velocity_noise_m_s", "angular_velocity_noise_rad_s", "position_noise_m", "init_position_m",
+                     "init_orientation_rad",
                      "init_velocity_m_s", "init_angular_velocity_rad_s"):
             value = getattr(self, name)
             if not (value >= 0 and math.isfinite(value)):
@@ -178,7 +184,7 @@ class ParticleFilter:
         self.state[:, rows] = seeded
 
     def _predict(self, dt_s: float) -> None:
-        """Constant-velocity motion (Algorithm 1, line 6) with velocity random walks.
+        """Constant-velocity motion (Algorithm 1, line 6) with velocity random walks (and the position's).
 
         Over dt the velocity changes by δv ~ N(0, σ² dt) and the pose moves by (v + δv/2) dt,
         the exact integral of a velocity ramping linearly from v to v + δv; likewise for rotation.
@@ -189,6 +195,9 @@ class ParticleFilter:
         step = velocities + 0.5 * dv
         step *= dt_s
         s[POS] += step[0:3]
+        if self.config.position_noise_m > 0:
+            s[POS] += self.rng.standard_normal((3, s.shape[1]), dtype=np.float32) * np.float32(
+                self.config.position_noise_m * math.sqrt(dt_s))
         velocities += dv
         q = quat.multiply(quat.exp_rotvec(step[3:6].T), s[QUAT].T)
         q_rows = q.T

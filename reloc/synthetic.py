@@ -2,7 +2,8 @@
 
 Used to test and benchmark the particle filter: a vehicle-like drive (smoothly varying speed and
 yaw rate, camera looking forward) and regressor-like measurements (Gaussian noise plus a fraction
-of gross outliers).
+of gross outliers, or a slowly varying position bias: the errors of a CNN regressor persist over
+neighbouring frames).
 """
 
 from __future__ import annotations
@@ -60,3 +61,21 @@ def noisy_measurements(T_world_cam: Array, position_std_m: float, rotation_std_r
     outliers = g.random(n) < outlier_fraction
     out[outliers, :3, 3] += g.normal(0.0, outlier_std_m, (int(outliers.sum()), 3))
     return out, outliers
+
+
+def biased_measurements(stamps_ns: NDArray[np.int64], T_world_cam: Array, bias_std_m: float, correlation_s: float,
+                        position_std_m: float, rng: RngLike = None) -> Array:
+    """Measured poses (N,4,4) whose positions carry a first-order autoregressive bias per axis,
+    b_k = a b_{k-1} + sqrt(1 - a^2) N(0, bias_std_m^2) with a = exp(-dt / correlation_s), plus white
+    Gaussian noise of ``position_std_m``; orientations are exact."""
+    g = as_generator(rng)
+    n = len(T_world_cam)
+    decay = np.exp(-np.diff(np.asarray(stamps_ns, dtype=np.float64) * 1e-9) / correlation_s)
+    bias = np.empty((n, 3))
+    bias[0] = g.normal(0.0, bias_std_m, 3)
+    for k in range(1, n):
+        a = decay[k - 1]
+        bias[k] = a * bias[k - 1] + np.sqrt(1.0 - a * a) * g.normal(0.0, bias_std_m, 3)
+    out = np.array(T_world_cam, dtype=np.float64)
+    out[:, :3, 3] += bias + g.normal(0.0, position_std_m, (n, 3))
+    return out

@@ -45,8 +45,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="position sigma in m (default --sigma)")
     parser.add_argument("--sigma-orientation", type=positive_float, metavar="S",
                         help="quaternion-distance sigma (default --sigma)")
-    parser.add_argument("--sigma-from", metavar="SPLIT", help="set the filter's sigmas and gates from the run's "
-                        "errors on this held-out split (e.g. val) instead of --sigma")
+    parser.add_argument("--position-noise", type=float, default=0.0, metavar="M",
+                        help="random walk of the position in m per sqrt(s) (default 0)")
+    parser.add_argument("--sigma-from", metavar="SPLIT", help="set the filter's sigmas, gates and position random "
+                        "walk from the run's errors on this held-out split (e.g. val) instead of --sigma")
     parser.add_argument("--resample", choices=("always", "ess"), default="always",
                         help="resample every step (paper) or when ESS < N/2")
     parser.add_argument("--seed", type=int, default=0, help="filter random seed (default 0)")
@@ -64,7 +66,8 @@ def filter_config(args: argparse.Namespace) -> Any:
     from fusionloc.reloc.particle_filter import FilterConfig
 
     return FilterConfig(particles=args.particles, sigma=args.sigma, sigma_position_m=args.sigma_position,
-                        sigma_orientation=args.sigma_orientation, resample=args.resample)
+                        sigma_orientation=args.sigma_orientation, resample=args.resample,
+                        position_noise_m=args.position_noise)
 
 
 def _mode(args: argparse.Namespace) -> str:

@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--sigma", type=positive_float, default=0.1, help="measurement sigma (paper: 0.1)")
     parser.add_argument("--sigma-position", type=positive_float, metavar="M", help="position sigma (m)")
     parser.add_argument("--sigma-orientation", type=positive_float, metavar="S", help="quaternion-distance sigma")
+    parser.add_argument("--position-noise", type=float, default=0.0, metavar="M",
+                        help="random walk of the position in m per sqrt(s) (default 0; eval-reloc --sigma-from "
+                        "sets it to the position sigma)")
     parser.add_argument("--resample", choices=("always", "ess"), default="always", help="resampling policy")
     parser.add_argument("--seed", type=int, default=0, help="filter random seed")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
@@ -153,7 +156,8 @@ def run(args: argparse.Namespace) -> int:
     calib = read_calibration(args.calib)
     camera_file = read_camera_yaml(args.camera_info) if args.camera_info else None
     config = FilterConfig(particles=args.particles, sigma=args.sigma, sigma_position_m=args.sigma_position,
-                          sigma_orientation=args.sigma_orientation, resample=args.resample)
+                          sigma_orientation=args.sigma_orientation, resample=args.resample,
+                          position_noise_m=args.position_noise)
     sync_ns = None if args.sync_tolerance is None else int(round(args.sync_tolerance * 1e9))
     with Bag(args.bag) as bag:
         camera, camera_source, _ = recording_camera(bag, args.camera_info_topic, calib, camera_file)

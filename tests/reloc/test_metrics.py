@@ -21,7 +21,7 @@ from fusionloc.reloc.metrics import (
     summarize,
 )
 from fusionloc.reloc.particle_filter import FilterConfig, filter_sequence
-from fusionloc.reloc.synthetic import noisy_measurements, vehicle_trajectory
+from fusionloc.reloc.synthetic import biased_measurements, noisy_measurements, vehicle_trajectory
 from fusionloc.reloc.table2 import SYSTEMS, format_table2
 
 
@@ -147,6 +147,29 @@ def test_noise_matched_config_recovers_the_noise_scales() -> None:
     assert config.sigma_orientation == pytest.approx(np.radians(2.0) / 2, rel=0.08)
     assert config.gate_position_m == pytest.approx(4 * np.sqrt(2) * config.sigma_position_m)
     assert config.init_position_m == config.sigma_position_m
+    assert config.position_noise_m == config.sigma_position_m
+
+
+def _filtered_over_raw(stamps: np.ndarray, T_meas: np.ndarray, T_true: np.ndarray, config: FilterConfig,
+                       seeds: range) -> np.ndarray:
+    raw_m = np.median(pose_errors(T_meas, T_true)[0])
+    return np.array([np.median(pose_errors(filter_sequence(stamps, T_meas, config, rng=k).T_world_cam, T_true)[0])
+                     for k in seeds]) / raw_m
+
+
+def test_matched_position_random_walk_keeps_the_filter_from_drifting() -> None:
+    # white noise with 5 % outliers: without the random walk some filter seeds end at 1.3-1.9x raw
+    stamps, T_true = vehicle_trajectory(300, rng=12)
+    T_meas, _ = noisy_measurements(T_true, 3.0, np.radians(0.03), 0.05, rng=13)
+    matched = noise_matched_config(FilterConfig(particles=1000), T_meas, T_true)
+    assert _filtered_over_raw(stamps, T_meas, T_true, matched, range(3)).max() < 0.75
+    # a bias that persists for about 1.5 s, like a CNN's: the filter must not make it worse
+    stamps, T_true = vehicle_trajectory(300, rng=22)
+    T_meas = biased_measurements(stamps, T_true, 3.0, 1.5, 0.5, rng=32)
+    _, T_held = vehicle_trajectory(300, rng=42)
+    matched = noise_matched_config(FilterConfig(particles=1000), biased_measurements(stamps, T_held, 3.0, 1.5, 0.5,
+                                                                                     rng=52), T_held)
+    assert _filtered_over_raw(stamps, T_meas, T_true, matched, range(4)).max() < 1.1
 
 
 def test_matched_orientation_sigma_has_a_floor_that_keeps_the_filter_useful() -> None:

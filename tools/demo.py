@@ -47,6 +47,7 @@ class DemoConfig:
     color_jitter: float = 0.8   # both networks: random colour maps against the seasons' light
     rgb_dropout: float = 0.5    # rgbd only: samples seen with range alone
     batch_size: int = 16
+    threads: int = 2            # PyTorch threads: training is bit-identical only for the same count
     particles: int = 1000
     world_seed: int = 7
     extrinsic_seed: int = 3
@@ -189,7 +190,8 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
             "train-reloc", demo.path("dataset"), "-o", demo.path(f"run_{channels}"), "--channels", channels,
             "--epochs", str(c.epochs), "--batch-size", str(c.batch_size), "--lr", str(c.lr),
             "--lr-schedule", c.lr_schedule, "--color-jitter", str(c.color_jitter), *modality, "--resize", resize,
-            "--crop", str(c.crop), "--val-split", "val", "--workers", "0", "--overwrite"])
+            "--crop", str(c.crop), "--val-split", "val", "--workers", "0", "--threads", str(c.threads),
+            "--overwrite"])
     # val (a second drive in the training season) shows the networks within the season they saw
     splits = ["val", *(s for s in c.drive_frames if s.startswith("test"))]
     table2 = demo.run("Table 2", [

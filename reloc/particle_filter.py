@@ -82,8 +82,7 @@ class FilterConfig:
             if value is not None and not (value > 0 and math.isfinite(value)):
                 raise FilterError(f"{name}: expected a finite value > 0, got {value}")
         for name in ("velocity_noise_m_s", "angular_velocity_noise_rad_s", "position_noise_m", "init_position_m",
-                     "init_orientation_rad",
-                     "init_velocity_m_s", "init_angular_velocity_rad_s"):
+                     "init_orientation_rad", "init_velocity_m_s", "init_angular_velocity_rad_s"):
             value = getattr(self, name)
             if not (value >= 0 and math.isfinite(value)):
                 raise FilterError(f"{name}: expected a finite value >= 0, got {value}")

@@ -20,6 +20,7 @@ from typing import Any
 
 from fusionloc.errors import FilterError
 from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main
+from fusionloc.tools.filter_cli import add_filter_arguments, filter_config
 
 log = logging.getLogger("eval-reloc")
 
@@ -38,20 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--table", nargs=2, metavar=("RUN_RGB", "RUN_RGBD"), help="write Table 2 from two runs")
     parser.add_argument("--splits", nargs="+", metavar="NAME", help="test splits of Table 2")
     parser.add_argument("--pf", action="store_true", help="also smooth the poses with the particle filter")
-    parser.add_argument("--particles", type=positive_int, default=1000, help="particles (default 1000)")
-    parser.add_argument("--sigma", type=positive_float, default=0.1,
-                        help="measurement sigma of the filter (paper: 0.1)")
-    parser.add_argument("--sigma-position", type=positive_float, metavar="M",
-                        help="position sigma in m (default --sigma)")
-    parser.add_argument("--sigma-orientation", type=positive_float, metavar="S",
-                        help="quaternion-distance sigma (default --sigma)")
-    parser.add_argument("--position-noise", type=float, default=0.0, metavar="M",
-                        help="random walk of the position in m per sqrt(s) (default 0)")
+    add_filter_arguments(parser)
     parser.add_argument("--sigma-from", metavar="SPLIT", help="set the filter's sigmas, gates and position random "
                         "walk from the run's errors on this held-out split (e.g. val) instead of --sigma")
-    parser.add_argument("--resample", choices=("always", "ess"), default="always",
-                        help="resample every step (paper) or when ESS < N/2")
-    parser.add_argument("--seed", type=int, default=0, help="filter random seed (default 0)")
     parser.add_argument("--device", default="cpu", help="torch device for the network (default cpu)")
     parser.add_argument("--batch-size", type=positive_int, default=32, help="inference batch size")
     parser.add_argument("--which", choices=("best", "last", "swa"), default="best",
@@ -60,14 +50,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     add_verbose(parser)
     return parser
-
-
-def filter_config(args: argparse.Namespace) -> Any:
-    from fusionloc.reloc.particle_filter import FilterConfig
-
-    return FilterConfig(particles=args.particles, sigma=args.sigma, sigma_position_m=args.sigma_position,
-                        sigma_orientation=args.sigma_orientation, resample=args.resample,
-                        position_noise_m=args.position_noise)
 
 
 def _mode(args: argparse.Namespace) -> str:

@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from fusionloc.errors import FilterError
-from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main
+from fusionloc.tools.cli import add_verbose, positive_float, run_main
+from fusionloc.tools.filter_cli import add_filter_arguments, filter_config
 
 log = logging.getLogger("relocalize")
 
@@ -42,15 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--image-topic", help="Image or CompressedImage topic (auto-detected when unambiguous)")
     parser.add_argument("--sync-tolerance", type=positive_float, metavar="S",
                         help="scan/image pairing tolerance in s (default half the scan period)")
-    parser.add_argument("--particles", type=positive_int, default=1000, help="particles (default 1000)")
-    parser.add_argument("--sigma", type=positive_float, default=0.1, help="measurement sigma (paper: 0.1)")
-    parser.add_argument("--sigma-position", type=positive_float, metavar="M", help="position sigma (m)")
-    parser.add_argument("--sigma-orientation", type=positive_float, metavar="S", help="quaternion-distance sigma")
-    parser.add_argument("--position-noise", type=float, default=0.0, metavar="M",
-                        help="random walk of the position in m per sqrt(s) (default 0; eval-reloc --sigma-from "
-                        "sets it to the position sigma)")
-    parser.add_argument("--resample", choices=("always", "ess"), default="always", help="resampling policy")
-    parser.add_argument("--seed", type=int, default=0, help="filter random seed")
+    add_filter_arguments(parser)
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--which", choices=("best", "last", "swa"), default="best",
                         help="checkpoint to load (swa: the weight average of train-reloc --swa-epochs)")
@@ -146,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
     from fusionloc.dataset.build import recording_camera
     from fusionloc.dataset.tum import write_tum
     from fusionloc.errors import OutputExistsError
-    from fusionloc.reloc.particle_filter import FilterConfig, FilteredSequence
+    from fusionloc.reloc.particle_filter import FilteredSequence
     from fusionloc.reloc.relocalizer import Relocalizer
 
     eval_dir = args.eval_dir or args.output.with_name(args.output.stem + "_eval")
@@ -155,9 +148,7 @@ def run(args: argparse.Namespace) -> int:
             raise OutputExistsError(f"{path}: output exists (pass --overwrite to replace it)")
     calib = read_calibration(args.calib)
     camera_file = read_camera_yaml(args.camera_info) if args.camera_info else None
-    config = FilterConfig(particles=args.particles, sigma=args.sigma, sigma_position_m=args.sigma_position,
-                          sigma_orientation=args.sigma_orientation, resample=args.resample,
-                          position_noise_m=args.position_noise)
+    config = filter_config(args)
     sync_ns = None if args.sync_tolerance is None else int(round(args.sync_tolerance * 1e9))
     with Bag(args.bag) as bag:
         camera, camera_source, _ = recording_camera(bag, args.camera_info_topic, calib, camera_file)

@@ -112,7 +112,7 @@ def calibration_error_text(truth_yaml: Path, estimate_yaml: Path) -> str:
     return f"calibration error against the simulator's truth: {rot_deg:.3f} deg, {trans_m * 100:.2f} cm"
 
 
-def filter_sigmas(metrics_yaml: Path) -> tuple[float, float, float]:
+def filter_settings(metrics_yaml: Path) -> tuple[float, float, float]:
     """(position sigma in m, quaternion-distance sigma, position random walk in m/sqrt(s)) of the filter
     an eval-reloc run used."""
     import yaml
@@ -203,7 +203,7 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     print("\n".join(findings), flush=True)
 
     # 4. relocalize the raw test1 recording, with the filter settings Table 2 matched on val
-    sigma_position_m, sigma_orientation, position_noise_m = filter_sigmas(
+    sigma_position_m, sigma_orientation, position_noise_m = filter_settings(
         out / "table2" / "test1_rgbd" / "metrics.yaml")
     demo.run("relocalize the test1 recording", [
         "relocalize", demo.path("drives", "test1", "recording.bag"), "--run", demo.path("run_rgbd"),

@@ -1,4 +1,5 @@
-"""Write an :class:`~fusionloc.reloc.evaluate.Evaluation` to a folder, atomically.
+"""Write an :class:`~fusionloc.reloc.evaluate.Evaluation` to a folder, atomically, and read back the
+filter settings it used.
 
 ``OUT/pred.tum``, ``OUT/pf.tum`` (with the filter), ``OUT/gt.tum``, ``OUT/errors.csv`` (one row per
 frame), ``OUT/metrics.yaml`` (sections ``raw`` and ``pf``, the filter settings and what it did),
@@ -17,7 +18,9 @@ from numpy.typing import NDArray
 
 from fusionloc.atomic import atomic_dir
 from fusionloc.dataset.tum import stamps_ns_to_text, write_tum
+from fusionloc.errors import FilterError
 from fusionloc.reloc.evaluate import Evaluation
+from fusionloc.reloc.particle_filter import FilterConfig
 from fusionloc.reloc.plots import plot_error_cdf, plot_trajectory
 
 
@@ -45,6 +48,25 @@ def metrics_document(ev: Evaluation, info: dict[str, object] | None = None) -> d
     if info:
         doc.update(info)
     return doc
+
+
+def read_filter_config(path: str | os.PathLike[str]) -> FilterConfig:
+    """The filter settings (``filter: config:``) of an evaluation's ``metrics.yaml``."""
+    try:
+        doc = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    except OSError as err:
+        raise FilterError(f"{path}: cannot read the filter settings ({err.strerror or err})") from err
+    except yaml.YAMLError as err:
+        raise FilterError(f"{path}: not a YAML file ({err})") from err
+    section = doc.get("filter") if isinstance(doc, dict) else None
+    config = section.get("config") if isinstance(section, dict) else None
+    if not isinstance(config, dict):
+        raise FilterError(f"{path}: no 'filter: config:' section; expected the metrics.yaml of an evaluation "
+                          "with the filter (eval-reloc --pf or --table, relocalize --gt)")
+    try:
+        return FilterConfig.from_dict(config)
+    except (FilterError, TypeError) as err:
+        raise FilterError(f"{path}: filter config: {err}") from err
 
 
 def write_evaluation(out_dir: str | os.PathLike[str], ev: Evaluation, *, train_positions_m: NDArray[np.float64]

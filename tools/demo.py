@@ -112,15 +112,6 @@ def calibration_error_text(truth_yaml: Path, estimate_yaml: Path) -> str:
     return f"calibration error against the simulator's truth: {rot_deg:.3f} deg, {trans_m * 100:.2f} cm"
 
 
-def filter_settings(metrics_yaml: Path) -> tuple[float, float, float]:
-    """(position sigma in m, quaternion-distance sigma, position random walk in m/sqrt(s)) of the filter
-    an eval-reloc run used."""
-    import yaml
-
-    config = yaml.safe_load(metrics_yaml.read_text(encoding="utf-8"))["filter"]["config"]
-    return float(config["sigma_position_m"]), float(config["sigma_orientation"]), float(config["position_noise_m"])
-
-
 def ordering_findings(table_dir: Path, splits: list[str]) -> list[str]:
     """Whether the paper's Table 2 ordering holds on each split, from the evaluations behind the table."""
     import yaml
@@ -203,14 +194,10 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     print("\n".join(findings), flush=True)
 
     # 4. relocalize the raw test1 recording, with the filter settings Table 2 matched on val
-    sigma_position_m, sigma_orientation, position_noise_m = filter_settings(
-        out / "table2" / "test1_rgbd" / "metrics.yaml")
     demo.run("relocalize the test1 recording", [
         "relocalize", demo.path("drives", "test1", "recording.bag"), "--run", demo.path("run_rgbd"),
-        "--calib", demo.path("calib.yaml"), "-o", demo.path("relocalize", "test1_pf.tum"),
-        "--gt", "/odom", "--particles", str(c.particles), "--sigma-position", f"{sigma_position_m:.4g}",
-        "--sigma-orientation", f"{sigma_orientation:.4g}", "--position-noise", f"{position_noise_m:.4g}",
-        "--overwrite"])
+        "--calib", demo.path("calib.yaml"), "-o", demo.path("relocalize", "test1_pf.tum"), "--gt", "/odom",
+        "--filter-from", demo.path("table2", "test1_rgbd", "metrics.yaml"), "--overwrite"])
 
     total = time.perf_counter() - total_start
     write_report(demo, preset, calib_line, table1, table2, findings, total)

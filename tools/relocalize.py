@@ -43,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--image-topic", help="Image or CompressedImage topic (auto-detected when unambiguous)")
     parser.add_argument("--sync-tolerance", type=positive_float, metavar="S",
                         help="scan/image pairing tolerance in s (default half the scan period)")
-    add_filter_arguments(parser)
+    add_filter_arguments(parser, from_file=True)
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--which", choices=("best", "last", "swa"), default="best",
                         help="checkpoint to load (swa: the weight average of train-reloc --swa-epochs)")

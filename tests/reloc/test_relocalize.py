@@ -86,6 +86,14 @@ def test_relocalize_with_ground_truth_topic(drive: dict[str, Path], tmp_path: Pa
     assert not (tmp_path / "raw_eval" / "pf.tum").exists()
     assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]),
                        "-o", str(traj)]) == 1  # exists
+    # --filter-from takes every filter setting of an earlier evaluation, over the flags' defaults
+    again = tmp_path / "again.tum"
+    assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]), "-o",
+                       str(again), "--gt", "/odom", "--filter-from", str(tmp_path / "traj_eval" / "metrics.yaml"),
+                       "--no-progress"]) == 0
+    used = yaml.safe_load((tmp_path / "again_eval" / "metrics.yaml").read_text())["filter"]["config"]
+    assert used == metrics["filter"]["config"] and used["particles"] == 200
+    np.testing.assert_array_equal(read_tum(again)[1], T)  # same settings and seed: the same trajectory
 
 
 def test_streaming_api_and_bad_frames(drive: dict[str, Path]) -> None:
@@ -141,6 +149,13 @@ def test_missing_inputs_are_one_line_errors(drive: dict[str, Path], tmp_path: Pa
     assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]),
                        "--lidar-topic", "/nope", "-o", out]) == 1
     assert "/nope" in capsys.readouterr().err
+    no_filter = tmp_path / "metrics.yaml"
+    no_filter.write_text("raw: {frames: 3}\n")
+    assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]),
+                       "--filter-from", str(no_filter), "-o", out]) == 1
+    err = capsys.readouterr().err
+    assert "metrics.yaml: no 'filter: config:' section" in err and len(err.strip().splitlines()) == 1
+    assert not Path(out).exists()
 
 
 def test_intrinsics_come_from_the_recording_like_build_dataset(drive: dict[str, Path], tmp_path: Path) -> None:

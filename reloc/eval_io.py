@@ -52,13 +52,9 @@ def metrics_document(ev: Evaluation, info: dict[str, object] | None = None) -> d
 
 def read_filter_config(path: str | os.PathLike[str]) -> FilterConfig:
     """The filter settings (``filter: config:``) of an evaluation's ``metrics.yaml``."""
-    try:
-        doc = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
-    except OSError as err:
-        raise FilterError(f"{path}: cannot read the filter settings ({err.strerror or err})") from err
-    except yaml.YAMLError as err:
-        raise FilterError(f"{path}: not a YAML file ({err})") from err
-    section = doc.get("filter") if isinstance(doc, dict) else None
+    from fusionloc.reloc.train import read_config
+
+    section = read_config(path).get("filter")
     config = section.get("config") if isinstance(section, dict) else None
     if not isinstance(config, dict):
         raise FilterError(f"{path}: no 'filter: config:' section; expected the metrics.yaml of an evaluation "

@@ -24,7 +24,7 @@ from fusionloc.calib.transforms import perturb, transform_error
 
 def sim_sweep(poses: int, extrinsic_seed: int) -> tuple[Recording, np.ndarray]:
     """A 1280x720 sweep with 4 scans per pose rendered in memory (as ``sim-rig calib-sweep``)."""
-    from fusionloc.tools.calib_inputs import simulated_sweep
+    from fusionloc.sim.sweep import simulated_sweep
 
     sweep = simulated_sweep(poses, extrinsic_seed, resolution=(1280, 720), scans_per_pose=4,
                             seed=extrinsic_seed + 1000)
@@ -59,7 +59,7 @@ def _sim_rows(quick: bool) -> list[BenchRow]:
 
 def _kitti_rows(quick: bool) -> list[BenchRow]:
     from fusionloc.calib.pipeline import calibrate
-    from fusionloc.tools.calib_inputs import InputOptions, load_recording
+    from fusionloc.dataset.recording import InputOptions, load_recording
 
     root = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti" / "training"
     if not root.is_dir():

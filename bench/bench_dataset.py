@@ -18,10 +18,10 @@ from typing import Any
 import numpy as np
 
 from fusionloc.bench.common import BenchRow, check, median_seconds
-from fusionloc.bench.synth_drive import write_calibration_yaml, write_drive_bag
 from fusionloc.dataset.bagread import Bag
 from fusionloc.dataset.bagwrite import BagWriter
 from fusionloc.dataset.pointcloud import POINTFIELD_NUMPY, decode_pointcloud2
+from fusionloc.sim.synth_drive import write_calibration_yaml, write_drive_bag
 
 SCAN_FIELDS = np.dtype({"names": ["x", "y", "z", "intensity", "ring", "time"],
                         "formats": ["<f4", "<f4", "<f4", "<f4", "<u2", "<f4"],

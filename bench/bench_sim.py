@@ -13,11 +13,11 @@ import numpy as np
 import open3d as o3d
 
 from fusionloc.bench.common import BenchRow, check
-from fusionloc.tools.sim_camera import _sensor_noise, _shade_first_pass, _world_rays, render_camera
-from fusionloc.tools.sim_lidar import scan_lidar
-from fusionloc.tools.sim_record import default_rig
-from fusionloc.tools.sim_trajectory import loop_drive
-from fusionloc.tools.sim_world import build_world
+from fusionloc.sim.camera import camera_world_rays, render_camera, sensor_noise, shade_first_pass
+from fusionloc.sim.lidar import scan_lidar
+from fusionloc.sim.record import default_rig
+from fusionloc.sim.trajectory import loop_drive
+from fusionloc.sim.world import build_world
 
 CAMERA_TARGET_FPS = 10.0
 LIDAR_TARGET_SPS = 100.0
@@ -56,11 +56,11 @@ def rows(quick: bool) -> list[BenchRow]:
     rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
         o3d.core.Tensor(rig.camera.K), o3d.core.Tensor(T_cam_map), rig.camera.width, rig.camera.height)
     cast_fps = _rate(lambda i: scene.raycaster.cast_rays(rays), n_frames)
-    primary = _world_rays(drive.poses([1.0])[0] @ rig.T_base_cam, rig.camera)
+    primary = camera_world_rays(drive.poses([1.0])[0] @ rig.T_base_cam, rig.camera)
     hits = scene.cast(primary)
     out = np.empty((len(primary), 3), dtype=np.uint8)
-    noise = _sensor_noise(out.size, np.random.default_rng(0))
-    shadow_rays = _shade_first_pass(world, scene, primary, hits, world.condition, noise, out,
+    noise = sensor_noise(out.size, np.random.default_rng(0))
+    shadow_rays = shade_first_pass(world, scene, primary, hits, world.condition, noise, out,
                                     np.empty(len(primary), dtype=np.uint8))[1]
     shadow = o3d.core.Tensor.from_numpy(shadow_rays)
     primary_t = o3d.core.Tensor.from_numpy(primary)

@@ -1,6 +1,6 @@
 """In-memory recordings for the calibration: LiDAR scans, camera images, intrinsics.
 
-Loaders (``fusionloc.tools.calib_inputs``) fill these from bags or KITTI folders; the solvers only
+Loaders (``fusionloc.dataset.recording``) fill these from bags or KITTI folders; the solvers only
 see arrays.
 """
 

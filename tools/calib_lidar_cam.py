@@ -71,9 +71,9 @@ def run(args: argparse.Namespace) -> int:
     from fusionloc.atomic import write_text_atomic
     from fusionloc.calib import formats
     from fusionloc.calib.fine import FineConfig
+    from fusionloc.calib.overlay import write_overlays
     from fusionloc.calib.pipeline import CalibConfig, calibrate
-    from fusionloc.tools.calib_inputs import InputOptions, load_recording
-    from fusionloc.tools.calib_overlay import write_overlays
+    from fusionloc.dataset.recording import InputOptions, load_recording
 
     if not args.overwrite:
         for path in _outputs(args):

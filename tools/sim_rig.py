@@ -1,7 +1,7 @@
 """`sim-rig`: Simulate a VLP-16 + camera rig and record ROS bags with ground truth.
 
 Sub-commands: ``drive OUT`` (a loop drive through the procedural campus) and ``calib-sweep OUT``
-(a static rig facing the 4-hole calibration board at N poses). See ``fusionloc.tools.sim_record``.
+(a static rig facing the 4-hole calibration board at N poses). See ``fusionloc.sim.record``.
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from fusionloc.calib.formats import read_target
-    from fusionloc.tools.sim_record import DriveConfig, SweepConfig, record_calib_sweep, record_drive
+    from fusionloc.sim.record import DriveConfig, SweepConfig, record_calib_sweep, record_drive
 
     common = {"seed": args.seed, "world_seed": args.world_seed, "format": args.format,
               "resolution": tuple(args.resolution), "camera_hz": args.camera_hz,

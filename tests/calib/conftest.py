@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from fusionloc.tools.calib_inputs import SimulatedSweep
-from fusionloc.tools.calib_inputs import simulated_sweep as make_sweep
+from fusionloc.sim.sweep import SimulatedSweep
+from fusionloc.sim.sweep import simulated_sweep as make_sweep
 
 
 @pytest.fixture(scope="session")

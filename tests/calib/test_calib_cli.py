@@ -5,10 +5,10 @@ import yaml
 from fusionloc.calib.fine import FineConfig
 from fusionloc.calib.pipeline import CalibConfig, calibrate
 from fusionloc.calib.transforms import perturb, transform_error
+from fusionloc.dataset.recording import InputOptions, load_recording
 from fusionloc.errors import CalibrationError
-from fusionloc.tools.calib_inputs import InputOptions, load_recording
+from fusionloc.sim.record import SweepConfig, record_calib_sweep
 from fusionloc.tools.calib_lidar_cam import main
-from fusionloc.tools.sim_record import SweepConfig, record_calib_sweep
 
 
 @pytest.fixture(scope="module")

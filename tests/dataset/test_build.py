@@ -10,13 +10,13 @@ import pytest
 import yaml
 from range_reference import brute_force_mm
 
-from fusionloc.bench.synth_drive import T0_NS, scan_points, write_calibration_yaml, write_drive_bag
 from fusionloc.calib.camera import pinhole
 from fusionloc.calib.transforms import invert, transform_error
 from fusionloc.dataset import build as build_module
 from fusionloc.dataset.bagwrite import BagWriter
 from fusionloc.dataset.layout import read_dataset_yaml, read_manifest
 from fusionloc.dataset.tum import read_tum, write_tum
+from fusionloc.sim.synth_drive import T0_NS, scan_points, write_calibration_yaml, write_drive_bag
 from fusionloc.tools import build_dataset
 
 SIZE = (80, 60)

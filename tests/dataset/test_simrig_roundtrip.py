@@ -19,7 +19,7 @@ SIZE = (80, 60)
 
 @pytest.fixture(scope="module")
 def drive(tmp_path_factory):
-    from fusionloc.tools.sim_record import DriveConfig, record_drive
+    from fusionloc.sim.record import DriveConfig, record_drive
 
     out = tmp_path_factory.mktemp("sim") / "drive"
     summary = record_drive(out, DriveConfig(frames=5, resolution=(160, 120)))

@@ -9,16 +9,16 @@ import numpy as np
 import pytest
 import yaml
 
-from fusionloc.bench.synth_drive import write_calibration_yaml, write_drive_bag
 from fusionloc.calib.formats import read_calibration
 from fusionloc.dataset.bagread import Bag
 from fusionloc.dataset.layout import read_manifest
+from fusionloc.dataset.stream import pair_frames, stream_frames
 from fusionloc.dataset.tum import read_tum
 from fusionloc.reloc.metrics import METRIC_KEYS
 from fusionloc.reloc.particle_filter import FilterConfig
 from fusionloc.reloc.relocalizer import Relocalizer
+from fusionloc.sim.synth_drive import write_calibration_yaml, write_drive_bag
 from fusionloc.tools.build_dataset import main as build_main
-from fusionloc.tools.relocalize import _pairs, stream_frames
 from fusionloc.tools.relocalize import main as reloc_main
 from fusionloc.tools.train_reloc import main as train_main
 
@@ -51,7 +51,7 @@ def test_range_channel_equals_the_dataset(drive: dict[str, Path]) -> None:
     by_stamp = dict(zip(stamps_ds.tolist(), manifest.rgb_paths, strict=True))
     compared = 0
     with Bag(drive["bag"]) as bag:
-        scan_index, image_index, stamps = _pairs(bag, "/velodyne_points", "/camera/image_raw", None)
+        scan_index, image_index, stamps = pair_frames(bag, "/velodyne_points", "/camera/image_raw", None)
         for frame, rgb, points in stream_frames(bag, "/velodyne_points", "/camera/image_raw", scan_index,
                                                 image_index):
             rgb_stored, range_mm = reloc.network_input(rgb, points)

@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 from fusionloc.calib.transforms import make_transform
 from fusionloc.errors import SimulationError
 from fusionloc.rng import RngLike, as_generator
-from fusionloc.tools.sim_world import LANE_Y_M
+from fusionloc.sim.campus import LANE_Y_M
 
 Array = NDArray[np.float64]
 TURN_MARGIN_M = 8.0       # the U-turns sit this far inside the avenue ends

@@ -42,10 +42,11 @@ from fusionloc.calib.target import DEFAULT_TARGET, TargetBoard
 from fusionloc.calib.transforms import from_rotvec, invert, make_transform
 from fusionloc.errors import FormatError, SimulationError
 from fusionloc.rng import as_generator
-from fusionloc.tools.sim_camera import render_camera
-from fusionloc.tools.sim_lidar import VLP16, scan_lidar
-from fusionloc.tools.sim_trajectory import loop_drive, static_pose, sweep_poses
-from fusionloc.tools.sim_world import CONDITIONS, World, build_world, get_condition
+from fusionloc.sim.camera import render_camera
+from fusionloc.sim.conditions import CONDITIONS, get_condition
+from fusionloc.sim.lidar import VLP16, scan_lidar
+from fusionloc.sim.trajectory import loop_drive, static_pose, sweep_poses
+from fusionloc.sim.world import World, build_world
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]

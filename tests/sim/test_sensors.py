@@ -11,11 +11,11 @@ import pytest
 from fusionloc.calib.target import DEFAULT_TARGET
 from fusionloc.calib.transforms import from_rotvec, invert, perturb, transform_error, transform_points
 from fusionloc.errors import SimulationError
-from fusionloc.tools.sim_camera import camera_rays, depth_image, render_camera
-from fusionloc.tools.sim_lidar import POINT_DTYPE, VLP16, scan_lidar
-from fusionloc.tools.sim_record import SWEEP_RIG_XY, default_rig, rig_from_seed
-from fusionloc.tools.sim_trajectory import static_pose, sweep_poses
-from fusionloc.tools.sim_world import build_world
+from fusionloc.sim.camera import camera_rays, depth_image, render_camera
+from fusionloc.sim.lidar import POINT_DTYPE, VLP16, scan_lidar
+from fusionloc.sim.record import SWEEP_RIG_XY, default_rig, rig_from_seed
+from fusionloc.sim.trajectory import static_pose, sweep_poses
+from fusionloc.sim.world import build_world
 
 SIGMA = VLP16.range_sigma_m
 

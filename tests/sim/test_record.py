@@ -12,7 +12,7 @@ from fusionloc.calib.formats import read_calibration
 from fusionloc.calib.transforms import from_quat_xyzw, invert, transform_error, transform_points
 from fusionloc.dataset.bagwrite import ros_typestore
 from fusionloc.dataset.tum import read_tum
-from fusionloc.tools.sim_record import (
+from fusionloc.sim.record import (
     DriveConfig,
     SweepConfig,
     read_config,

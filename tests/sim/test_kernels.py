@@ -9,8 +9,8 @@ import pytest
 from numba import njit
 
 from fusionloc.calib.target import DEFAULT_TARGET
-from fusionloc.tools import sim_camera
-from fusionloc.tools.sim_kernels import (
+from fusionloc.sim import camera as sim_camera
+from fusionloc.sim.kernels import (
     NOISE_TABLE_SIZE,
     PAINT_ALBEDO,
     SUN_SHADOW,
@@ -24,9 +24,11 @@ from fusionloc.tools.sim_kernels import (
     textured_albedo,
     value_noise,
 )
-from fusionloc.tools.sim_record import default_rig
-from fusionloc.tools.sim_trajectory import static_pose
-from fusionloc.tools.sim_world import NOISE_TABLES, MeshBuilder, Scene, build_sun_map, build_world
+from fusionloc.sim.record import default_rig
+from fusionloc.sim.scene import NOISE_TABLES, MeshBuilder, Scene
+from fusionloc.sim.sunmap import build_sun_map
+from fusionloc.sim.trajectory import static_pose
+from fusionloc.sim.world import build_world
 
 
 @pytest.fixture(scope="module")
@@ -124,9 +126,9 @@ def test_static_and_dynamic_layers_match_one_merged_scene(crowded):
     assert split.dynamic is not None and split.static.end == merged_world.triangle_count
     for x in (5.0, 12.0, 30.0):
         T_map_cam = static_pose(x, -1.75) @ rig.T_base_cam
-        rays = sim_camera._world_rays(T_map_cam, rig.camera)
+        rays = sim_camera.camera_world_rays(T_map_cam, rig.camera)
         a, b = split.cast(rays), merged.cast(rays)
-        candidates = sim_camera._dynamic_candidates(split, T_map_cam, rig.camera)
+        candidates = sim_camera.dynamic_candidates(split, T_map_cam, rig.camera)
         assert candidates is not None and 0 < len(candidates) < len(rays)
         c = split.cast(rays, candidates)
         np.testing.assert_array_equal(a.t, c.t)
@@ -154,7 +156,7 @@ def _reference_render(world, T_map_cam, camera, seed):
     """The shading equation in numpy on the scene's own casts (Lambert + ambient, shadows, sky, gamma, noise)."""
     cond = world.condition
     scene = world.scene_at(0.0)
-    rays = sim_camera._world_rays(T_map_cam, camera)
+    rays = sim_camera.camera_world_rays(T_map_cam, camera)
     hits = scene.cast(rays)
     hit = hits.tri >= 0
     points = rays[:, :3] + np.where(hit, hits.t, 0.0)[:, None] * rays[:, 3:]
@@ -172,8 +174,8 @@ def _reference_render(world, T_map_cam, camera, seed):
     glow = np.clip(d @ sun, 0, 1)[:, None] ** 64
     sky = (1 - up) * horizon + up * zenith + glow * sun_rgb
     radiance = np.where(hit[:, None], radiance, sky)
-    value = sim_camera._GAMMA_LUT[np.minimum(radiance, sim_camera.GAMMA_LUT_SIZE - 1).astype(int)]
-    value = value + sim_camera._sensor_noise(value.size, np.random.default_rng(seed)).reshape(value.shape)
+    value = sim_camera.GAMMA_LUT[np.minimum(radiance, sim_camera.GAMMA_LUT_SIZE - 1).astype(int)]
+    value = value + sim_camera.sensor_noise(value.size, np.random.default_rng(seed)).reshape(value.shape)
     return np.clip(value, 0, 255).astype(np.uint8).reshape(camera.height, camera.width, 3)
 
 
@@ -236,7 +238,7 @@ def test_sun_map_shadows_equal_exact_shadow_rays(crowded, condition):
         T_map_cam = static_pose(x, -1.75) @ rig.T_base_cam
         _, sunlit = sim_camera.render_frame(world, T_map_cam, rig.camera, 0, t_s=t_s)
         scene = world.scene_at(t_s)
-        rays = sim_camera._world_rays(T_map_cam, rig.camera)
+        rays = sim_camera.camera_world_rays(T_map_cam, rig.camera)
         hits = scene.cast(rays)
         sun = world.condition.sun_dir_map()
         facing = (hits.tri >= 0) & (hits.normal @ sun > 0)

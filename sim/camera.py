@@ -25,8 +25,10 @@ from numpy.typing import NDArray
 from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.transforms import check_shape, invert, transform_points, validate_transform
 from fusionloc.rng import RngLike, as_generator
-from fusionloc.tools.sim_kernels import camera_pass, pixels_in_rects, shade_pending, world_rays
-from fusionloc.tools.sim_world import NOISE_TABLES, Condition, Hits, Scene, World, box_corners
+from fusionloc.sim.conditions import Condition
+from fusionloc.sim.kernels import camera_pass, pixels_in_rects, shade_pending, world_rays
+from fusionloc.sim.scene import NOISE_TABLES, Hits, Scene, box_corners
+from fusionloc.sim.world import World
 
 SHADOW_OFFSET_M = 2e-3
 NOISE_DN = 1.5              # sensor noise, standard deviation in 8-bit counts
@@ -70,14 +72,14 @@ def camera_rays(camera: CameraModel) -> NDArray[np.float32]:
     return _camera_view(camera).rays
 
 
-def _world_rays(T_map_cam: NDArray[np.float64], camera: CameraModel, span: slice = slice(None)
+def camera_world_rays(T_map_cam: NDArray[np.float64], camera: CameraModel, span: slice = slice(None)
                 ) -> NDArray[np.float32]:
     """Rays (N,6) ``[origin, direction]`` in the map frame through every pixel centre (of ``span``)."""
     T = validate_transform(check_shape(T_map_cam, (4, 4), "T_map_cam"), "T_map_cam")
     return world_rays(camera_rays(camera)[span], T[:3, :3].astype(np.float32), T[:3, 3].astype(np.float32))
 
 
-def _dynamic_candidates(scene: Scene, T_map_cam: NDArray[np.float64], camera: CameraModel
+def dynamic_candidates(scene: Scene, T_map_cam: NDArray[np.float64], camera: CameraModel
                         ) -> NDArray[np.int64] | None:
     """Pixels whose ray may enter a dynamic object's box: inside the bounding rectangle, in normalised
     image coordinates, of each box in front of the camera (none for boxes behind it). None (every
@@ -101,7 +103,7 @@ def depth_image(world: World, T_map_cam: NDArray[np.float64], camera: CameraMode
                 t_s: float = 0.0) -> NDArray[np.float32]:
     """Ray-cast Euclidean range (H,W) float32 in metres from the camera centre; inf where nothing is hit."""
     scene = world.scene_at(t_s)
-    hits = scene.cast(_world_rays(T_map_cam, camera), _dynamic_candidates(scene, T_map_cam, camera))
+    hits = scene.cast(camera_world_rays(T_map_cam, camera), dynamic_candidates(scene, T_map_cam, camera))
     return hits.t.reshape(camera.height, camera.width)
 
 
@@ -111,14 +113,14 @@ def _gamma_lut() -> NDArray[np.float32]:
 
 
 GAMMA_LUT_SIZE = 4096
-_GAMMA_LUT = _gamma_lut()
+GAMMA_LUT = _gamma_lut()
 
 
 NOISE_BANK_SLACK = 1 << 16
 _NOISE_BANKS: dict[int, NDArray[np.float32]] = {}
 
 
-def _sensor_noise(n: int, rng: np.random.Generator) -> NDArray[np.float32]:
+def sensor_noise(n: int, rng: np.random.Generator) -> NDArray[np.float32]:
     """``n`` Gaussian noise values (sigma NOISE_DN): a window at a random offset into a fixed bank of
     ``n + 65536`` normal draws, so each frame gets a fresh shift of the pattern at the cost of a slice."""
     bank = _NOISE_BANKS.get(n)
@@ -137,7 +139,7 @@ def _light(cond: Condition) -> tuple[NDArray[np.float32], ...]:
                                                      (cond.sun_rgb, cond.sky_horizon_rgb, cond.sky_zenith_rgb)))
 
 
-def _shade_first_pass(world: World, scene: Scene, rays: NDArray[np.float32], hits: Hits, cond: Condition,
+def shade_first_pass(world: World, scene: Scene, rays: NDArray[np.float32], hits: Hits, cond: Condition,
                       noise: NDArray[np.float32], out: NDArray[np.uint8], sunlit: NDArray[np.uint8],
                       entering: threading.Event | None = None) -> tuple[NDArray[Any], ...]:
     """``camera_pass`` with the world's sun map: shades ``out`` (N,3) except the pending sun-facing pixels,
@@ -151,7 +153,7 @@ def _shade_first_pass(world: World, scene: Scene, rays: NDArray[np.float32], hit
     return camera_pass(rays, hits.t, hits.tri, hits.normal, scene.albedo, scene.texture, NOISE_TABLES, sun,
                        SHADOW_OFFSET_M, sun_map.basis, sun_map.a0, sun_map.b0, 1.0 / sun_map.texel_m,
                        sun_map.texels, sun_map.plane, boxes, sun_rgb, horizon, zenith, np.float32(cond.ambient),
-                       _GAMMA_LUT, noise, out, sunlit)
+                       GAMMA_LUT, noise, out, sunlit)
 
 
 def _span_candidates(candidates: NDArray[np.int64] | None, span: slice) -> NDArray[np.int64] | None:
@@ -188,10 +190,10 @@ def render_frame(world: World, T_map_cam: NDArray[np.float64], camera: CameraMod
     gen = as_generator(rng)
     scene = world.scene_at(t_s)
     world.sun_map(cond.sun_dir_map())          # built here, not on the worker
-    candidates = _dynamic_candidates(scene, T_map_cam, camera)
+    candidates = dynamic_candidates(scene, T_map_cam, camera)
     image = np.empty((camera.height, camera.width, 3), dtype=np.uint8)
     out = image.reshape(-1, 3)
-    noise = _sensor_noise(image.size, gen)
+    noise = sensor_noise(image.size, gen)
     n = len(out)
     sunlit = np.empty(n, dtype=np.uint8)
     _, sun_rgb, horizon, _ = _light(cond)
@@ -199,19 +201,19 @@ def render_frame(world: World, T_map_cam: NDArray[np.float64], camera: CameraMod
     jobs = []
     entering = None
     for span in spans:
-        rays = _world_rays(T_map_cam, camera, span)
+        rays = camera_world_rays(T_map_cam, camera, span)
         if entering is not None:
             # Open3D keeps the GIL while it casts: let the shading thread into its compiled pass first
             entering.wait()
         hits = scene.cast(rays, _span_candidates(candidates, span))
         entering = threading.Event()
-        jobs.append((hits, _worker().submit(_shade_first_pass, world, scene, rays, hits, cond,
+        jobs.append((hits, _worker().submit(shade_first_pass, world, scene, rays, hits, cond,
                                             noise[3 * span.start:3 * span.stop], out[span], sunlit[span],
                                             entering)))
     for span, (hits, job) in zip(spans, jobs, strict=True):
         pending, shadow, albedo, cos_sun = job.result()
         shade_pending(pending, albedo, cos_sun, scene.occluded(shadow), hits.normal, sun_rgb, horizon,
-                      np.float32(cond.ambient), _GAMMA_LUT, noise[3 * span.start:3 * span.stop], out[span],
+                      np.float32(cond.ambient), GAMMA_LUT, noise[3 * span.start:3 * span.stop], out[span],
                       sunlit[span])
     return image, sunlit.view(np.bool_).reshape(camera.height, camera.width)
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-# texture kinds (per triangle), shared with sim_world
+# texture kinds (per triangle), shared with the scene's materials
 TEX_PLAIN, TEX_GRASS, TEX_ASPHALT, TEX_PAVING, TEX_PLASTER = range(5)
 LANE_EDGE_M = 3.5
 PAINT_ALBEDO = 0.85

@@ -23,8 +23,9 @@ from numpy.typing import NDArray
 from fusionloc.calib.transforms import check_shape
 from fusionloc.errors import SimulationError
 from fusionloc.rng import RngLike, as_generator
-from fusionloc.tools.sim_kernels import lidar_hits
-from fusionloc.tools.sim_world import PAINT_REFLECTIVITY, World
+from fusionloc.sim.kernels import lidar_hits
+from fusionloc.sim.scene import PAINT_REFLECTIVITY
+from fusionloc.sim.world import World
 
 POINT_DTYPE = np.dtype([("x", np.float32), ("y", np.float32), ("z", np.float32), ("intensity", np.float32),
                         ("ring", np.uint16), ("time", np.float32)])

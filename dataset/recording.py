@@ -1,4 +1,5 @@
-"""Load a calibration recording: a ROS1 bag, a rosbag2 folder (sqlite3 or mcap), or a KITTI folder.
+"""Load a calibration recording (a ROS1 bag, a rosbag2 folder with sqlite3 or mcap, or a KITTI folder)
+into a :class:`fusionloc.calib.frames.Recording`.
 
 Bags: topics by name or, when unambiguous, by type (PointCloud2, Image/CompressedImage,
 CameraInfo); header stamps; the ``ring`` field when present. Intrinsics from the CameraInfo topic
@@ -13,11 +14,16 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
 from fusionloc.calib.camera import CameraModel
+from fusionloc.calib.formats import read_camera_yaml, read_kitti_object_calib
 from fusionloc.calib.frames import CameraImage, LidarScan, Recording
+from fusionloc.dataset.bagread import CAMERA_INFO, IMAGE_TYPES, POINTCLOUD2, Bag
+from fusionloc.dataset.images import camera_from_info, decode_image
+from fusionloc.dataset.pointcloud import decode_pointcloud2
 from fusionloc.errors import BagError, DatasetError, FormatError, InputError
 
 log = logging.getLogger(__name__)
@@ -52,23 +58,13 @@ def load_recording(path: Path, options: InputOptions | None = None, *, progress:
     return load_bag(path, opts, progress=progress)
 
 
-def _camera_from_file(path: Path) -> CameraModel:
-    from fusionloc.calib.formats import read_camera_yaml
-
-    return read_camera_yaml(path)
-
-
 def load_bag(path: Path, opts: InputOptions, *, progress: bool = True) -> Recording:
-    from fusionloc.dataset.bagread import CAMERA_INFO, IMAGE_TYPES, POINTCLOUD2, Bag
-    from fusionloc.dataset.images import camera_from_info, decode_image
-    from fusionloc.dataset.pointcloud import decode_pointcloud2
-
     scans: list[LidarScan] = []
     images: list[CameraImage] = []
     with Bag(path) as bag:
         lidar = bag.resolve_topic(opts.lidar_topic, (POINTCLOUD2,), "lidar")
         image = bag.resolve_topic(opts.image_topic, IMAGE_TYPES, "image")
-        camera: CameraModel | None = _camera_from_file(opts.camera_info_file) if opts.camera_info_file else None
+        camera: CameraModel | None = read_camera_yaml(opts.camera_info_file) if opts.camera_info_file else None
         info = None
         if camera is None:
             try:
@@ -112,10 +108,6 @@ def load_bag(path: Path, opts: InputOptions, *, progress: bool = True) -> Record
 
 
 def load_kitti(path: Path, opts: InputOptions, *, progress: bool = True) -> Recording:
-    import cv2
-
-    from fusionloc.calib.formats import read_kitti_object_calib
-
     bins = sorted((path / "velodyne").glob("*.bin"))
     if opts.kitti_frames is not None:
         first, last = opts.kitti_frames
@@ -125,7 +117,7 @@ def load_kitti(path: Path, opts: InputOptions, *, progress: bool = True) -> Reco
     if not bins:
         raise DatasetError(f"{path / 'velodyne'}: no .bin scans")
     scans, images = [], []
-    camera: CameraModel | None = _camera_from_file(opts.camera_info_file) if opts.camera_info_file else None
+    camera: CameraModel | None = read_camera_yaml(opts.camera_info_file) if opts.camera_info_file else None
     T_init = None
     for k, scan_path in enumerate(tqdm(bins, desc="reading KITTI", unit="frame", disable=not progress)):
         stem = scan_path.stem
@@ -152,48 +144,3 @@ def load_kitti(path: Path, opts: InputOptions, *, progress: bool = True) -> Reco
     if camera is None:
         raise InputError(f"{path}: missing intrinsics: no calib/*.txt and no --camera-info FILE")
     return Recording(scans, images, camera, T_init, str(path))
-
-
-SIM_SCAN_PERIOD_NS = 100_000_000
-
-
-@dataclass
-class SimulatedSweep:
-    """A sweep rendered in memory by the rig simulator, with its ground truth."""
-
-    recording: Recording
-    T_cam_lidar: np.ndarray
-    T_lidar_boards: list[np.ndarray]
-    scans_per_pose: int
-
-
-def simulated_sweep(poses: int, extrinsic_seed: int, *, resolution: tuple[int, int] = (640, 360),
-                    scans_per_pose: int = 3, seed: int = 0, board: bool = True) -> SimulatedSweep:
-    """A static rig (as ``sim-rig calib-sweep``) facing the default board at ``poses`` placements:
-    ``scans_per_pose`` scans and one image per scan, stamps at 10 Hz; ``board=False`` leaves it out."""
-    from fusionloc.calib.target import DEFAULT_TARGET
-    from fusionloc.tools.sim_camera import render_camera
-    from fusionloc.tools.sim_lidar import scan_lidar
-    from fusionloc.tools.sim_record import SWEEP_RIG_XY, rig_from_seed
-    from fusionloc.tools.sim_trajectory import static_pose, sweep_poses
-    from fusionloc.tools.sim_world import build_world
-
-    rng = np.random.default_rng(seed)
-    world = build_world(0, "train", pedestrians=0)
-    rig = rig_from_seed(extrinsic_seed, resolution)
-    T_map_base = static_pose(*SWEEP_RIG_XY)
-    T_map_lidar = T_map_base @ rig.T_base_lidar
-    T_map_cam = T_map_base @ rig.T_base_cam
-    scans, images, boards = [], [], []
-    for i, placement in enumerate(sweep_poses(poses, rng)):
-        scene = world.with_board(DEFAULT_TARGET, T_map_lidar @ placement.T_lidar_board) if board else world
-        boards.append(placement.T_lidar_board)
-        image = render_camera(scene, T_map_cam, rig.camera, rng)
-        for k in range(scans_per_pose):
-            stamp = (i * scans_per_pose + k) * SIM_SCAN_PERIOD_NS
-            cloud = scan_lidar(scene, T_map_lidar, rng)
-            xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=1).astype(np.float64)
-            scans.append(LidarScan.build(stamp, xyz, cloud["ring"]))
-            images.append(CameraImage(stamp, image))
-    recording = Recording(scans, images, rig.camera, None, f"sim sweep {extrinsic_seed}")
-    return SimulatedSweep(recording, rig.T_cam_lidar, boards, scans_per_pose)

@@ -35,9 +35,11 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m fusionloc.bench.run --json bench-results.json
 
+# mypy checks the package through a tree of links laid out as it installs (tests/typecheck_tree.py).
 lint: $(STAMP)
-	$(BIN)/ruff check fusionloc calib dataset reloc tools bench tests
-	$(BIN)/mypy fusionloc calib dataset reloc
+	$(BIN)/ruff check fusionloc calib dataset reloc sim tools bench tests
+	$(BIN)/python tests/typecheck_tree.py build/typecheck
+	MYPYPATH=build/typecheck $(BIN)/mypy -p fusionloc
 
 clean:
 	rm -rf $(VENV) $(DEMO_OUT) bench-results.json .pytest_cache .mypy_cache .ruff_cache

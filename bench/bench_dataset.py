@@ -80,7 +80,8 @@ def _decode_row(folder: Path, quick: bool) -> BenchRow:
 
 def _realtime_row(folder: Path, quick: bool) -> BenchRow:
     from fusionloc.calib.formats import read_calibration
-    from fusionloc.dataset.build import BuildOptions, build_split
+    from fusionloc.dataset.build import build_split
+    from fusionloc.dataset.options import BuildOptions
 
     scans = 60 if quick else 200
     bag = folder / "drive.bag"

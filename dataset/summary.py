@@ -6,8 +6,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from fusionloc.dataset.build import extent_m
 from fusionloc.dataset.layout import read_dataset_yaml, read_manifest
+from fusionloc.dataset.metadata import extent_m
 from fusionloc.errors import DatasetError
 
 

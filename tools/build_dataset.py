@@ -70,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _build(args: argparse.Namespace) -> int:
     from fusionloc.calib.formats import read_calibration, read_camera_yaml
-    from fusionloc.dataset.build import BuildOptions, build_split
+    from fusionloc.dataset.build import build_split
+    from fusionloc.dataset.options import BuildOptions
     from fusionloc.dataset.poses import PoseTrack
     from fusionloc.dataset.tum import read_tum
 

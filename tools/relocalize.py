@@ -66,7 +66,8 @@ def _ground_truth(args: argparse.Namespace, stamps_ns: Any, calib_path: Path) ->
         return match.index_a, T_gt[match.index_b]
     # a pose topic: the ground truth build-dataset would store for these frames
     from fusionloc.calib.formats import read_calibration
-    from fusionloc.dataset.build import BuildOptions, plan_bag
+    from fusionloc.dataset.build import plan_bag
+    from fusionloc.dataset.options import BuildOptions
 
     opts = BuildOptions(split="relocalize", lidar_topic=args.lidar_topic, image_topic=args.image_topic,
                         pose_topic=gt, sync_tolerance_ns=None if args.sync_tolerance is None
@@ -83,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
 
     from fusionloc.calib.formats import read_calibration, read_camera_yaml
     from fusionloc.dataset.bagread import IMAGE_TYPES, POINTCLOUD2, Bag
-    from fusionloc.dataset.build import recording_camera
+    from fusionloc.dataset.probe import recording_camera
     from fusionloc.dataset.stream import pair_frames, stream_frames
     from fusionloc.dataset.tum import write_tum
     from fusionloc.errors import OutputExistsError

@@ -12,7 +12,7 @@ from range_reference import brute_force_mm
 
 from fusionloc.calib.camera import pinhole
 from fusionloc.calib.transforms import invert, transform_error
-from fusionloc.dataset import build as build_module
+from fusionloc.dataset import render as render_module
 from fusionloc.dataset.bagwrite import BagWriter
 from fusionloc.dataset.layout import read_dataset_yaml, read_manifest
 from fusionloc.dataset.tum import read_tum, write_tum
@@ -186,14 +186,14 @@ def test_safety_overwrite_add_split_and_compatibility(drive, tmp_path, capsys):
 def test_interrupted_build_leaves_no_split_and_resumes(drive, tmp_path, monkeypatch):
     root, truth = drive
     out = tmp_path / "ds"
-    real = build_module.render_sample
+    real = render_module.render_sample
 
     def flaky(job):
         if job.name == "000003.png":
             raise KeyboardInterrupt
         return real(job)
 
-    monkeypatch.setattr(build_module, "render_sample", flaky)
+    monkeypatch.setattr(render_module, "render_sample", flaky)
     assert _build(root / "drive.bag", out, "train", root / "calib.yaml") == 130
     assert not (out / "train").exists() and not (out / "dataset_train.txt").exists()
     partial = out / ".train.partial"
@@ -202,7 +202,7 @@ def test_interrupted_build_leaves_no_split_and_resumes(drive, tmp_path, monkeypa
     assert done[:3] == ["000000.png", "000001.png", "000002.png"] and "000003.png" not in done
     assert len(done) < 8
     stamp = (partial / "rgb" / "000001.png").stat().st_mtime_ns
-    monkeypatch.setattr(build_module, "render_sample", real)
+    monkeypatch.setattr(render_module, "render_sample", real)
     assert _build(root / "drive.bag", out, "train", root / "calib.yaml", "--resume") == 0
     assert (out / "train" / "rgb" / "000001.png").stat().st_mtime_ns == stamp
     assert len(read_manifest(out, "train")) == 8 and not partial.exists()
@@ -341,7 +341,8 @@ def test_several_bags_make_one_split(drive, tmp_path):
 
 def test_plan_bag_gives_the_poses_a_build_stores(drive, tmp_path):
     from fusionloc.calib.formats import read_calibration
-    from fusionloc.dataset.build import BuildOptions, plan_bag
+    from fusionloc.dataset.build import plan_bag
+    from fusionloc.dataset.options import BuildOptions
 
     root, truth = drive
     assert _build(root / "drive.bag", tmp_path / "ds", "train", root / "calib.yaml") == 0

@@ -10,7 +10,6 @@ and listing the topics present with their types. Bags are opened read-only.
 
 from __future__ import annotations
 
-import functools
 import heapq
 import os
 import queue
@@ -22,6 +21,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from fusionloc.dataset.rosmsg import ros_typestore
 from fusionloc.errors import BagError
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
@@ -92,17 +92,10 @@ def message_bytes(raw: bytes | MessageRef) -> bytes:
     return raw.read() if isinstance(raw, MessageRef) else raw
 
 
-@functools.cache
-def _default_typestore(is_ros2: bool) -> Any:
-    from fusionloc.dataset.bagwrite import ros_typestore
-
-    return ros_typestore("ros2" if is_ros2 else "ros1")
-
-
 def deserialize_message(raw: bytes, msgtype: str, is_ros2: bool, source: str = "") -> Any:
     """A standard message deserialised away from its bag (e.g. in a worker process), with the
     default typestore of its serialisation (ROS1 or CDR)."""
-    store = _default_typestore(is_ros2)
+    store = ros_typestore("ros2" if is_ros2 else "ros1")
     try:
         return store.deserialize_cdr(raw, msgtype) if is_ros2 else store.deserialize_ros1(raw, msgtype)
     except Exception as err:
@@ -135,8 +128,6 @@ class Bag:
 
     def __enter__(self) -> Bag:
         from rosbags.highlevel import AnyReader
-
-        from fusionloc.dataset.bagwrite import ros_typestore
 
         if not self.path.exists():
             raise BagError(f"{self.path}: bag not found")

@@ -4,8 +4,7 @@ Used by the rig simulator to record drives and by tests to write tiny (and broke
 Connections are created lazily per topic; header stamps are ``stamp_ns`` and the bag time of
 each message equals its header stamp; messages are written in call order.
 
-ROS1 bags use the noetic typestore (plus ``tf2_msgs/msg/TFMessage``, which it lacks); rosbag2
-bags use the humble typestore.
+Typestores: :func:`fusionloc.dataset.rosmsg.ros_typestore`.
 """
 
 from __future__ import annotations
@@ -19,14 +18,12 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.transforms import to_quat_xyzw, validate_transform
+from fusionloc.dataset.rosmsg import BAG_FORMATS, BagFormat, ros_typestore
 from fusionloc.errors import BagError, InputError
 
-BagFormat = Literal["ros1", "ros2", "mcap"]
-TFMESSAGE_MSG = "geometry_msgs/TransformStamped[] transforms"
 # sensor_msgs/PointField datatypes
 POINTFIELD_TYPES: dict[str, int] = {"i1": 1, "u1": 2, "i2": 3, "u2": 4, "i4": 5, "u4": 6, "f4": 7, "f8": 8}
 IMAGE_ENCODINGS: dict[str, tuple[type[np.generic], int]] = {
@@ -35,15 +32,6 @@ IMAGE_ENCODINGS: dict[str, tuple[type[np.generic], int]] = {
 }
 DISTORTION_MODEL_NAMES = {"pinhole": "plumb_bob", "fisheye": "equidistant"}
 Frames = Sequence[tuple[str, str, ArrayLike]]
-
-
-def ros_typestore(fmt: BagFormat) -> Any:
-    """The typestore a bag of format ``fmt`` is written (and, lacking definitions, read) with."""
-    if fmt == "ros1":
-        store = get_typestore(Stores.ROS1_NOETIC)
-        store.register(get_types_from_msg(TFMESSAGE_MSG, "tf2_msgs/msg/TFMessage"))
-        return store
-    return get_typestore(Stores.ROS2_HUMBLE)
 
 
 def pointcloud2_fields(dtype: np.dtype[Any]) -> list[tuple[str, int, int, int]]:
@@ -68,8 +56,8 @@ class BagWriter:
     """
 
     def __init__(self, path: str | os.PathLike[str], fmt: BagFormat = "ros1") -> None:
-        if fmt not in ("ros1", "ros2", "mcap"):
-            raise InputError(f"bag format: expected 'ros1', 'ros2' or 'mcap', got {fmt!r}")
+        if fmt not in BAG_FORMATS:
+            raise InputError(f"bag format: expected one of {', '.join(BAG_FORMATS)}, got {fmt!r}")
         self.path = Path(path)
         if self.path.exists():
             raise BagError(f"{self.path}: exists already, a bag is never overwritten")

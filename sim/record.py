@@ -40,6 +40,7 @@ from fusionloc.atomic import atomic_dir
 from fusionloc.calib.camera import CameraModel, pinhole
 from fusionloc.calib.target import DEFAULT_TARGET, TargetBoard
 from fusionloc.calib.transforms import from_rotvec, invert, make_transform
+from fusionloc.dataset.rosmsg import BAG_FORMATS
 from fusionloc.errors import FormatError, SimulationError
 from fusionloc.rng import as_generator
 from fusionloc.sim.camera import render_camera
@@ -54,7 +55,6 @@ Array = NDArray[np.float64]
 START_STAMP_NS = 1_700_000_000_000_000_000   # fixed start of every recording
 CAMERA_PHASE_NS = 13_700_000                  # camera stamps are offset from the scan stamps
 ODOM_PERIOD_NS = 10_000_000                   # 100 Hz
-FORMATS = ("ros1", "ros2", "mcap")
 FRAME_MAP, FRAME_BASE, FRAME_LIDAR, FRAME_CAMERA = "map", "base_link", "velodyne", "camera_optical"
 TOPIC_POINTS = "/velodyne_points"
 TOPIC_IMAGE = "/camera/image_raw"
@@ -113,8 +113,8 @@ def rig_from_seed(extrinsic_seed: int | None, resolution: tuple[int, int] = (128
 
 # --- configs ----------------------------------------------------------------------------------
 def _check_common(fmt: str, resolution: tuple[int, int], camera_hz: float, seeds: dict[str, Any]) -> None:
-    if fmt not in FORMATS:
-        raise SimulationError(f"format: expected one of {list(FORMATS)}, got {fmt!r}")
+    if fmt not in BAG_FORMATS:
+        raise SimulationError(f"format: expected one of {list(BAG_FORMATS)}, got {fmt!r}")
     w, h = resolution
     if not (16 <= w <= 8192 and 16 <= h <= 8192):
         raise SimulationError(f"resolution: expected 16..8192 pixels per side, got {w}x{h}")

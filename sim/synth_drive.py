@@ -18,7 +18,8 @@ from numpy.typing import NDArray
 
 from fusionloc.calib.camera import CameraModel, pinhole
 from fusionloc.calib.transforms import compose, from_rotvec, invert
-from fusionloc.dataset.bagwrite import BagFormat, BagWriter
+from fusionloc.dataset.bagwrite import BagWriter
+from fusionloc.dataset.rosmsg import BagFormat
 
 T0_NS = 1_700_000_000_000_000_000
 SCAN_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2"),

@@ -10,6 +10,7 @@ import argparse
 from collections.abc import Sequence
 from pathlib import Path
 
+from fusionloc.dataset.rosmsg import BAG_FORMATS
 from fusionloc.tools.cli import add_verbose, non_negative_int, positive_float, positive_int, run_main, size_wxh
 
 CONDITION_NAMES = ("train", "test1", "test2")
@@ -17,7 +18,7 @@ CONDITION_NAMES = ("train", "test1", "test2")
 
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("out", type=Path, help="output folder (bag, truth.yaml, gt.tum, config.yaml)")
-    p.add_argument("--format", choices=("ros1", "ros2", "mcap"), default="ros1",
+    p.add_argument("--format", choices=BAG_FORMATS, default="ros1",
                    help="ros1 .bag, rosbag2 sqlite3 or rosbag2 mcap (default ros1)")
     p.add_argument("--resolution", type=size_wxh, default=(1280, 720), metavar="WxH",
                    help="camera image size (default 1280x720)")

@@ -308,7 +308,7 @@ def _mixed_ros1(path, compression=None):
     """Images, clouds and odometry in small chunks, the cloud connection first written mid-bag."""
     from rosbags.rosbag1 import Writer
 
-    from fusionloc.dataset.bagwrite import ros_typestore
+    from fusionloc.dataset.rosmsg import ros_typestore
 
     store, rng = ros_typestore("ros1"), np.random.default_rng(3)
     with BagWriter(path.with_name("plain_" + path.name), "ros1") as plain:  # messages serialised by BagWriter

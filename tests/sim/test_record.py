@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from fusionloc.calib.formats import read_calibration
 from fusionloc.calib.transforms import from_quat_xyzw, invert, transform_error, transform_points
-from fusionloc.dataset.bagwrite import ros_typestore
+from fusionloc.dataset.rosmsg import ros_typestore
 from fusionloc.dataset.tum import read_tum
 from fusionloc.sim.record import (
     DriveConfig,

@@ -5,6 +5,9 @@
 - ``calib-kitti-*``: targetless refinement on KITTI frames 1-5 from perturbed starts (up to
   2 deg / 10 cm), against KITTI's own calibration.
 - ``calib-sweep-20-poses-s``: the whole coarse-to-fine run on a 20-pose sweep.
+- ``edge-image-ms-1280x720``: Sobel edges and the exact inverse distance transform of one
+  1280x720 image, against OpenCV's own chessboard distance transform of the thresholded edges
+  (``cv2.distanceTransform`` with ``DIST_C``, then ``gamma^d``: the binary approximation).
 - ``edge-score-Mpts-per-s``: edge-score point projections per second, against a plain
   reference (the camera model's float64 projection and SciPy's bilinear ``map_coordinates``).
 """
@@ -90,6 +93,30 @@ def _sweep_time_row() -> BenchRow:
     return BenchRow("calib-sweep-20-poses-s", seconds, None, "s", None, "<= 20", check(seconds, "<=", 20.0))
 
 
+def _edge_image_row(quick: bool) -> BenchRow:
+    import cv2
+
+    from fusionloc.calib.edges import DEFAULT_ALPHA, DEFAULT_GAMMA, edge_distance_image, sobel_edges
+
+    rng = np.random.default_rng(0)
+    image = np.full((720, 1280, 3), 90, np.uint8)
+    for _ in range(300):  # a scene of overlapping boxes: edges of every length and orientation
+        x, y = int(rng.integers(0, 1280)), int(rng.integers(0, 720))
+        w, h = (int(v) for v in rng.integers(5, 200, 2))
+        cv2.rectangle(image, (x, y), (x + w, y + h), tuple(int(v) for v in rng.integers(0, 256, 3)), -1)
+    repeats = 9 if quick else 31
+    ours_s = median_seconds(lambda: edge_distance_image(image), repeats=repeats)
+
+    def reference() -> np.ndarray:
+        E = sobel_edges(image)
+        d = cv2.distanceTransform((E < 0.1).astype(np.uint8), cv2.DIST_C, 3)
+        return DEFAULT_ALPHA * E + (1 - DEFAULT_ALPHA) * np.power(np.float32(DEFAULT_GAMMA), d)
+
+    ref_s = median_seconds(reference, repeats=repeats)
+    ms = ours_s * 1e3
+    return BenchRow("edge-image-ms-1280x720", ms, ref_s * 1e3, "ms", ref_s / ours_s, "<= 20", check(ms, "<=", 20.0))
+
+
 def _score_speed_row(quick: bool) -> BenchRow:
     from scipy.ndimage import map_coordinates
 
@@ -120,7 +147,7 @@ def _score_speed_row(quick: bool) -> BenchRow:
 
 
 def rows(quick: bool) -> list[BenchRow]:
-    out = [_score_speed_row(quick)]
+    out = [_edge_image_row(quick), _score_speed_row(quick)]
     out += _kitti_rows(quick)
     out += _sim_rows(quick)
     out.append(_sweep_time_row())

@@ -15,11 +15,11 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from fusionloc.calib.kernels import decay_along_rows
 from fusionloc.errors import InputError
 
 DEFAULT_ALPHA = 1.0 / 3.0
 DEFAULT_GAMMA = 0.98
-_KERNEL_3X3 = np.ones((3, 3), dtype=np.uint8)
 
 
 def grey_float(image: NDArray[np.generic]) -> NDArray[np.float32]:
@@ -29,52 +29,60 @@ def grey_float(image: NDArray[np.generic]) -> NDArray[np.float32]:
         img = cv2.cvtColor(img[:, :, :3], cv2.COLOR_BGR2GRAY)
     elif img.ndim != 2:
         raise InputError(f"image: expected shape (H,W) or (H,W,3), got {img.shape}")
-    if img.dtype == np.uint8:
-        return img.astype(np.float32) / 255.0
-    if img.dtype == np.uint16:
-        return img.astype(np.float32) / 65535.0
-    return img.astype(np.float32)
+    grey = img.astype(np.float32)
+    if img.dtype in (np.uint8, np.uint16):
+        # in place (one image buffer alive, not two: large temporaries cost page faults)
+        np.divide(grey, np.float32(np.iinfo(img.dtype).max), out=grey)
+    return grey
 
 
 def sobel_magnitude(grey: NDArray[np.float32]) -> NDArray[np.float32]:
     """3x3 Sobel gradient magnitude sqrt(gx^2 + gy^2) (H,W) float32 of a float32 image."""
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
-    # elementwise IEEE float32 arithmetic: the same bits on every run (cv2.magnitude's are not)
-    return np.sqrt(gx * gx + gy * gy)
+    # elementwise IEEE float32 arithmetic, in place: the same bits on every run (cv2.magnitude's are not)
+    np.multiply(gx, gx, out=gx)
+    np.multiply(gy, gy, out=gy)
+    np.add(gx, gy, out=gx)
+    return np.sqrt(gx, out=gx)
 
 
 def sobel_edges(image: NDArray[np.generic]) -> NDArray[np.float32]:
     """Edge image E (H,W) float32: Sobel gradient magnitude of the grey image, scaled to max 1."""
     magnitude = sobel_magnitude(grey_float(image))
     peak = float(magnitude.max(initial=0.0))
-    return magnitude / np.float32(peak) if peak > 0 else magnitude
+    if peak > 0:
+        np.divide(magnitude, np.float32(peak), out=magnitude)
+    return magnitude
 
 
 def chessboard_max_decay(edges: NDArray[np.floating], gamma: float = DEFAULT_GAMMA) -> NDArray[np.float32]:
-    """``M(i,j) = max_{x,y} E(x,y) * gamma^max(|x-i|,|y-j|)`` exactly, for E >= 0 (H,W).
+    """``M(i,j) = max_{x,y} E(x,y) * gamma^max(|x-i|,|y-j|)`` exactly, for E >= 0 (H,W) float32.
 
-    A 3x3 dilation moves every value by one step of chessboard distance, so
-    ``M_{k+1} = max(M_k, gamma * dilate3x3(M_k))`` holds the exact maximum over distance <= k+1;
-    the loop stops when an iteration changes nothing.
+    A shortest 8-connected path of chessboard length d is d1 steps along one axis, then d - d1
+    steps along one diagonal. So 1-D decay passes (:func:`decay_along_rows`, each a sweep there and
+    back), along the rows, the columns, then both diagonals, each on the previous one's result,
+    give the exact maximum in O(H W): every value is an E times gamma^L for a real path of
+    length L >= d, and the shortest path is among them. A value at distance d is formed by d
+    float32 products with gamma, as d iterated 3x3 dilations form it.
     """
     if not 0.0 < gamma < 1.0:
         raise InputError(f"gamma: expected 0 < gamma < 1, got {gamma}")
-    E = np.asarray(edges, dtype=np.float32)
+    E = np.ascontiguousarray(edges, dtype=np.float32)
     if E.ndim != 2:
         raise InputError(f"edges: expected shape (H,W), got {E.shape}")
-    if E.size and E.min() < 0:
+    if E.size == 0:
+        return E.copy()
+    if E.min() < 0:
         raise InputError("edges: expected non-negative edge strengths")
-    current = E.copy()
-    spread = np.empty_like(current)
     g = np.float32(gamma)
-    while True:
-        cv2.dilate(current, _KERNEL_3X3, dst=spread, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)
-        spread *= g
-        grown = spread > current
-        if not grown.any():
-            return current
-        np.maximum(current, spread, out=current)
+    along_columns = cv2.transpose(E)  # a copy whose rows are E's columns
+    decay_along_rows(along_columns, g, 0)  # steps along the image rows (x)
+    M = cv2.transpose(along_columns)
+    decay_along_rows(M, g, 0)  # steps along y
+    decay_along_rows(M, g, 1)  # diagonal steps (1, 1)
+    decay_along_rows(M, g, -1)  # diagonal steps (1, -1)
+    return M
 
 
 def inverse_distance_transform(edges: NDArray[np.floating], alpha: float = DEFAULT_ALPHA,
@@ -83,7 +91,10 @@ def inverse_distance_transform(edges: NDArray[np.floating], alpha: float = DEFAU
     if not 0.0 <= alpha <= 1.0:
         raise InputError(f"alpha: expected 0 <= alpha <= 1, got {alpha}")
     E = np.asarray(edges, dtype=np.float32)
-    return (np.float32(alpha) * E + np.float32(1.0 - alpha) * chessboard_max_decay(E, gamma)).astype(np.float32)
+    D = chessboard_max_decay(E, gamma)
+    np.multiply(D, np.float32(1.0 - alpha), out=D)
+    # alpha * E + (1 - alpha) * M, the sum in the same order as before, without a third image buffer
+    return np.add(np.float32(alpha) * E, D, out=D)
 
 
 def edge_distance_image(image: NDArray[np.generic], alpha: float = DEFAULT_ALPHA,

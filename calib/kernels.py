@@ -84,3 +84,23 @@ def zbuffer_points_kernel(points: np.ndarray, T: np.ndarray, K: np.ndarray, mode
         current = out[row, col]
         if current == 0 or value < current:
             out[row, col] = value
+
+
+@njit(cache=True)
+def decay_along_rows(M: np.ndarray, g: np.float32, dj: int) -> None:
+    """In place on (H,W) float32 ``M``: max-propagation with decay ``g`` per step along the
+    direction (1, ``dj``) and back, ``M[i, j] = max(M[i, j], g * M[i -+ 1, j -+ dj])`` in a sweep
+    down then a sweep up the rows (each row a vectorisable loop over the columns)."""
+    h, w = M.shape
+    j0, j1 = max(0, dj), w + min(0, dj)
+    for i in range(1, h):
+        prev, row = M[i - 1], M[i]
+        for j in range(j0, j1):
+            v = g * prev[j - dj]
+            row[j] = v if v > row[j] else row[j]
+    j0, j1 = max(0, -dj), w + min(0, -dj)
+    for i in range(h - 2, -1, -1):
+        prev, row = M[i + 1], M[i]
+        for j in range(j0, j1):
+            v = g * prev[j + dj]
+            row[j] = v if v > row[j] else row[j]

@@ -1,3 +1,4 @@
+import cv2
 import numpy as np
 import pytest
 
@@ -22,6 +23,34 @@ def test_idt_matches_brute_force(gamma):
     E = rng.random((13, 17)).astype(np.float32) * (rng.random((13, 17)) < 0.1)
     D = inverse_distance_transform(E, alpha=1 / 3, gamma=gamma)
     np.testing.assert_allclose(D, brute_force_idt(E.astype(np.float64), 1 / 3, gamma), rtol=1e-5, atol=1e-7)
+
+
+def iterated_dilation_decay(E, gamma):
+    """The former O(H W d) implementation: M <- max(M, gamma * dilate3x3(M)) until nothing grows."""
+    current = E.astype(np.float32).copy()
+    spread = np.empty_like(current)
+    while True:
+        cv2.dilate(current, np.ones((3, 3), np.uint8), dst=spread, borderType=cv2.BORDER_CONSTANT, borderValue=0.0)
+        spread *= np.float32(gamma)
+        if not (spread > current).any():
+            return current
+        np.maximum(current, spread, out=current)
+
+
+@pytest.mark.parametrize("shape", [(48, 64), (1, 40), (40, 1), (97, 53)])
+@pytest.mark.parametrize("density", [0.002, 0.05, 1.0])
+def test_two_pass_decay_equals_iterated_dilation_bit_for_bit(shape, density):
+    rng = np.random.default_rng(shape[0] * 1000 + shape[1])
+    for gamma in (0.98, 0.6):
+        E = (rng.random(shape) * (rng.random(shape) < density)).astype(np.float32)
+        np.testing.assert_array_equal(chessboard_max_decay(E, gamma), iterated_dilation_decay(E, gamma))
+
+
+def test_edge_distance_image_of_a_real_image_equals_the_former_one(kitti_dir):
+    image = cv2.imread(str(kitti_dir / "image_2" / "000001.png"), cv2.IMREAD_COLOR)
+    E = sobel_edges(image)
+    former = (np.float32(1 / 3) * E + np.float32(2 / 3) * iterated_dilation_decay(E, 0.98)).astype(np.float32)
+    np.testing.assert_array_equal(edge_distance_image(image, 1 / 3, 0.98), former)
 
 
 def test_single_edge_decays_with_chessboard_distance():

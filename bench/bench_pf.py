@@ -103,7 +103,7 @@ def relocalize_rows(quick: bool) -> list[BenchRow]:
     from fusionloc.reloc.inference import Predictor
     from fusionloc.reloc.posenet import PoseNet
     from fusionloc.reloc.relocalizer import Relocalizer, RenderSettings
-    from fusionloc.reloc.train import TrainConfig
+    from fusionloc.reloc.run_config import TrainConfig
 
     rng = np.random.default_rng(8)
     camera = pinhole(1280, 720, 700.0, 700.0, 640.0, 360.0)

@@ -24,6 +24,7 @@ from fusionloc.atomic import write_text_atomic
 from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.target import TargetBoard
 from fusionloc.calib.transforms import invert, make_transform, to_quat_xyzw, validate_transform
+from fusionloc.config import read_yaml_mapping
 from fusionloc.errors import FormatError, FusionlocError
 
 Array = NDArray[np.float64]
@@ -69,23 +70,6 @@ def _require(data: dict[str, Any], key: str, source: str) -> Any:
     if key not in data:
         raise FormatError(f"{source}: missing field '{key}'")
     return data[key]
-
-
-def read_yaml_mapping(path: PathLike) -> dict[str, Any]:
-    """A YAML file whose top level is a mapping (safe loader); errors name the file."""
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as err:
-        raise FormatError(f"{p}: cannot read ({err.strerror})") from err
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        first = str(err).splitlines()[0] if str(err) else "syntax error"
-        raise FormatError(f"{p}: invalid YAML ({first})") from err
-    if not isinstance(data, dict):
-        raise FormatError(f"{p}: expected a mapping at the top level, got {type(data).__name__}")
-    return data
 
 
 def _checked_camera(model: str, width: Any, height: Any, K: Array, dist: Array, source: str) -> CameraModel:
@@ -269,17 +253,15 @@ def default_provenance(inputs: list[str] | None = None) -> dict[str, Any]:
 def calibration_from_dict(data: dict[str, Any], source: str = "calibration") -> Calibration:
     T = _checked_transform(_matrix(_require(data, "T_cam_lidar", source), (4, 4), source, "T_cam_lidar"),
                            source, "T_cam_lidar")
-    if "translation_m" in data:
-        t = _matrix(data["translation_m"], (3,), source, "translation_m")
-        if np.abs(t - T[:3, 3]).max() > 1e-6:
-            raise FormatError(f"{source}: field 'translation_m' disagrees with T_cam_lidar")
-    if "quaternion_xyzw" in data:
-        q = _matrix(data["quaternion_xyzw"], (4,), source, "quaternion_xyzw")
-        if np.linalg.norm(q) < 1e-9:
-            raise FormatError(f"{source}: field 'quaternion_xyzw' is zero")
-        R_q = Rotation.from_quat(q / np.linalg.norm(q)).as_matrix()
-        if np.abs(R_q - T[:3, :3]).max() > 1e-5:
-            raise FormatError(f"{source}: field 'quaternion_xyzw' disagrees with T_cam_lidar")
+    t = _matrix(_require(data, "translation_m", source), (3,), source, "translation_m")
+    if np.abs(t - T[:3, 3]).max() > 1e-6:
+        raise FormatError(f"{source}: field 'translation_m' disagrees with T_cam_lidar")
+    q = _matrix(_require(data, "quaternion_xyzw", source), (4,), source, "quaternion_xyzw")
+    if np.linalg.norm(q) < 1e-9:
+        raise FormatError(f"{source}: field 'quaternion_xyzw' is zero")
+    R_q = Rotation.from_quat(q / np.linalg.norm(q)).as_matrix()
+    if np.abs(R_q - T[:3, :3]).max() > 1e-5:
+        raise FormatError(f"{source}: field 'quaternion_xyzw' disagrees with T_cam_lidar")
     cam = _require(data, "camera", source)
     if not isinstance(cam, dict):
         raise FormatError(f"{source}: field 'camera' must be a mapping")

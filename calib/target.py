@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from fusionloc.config import config_from_dict, config_to_dict
 from fusionloc.errors import InputError
 
 
@@ -52,22 +53,12 @@ class TargetBoard:
         return inside & ~in_hole
 
     def to_dict(self) -> dict[str, float]:
-        return {k: float(v) for k, v in asdict(self).items()}
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, object], source: str = "target") -> TargetBoard:
-        if not isinstance(data, dict):
-            raise InputError(f"{source}: expected a mapping of board dimensions")
-        known = set(asdict(cls()).keys())
-        unknown = set(data) - known
-        if unknown:
-            raise InputError(f"{source}: unknown target fields {sorted(unknown)}; expected {sorted(known)}")
         try:
-            values = {k: float(v) for k, v in data.items()}  # type: ignore[arg-type]
-        except (TypeError, ValueError) as err:
-            raise InputError(f"{source}: target dimensions must be numbers ({err})") from err
-        try:
-            return cls(**values)
+            return config_from_dict(cls, data, source, InputError)
         except InputError as err:
             raise InputError(f"{source}: {err}") from err
 

@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from fusionloc.atomic import write_text_atomic
 from fusionloc.calib.transforms import poses_from_tq, quat_wxyz_from_xyzw, quat_xyzw_from_wxyz, tq_from_poses
+from fusionloc.config import read_yaml_mapping
 from fusionloc.errors import DatasetError
 
 MANIFEST_HEADER = (
@@ -116,13 +117,21 @@ def read_dataset_yaml(root: str | os.PathLike[str]) -> dict[str, object]:
     path = Path(root) / "dataset.yaml"
     if not path.is_file():
         raise DatasetError(f"{path}: not a fusionloc dataset (dataset.yaml missing)")
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as err:
-        raise DatasetError(f"{path}: invalid YAML ({err})") from err
-    if not isinstance(data, dict):
-        raise DatasetError(f"{path}: expected a mapping at the top level")
-    return data
+    return read_yaml_mapping(path, DatasetError)
+
+
+def check_dataset_folder(root: str | os.PathLike[str]) -> dict[str, object]:
+    """The ``dataset.yaml`` of a dataset folder about to be trained on, with a one-line error for a
+    missing folder or metadata: its calibration, camera and range encoding make a run reproducible."""
+    path = Path(root)
+    if not path.exists():
+        raise DatasetError(f"{path}: no such dataset folder")
+    if not path.is_dir():
+        raise DatasetError(f"{path}: not a folder (expected a dataset folder written by build-dataset)")
+    if not (path / "dataset.yaml").is_file():
+        raise DatasetError(f"{path / 'dataset.yaml'}: missing; a dataset's calibration, camera and range encoding "
+                           "are what make a run reproducible (rebuild it with build-dataset)")
+    return read_dataset_yaml(path)
 
 
 def stored_frames(data: dict[str, object], source: str) -> dict[str, object] | None:

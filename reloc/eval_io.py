@@ -52,7 +52,7 @@ def metrics_document(ev: Evaluation, info: dict[str, object] | None = None) -> d
 
 def read_filter_config(path: str | os.PathLike[str]) -> FilterConfig:
     """The filter settings (``filter: config:``) of an evaluation's ``metrics.yaml``."""
-    from fusionloc.reloc.train import read_config
+    from fusionloc.reloc.run_config import read_config
 
     section = read_config(path).get("filter")
     config = section.get("config") if isinstance(section, dict) else None

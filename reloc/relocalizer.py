@@ -48,7 +48,7 @@ def render_settings(run_dir: str | os.PathLike[str], predictor: Any) -> RenderSe
     network's input size and Euclidean range are assumed, with a warning."""
     from fusionloc.dataset.layout import read_dataset_yaml, stored_frames
     from fusionloc.errors import DatasetError, TrainingError
-    from fusionloc.reloc.train import CONFIG_FILE, read_config
+    from fusionloc.reloc.run_config import CONFIG_FILE, read_config
 
     frames, source = predictor.stored_frames, f"{predictor.source} (stored frames)"
     if frames is None:

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from fusionloc.config import config_to_dict
 from fusionloc.errors import SimulationError
 
 
@@ -40,12 +41,7 @@ class Condition:
                          np.sin(self.sun_elevation_rad)])
 
     def to_dict(self) -> dict[str, Any]:
-        def plain(v: Any) -> Any:
-            if isinstance(v, tuple):
-                return [float(c) for c in v]
-            return v if isinstance(v, (str, int)) else float(v)
-
-        return {k: plain(v) for k, v in self.__dict__.items()}
+        return config_to_dict(self)
 
 
 CONDITIONS: dict[str, Condition] = {

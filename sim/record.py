@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -40,6 +40,7 @@ from fusionloc.atomic import atomic_dir
 from fusionloc.calib.camera import CameraModel, pinhole
 from fusionloc.calib.target import DEFAULT_TARGET, TargetBoard
 from fusionloc.calib.transforms import from_rotvec, invert, make_transform
+from fusionloc.config import config_from_dict, config_to_dict, read_yaml_mapping
 from fusionloc.dataset.rosmsg import BAG_FORMATS
 from fusionloc.errors import FormatError, SimulationError
 from fusionloc.rng import as_generator
@@ -125,26 +126,6 @@ def _check_common(fmt: str, resolution: tuple[int, int], camera_hz: float, seeds
             raise SimulationError(f"{name}: expected a non-negative integer seed, got {value!r}")
 
 
-def _to_dict(config: Any) -> dict[str, Any]:
-    """A config dataclass as plain YAML-ready values (the resolution tuple as a list)."""
-    data = asdict(config)
-    data["resolution"] = list(data["resolution"])
-    return data
-
-
-def _from_dict(cls: type, data: dict[str, Any], source: str) -> Any:
-    if not isinstance(data, dict):
-        raise SimulationError(f"{source}: expected a mapping")
-    known = {f.name for f in fields(cls)}
-    unknown = set(data) - known
-    if unknown:
-        raise SimulationError(f"{source}: unknown fields {sorted(unknown)}; expected {sorted(known)}")
-    values = dict(data)
-    if "resolution" in values:
-        values["resolution"] = tuple(values["resolution"])
-    return cls(**values)
-
-
 @dataclass(frozen=True)
 class DriveConfig:
     """``sim-rig drive``: ``frames`` LiDAR scans at 10 Hz along a loop drive under ``condition``."""
@@ -170,11 +151,11 @@ class DriveConfig:
                       {"seed": self.seed, "world_seed": self.world_seed, "extrinsic_seed": self.extrinsic_seed})
 
     def to_dict(self) -> dict[str, Any]:
-        return _to_dict(self)
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "drive config") -> DriveConfig:
-        return _from_dict(cls, data, source)
+        return config_from_dict(cls, data, source, SimulationError)
 
 
 @dataclass(frozen=True)
@@ -211,24 +192,19 @@ class SweepConfig:
         return TargetBoard.from_dict(self.target, "target")
 
     def to_dict(self) -> dict[str, Any]:
-        return _to_dict(self)
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "sweep config") -> SweepConfig:
-        return _from_dict(cls, data, source)
+        return config_from_dict(cls, data, source, SimulationError)
 
 
 def read_config(path: str | Path) -> DriveConfig | SweepConfig:
     """The config a recording was made with, from its ``config.yaml``."""
 
     p = Path(path)
-    try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise FormatError(f"{p}: cannot read the recording config ({err.strerror})") from err
-    except yaml.YAMLError as err:
-        raise FormatError(f"{p}: not valid YAML ({str(err).splitlines()[0]})") from err
-    if not isinstance(data, dict) or len(data) != 1 or next(iter(data)) not in ("drive", "calib-sweep"):
+    data = read_yaml_mapping(p)
+    if len(data) != 1 or next(iter(data)) not in ("drive", "calib-sweep"):
         raise FormatError(f"{p}: expected one top-level key 'drive' or 'calib-sweep'")
     kind, values = next(iter(data.items()))
     cls = DriveConfig if kind == "drive" else SweepConfig

@@ -22,6 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 from fusionloc.calib.transforms import make_transform
+from fusionloc.config import config_to_dict
 from fusionloc.errors import SimulationError
 from fusionloc.rng import RngLike, as_generator
 from fusionloc.sim.campus import LANE_Y_M
@@ -149,7 +150,7 @@ class SweepPose:
                               + np.array([self.distance_m, 0.0, 0.0]))
 
     def to_dict(self) -> dict[str, float]:
-        return {k: float(v) for k, v in self.__dict__.items()}
+        return config_to_dict(self)
 
 
 def sweep_poses(n: int, rng: RngLike = None, *, min_distance_m: float = 1.5, max_distance_m: float = 4.0,

@@ -75,7 +75,7 @@ def run_dataset(run_dir: str | Path, dataset: Path | None) -> Path:
     """The dataset folder of a run: ``dataset`` if given, else the one in RUN/config.yaml."""
     if dataset is not None:
         return dataset
-    from fusionloc.reloc.train import CONFIG_FILE, read_config
+    from fusionloc.reloc.run_config import CONFIG_FILE, read_config
 
     path = Path(run_dir) / CONFIG_FILE
     value = read_config(path).get("dataset")

@@ -70,7 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
 def resolve_config(args: argparse.Namespace) -> Any:
     """TrainConfig from defaults, the config file, and the flags given."""
     from fusionloc.errors import TrainingError
-    from fusionloc.reloc.train import CONFIG_FILE, TrainConfig, read_config
+    from fusionloc.reloc.run_config import CONFIG_FILE, TrainConfig, read_config
 
     given = vars(args)
     config_path = given.get("config")
@@ -92,9 +92,11 @@ def resolve_config(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
+    from fusionloc.dataset.layout import check_dataset_folder
     from fusionloc.reloc.train import train
 
     cfg = resolve_config(args)
+    check_dataset_folder(cfg.validate().dataset)
     result = train(cfg, resume=getattr(args, "resume", False), overwrite=getattr(args, "overwrite", False))
     if result.metrics and os.environ.get("RANK", "0") == "0":
         last = result.metrics[-1]

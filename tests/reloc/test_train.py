@@ -17,7 +17,8 @@ from fusionloc.reloc import loss as loss_module
 from fusionloc.reloc.checkpoint import load_checkpoint
 from fusionloc.reloc.data import labels_from_poses, poses_from_labels
 from fusionloc.reloc.inference import load_run
-from fusionloc.reloc.train import TrainConfig, read_config, train
+from fusionloc.reloc.run_config import TrainConfig, read_config
+from fusionloc.reloc.train import train
 from fusionloc.tools.eval_reloc import run_dataset
 from fusionloc.tools.train_reloc import build_parser, main, resolve_config
 

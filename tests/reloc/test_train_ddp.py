@@ -17,7 +17,8 @@ import torch
 from train_fixtures import write_tiny_dataset
 
 from fusionloc.reloc.checkpoint import load_checkpoint
-from fusionloc.reloc.train import TrainConfig, train
+from fusionloc.reloc.run_config import TrainConfig
+from fusionloc.reloc.train import train
 
 
 def test_two_process_gloo_matches_one_process(tmp_path: Path) -> None:

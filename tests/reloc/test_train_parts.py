@@ -94,7 +94,8 @@ def test_position_scale_is_the_per_axis_spread_with_a_floor() -> None:
 
 
 def test_cosine_schedule_runs_from_lr_to_the_floor() -> None:
-    from fusionloc.reloc.train import COSINE_FLOOR, TrainConfig, epoch_lr
+    from fusionloc.reloc.run_config import TrainConfig
+    from fusionloc.reloc.train import COSINE_FLOOR, epoch_lr
 
     cfg = TrainConfig(dataset="d", run_dir="r", lr=1e-3, epochs=10, lr_schedule="cosine")
     rates = [epoch_lr(cfg, e) for e in range(cfg.epochs)]

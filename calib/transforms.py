@@ -17,6 +17,9 @@ from fusionloc.errors import GeometryError, InputError
 Array = NDArray[np.float64]
 
 ORTHONORMAL_TOL = 1e-6
+# The camera optical frame (x right, y down, z forward) in a body or LiDAR frame (x forward, y left,
+# z up), looking forward: ``R_body_optical`` columns are the optical axes in body coordinates.
+R_BODY_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
 def check_shape(array: ArrayLike, shape: tuple[int | None, ...], name: str) -> Array:

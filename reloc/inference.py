@@ -27,6 +27,7 @@ from fusionloc.reloc.data import (
     to_tensor,
 )
 from fusionloc.reloc.posenet import PoseNet
+from fusionloc.reloc.quaternion import angle_error_deg
 
 
 @torch.no_grad()
@@ -41,13 +42,12 @@ def predict_labels(net: PoseNet, loader: DataLoader, device: torch.device) -> tu
     return tuple(np.concatenate(p) for p in parts)
 
 
-def pose_errors(xyz_pred: NDArray[np.float64], q_pred_wxyz: NDArray[np.float64], xyz_true: NDArray[np.float64],
-                q_true_wxyz: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Per-frame translation error (m) and rotation error (deg) between predictions and truth."""
-    err_m = np.linalg.norm(xyz_pred - xyz_true, axis=1)
+def label_errors(xyz_pred: NDArray[np.float64], q_pred_wxyz: NDArray[np.float64], xyz_true: NDArray[np.float64],
+                 q_true_wxyz: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per-frame translation error (m) and rotation error (deg) between predicted labels (the raw
+    quaternion head, normalised here) and the true labels."""
     q_unit = q_pred_wxyz / np.maximum(np.linalg.norm(q_pred_wxyz, axis=1, keepdims=True), 1e-12)
-    dot = np.clip(np.abs(np.sum(q_unit * q_true_wxyz, axis=1)), 0.0, 1.0)
-    return err_m, np.degrees(2.0 * np.arccos(dot))
+    return np.linalg.norm(xyz_pred - xyz_true, axis=1), angle_error_deg(q_unit, q_true_wxyz)
 
 
 class Predictor:

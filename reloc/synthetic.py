@@ -11,13 +11,13 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from fusionloc.calib.transforms import R_BODY_OPTICAL
 from fusionloc.reloc import quaternion as quat
 from fusionloc.rng import RngLike, as_generator
 
 Array = NDArray[np.float64]
 
 # camera optical frame (x right, y down, z forward) in a body frame (x forward, y left, z up)
-R_BODY_CAM = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
 def vehicle_trajectory(frames: int, rate_hz: float = 10.0, speed_m_s: float = 8.0,
@@ -41,7 +41,7 @@ def vehicle_trajectory(frames: int, rate_hz: float = 10.0, speed_m_s: float = 8.
     R_world_body[:, 0, 0], R_world_body[:, 0, 1] = c, -s
     R_world_body[:, 1, 0], R_world_body[:, 1, 1] = s, c
     R_world_body[:, 2, 2] = 1.0
-    T[:, :3, :3] = R_world_body @ R_BODY_CAM
+    T[:, :3, :3] = R_world_body @ R_BODY_OPTICAL
     T[:, :3, 3] = position + [0.0, 0.0, 1.5]
     stamps_ns = np.round(t * 1e9).astype(np.int64) + 1_000_000_000
     return stamps_ns, T

@@ -55,7 +55,7 @@ from fusionloc.reloc.checkpoint import (
 from fusionloc.reloc.data import Normalization, PoseDataset, channel_count, compute_normalization, make_loader
 from fusionloc.reloc.distributed import DistContext, default_threads, init_distributed
 from fusionloc.reloc.googlenet import load_torchvision_weights, read_state_dict
-from fusionloc.reloc.inference import pose_errors, predict_labels
+from fusionloc.reloc.inference import label_errors, predict_labels
 from fusionloc.reloc.loss import PoseLoss
 from fusionloc.reloc.posenet import HEAD_NAMES, PoseNet
 from fusionloc.reloc.run_config import CONFIG_FILE, TrainConfig, check_resume, write_config
@@ -324,7 +324,7 @@ def _finish_epoch(s: _Session, epoch: int, row: dict[str, Any]) -> None:
     """Rank 0 after an epoch: validation, the best epoch, the weight average, checkpoints and metrics."""
     cfg = s.cfg
     if s.val_loader is not None:
-        err_m, err_deg = pose_errors(*predict_labels(s.net, s.val_loader, s.device))
+        err_m, err_deg = label_errors(*predict_labels(s.net, s.val_loader, s.device))
         row["val_median_m"], row["val_median_deg"] = float(np.median(err_m)), float(np.median(err_deg))
     s.rows.append(row)
     value = row["val_median_m"] if s.val_loader is not None else row["loss"]
@@ -376,7 +376,7 @@ def _finish_average(averaged: AveragedModel, train_set: PoseDataset, loader: Any
     update_bn(loader, net, device)
     value = None
     if val_loader is not None:
-        err_m, err_deg = pose_errors(*predict_labels(net, val_loader, device))
+        err_m, err_deg = label_errors(*predict_labels(net, val_loader, device))
         value = float(np.median(err_m))
         log.info("weight average of the last epochs: val median %.3f m / %.3f deg", value, np.median(err_deg))
     save_checkpoint(run_dir / SWA, {**{k: v for k, v in payload.items() if k not in ("swa", "optimizer")},

@@ -39,7 +39,7 @@ from fusionloc import __version__
 from fusionloc.atomic import atomic_dir
 from fusionloc.calib.camera import CameraModel, pinhole
 from fusionloc.calib.target import DEFAULT_TARGET, TargetBoard
-from fusionloc.calib.transforms import from_rotvec, invert, make_transform
+from fusionloc.calib.transforms import R_BODY_OPTICAL, from_rotvec, invert, make_transform
 from fusionloc.config import config_from_dict, config_to_dict, read_yaml_mapping
 from fusionloc.dataset.rosmsg import BAG_FORMATS
 from fusionloc.errors import FormatError, SimulationError
@@ -64,7 +64,6 @@ TOPIC_CAMERA_INFO = "/camera/camera_info"
 TOPIC_ODOM = "/odom"
 SWEEP_RIG_XY = (30.0, -1.75)                  # where the rig stands for a calibration sweep
 # optical frame (x right, y down, z forward) in base axes (x forward, y left, z up)
-R_BASE_OPTICAL = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 LIDAR_HEIGHT_M = 1.9
 CAMERA_IN_LIDAR_M = (0.25, 0.0, 0.12)         # in front of and above the LiDAR
 MAX_EXTRINSIC_ROT_RAD = np.radians(10.0)
@@ -92,7 +91,7 @@ class Rig:
 
 def default_rig(resolution: tuple[int, int] = (1280, 720)) -> Rig:
     T_base_lidar = make_transform(np.eye(3), (0.0, 0.0, LIDAR_HEIGHT_M))
-    T_base_cam = make_transform(R_BASE_OPTICAL, np.array(CAMERA_IN_LIDAR_M) + (0.0, 0.0, LIDAR_HEIGHT_M))
+    T_base_cam = make_transform(R_BODY_OPTICAL, np.array(CAMERA_IN_LIDAR_M) + (0.0, 0.0, LIDAR_HEIGHT_M))
     return Rig(T_base_lidar, T_base_cam, zed_left_camera(*resolution))
 
 

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fusionloc.calib.camera import CameraModel, pinhole
-from fusionloc.calib.transforms import compose, from_rotvec, invert
+from fusionloc.calib.transforms import R_BODY_OPTICAL, compose, from_rotvec, invert
 from fusionloc.dataset.bagwrite import BagWriter
 from fusionloc.dataset.rosmsg import BagFormat
 
@@ -25,7 +25,6 @@ T0_NS = 1_700_000_000_000_000_000
 SCAN_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("ring", "<u2"),
                        ("time", "<f4")])
 # camera optical (x right, y down, z forward) from LiDAR (x forward, y left, z up)
-R_CAM_LIDAR = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
 
 
 @dataclass(frozen=True)
@@ -88,7 +87,7 @@ def write_drive_bag(path: str | os.PathLike[str], fmt: BagFormat = "ros1", *, sc
     w, h = size
     camera = pinhole(w, h, 0.8 * w, 0.8 * w, (w - 1) / 2 + 1.5, (h - 1) / 2 - 1.0, (-0.05, 0.01, 0.001, -0.001, 0.0))
     T_align = np.eye(4)
-    T_align[:3, :3] = R_CAM_LIDAR
+    T_align[:3, :3] = R_BODY_OPTICAL.T  # optical axes from the LiDAR's
     T_cam_lidar = compose(from_rotvec([0.02, -0.01, 0.015], [0.05, -0.08, -0.12]), T_align)
     T_base_lidar = from_rotvec([0.0, 0.0, 0.03], [0.3, 0.0, 1.2])
     truth = DriveTruth(camera, T_cam_lidar, T_base_lidar, room_points(points, gen),

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
-from fusionloc.calib.transforms import make_transform
+from fusionloc.calib.transforms import R_BODY_OPTICAL, make_transform
 from fusionloc.config import config_to_dict
 from fusionloc.errors import SimulationError
 from fusionloc.rng import RngLike, as_generator
@@ -130,7 +130,7 @@ def loop_drive(length_m: float, rng: RngLike = None) -> LoopDrive:
 
 
 # board axes in the LiDAR frame when the board faces the rig: x right (-y), y down (-z), z away (+x)
-R_LIDAR_BOARD_FACING = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+R_LIDAR_BOARD_FACING = R_BODY_OPTICAL
 
 
 @dataclass(frozen=True)

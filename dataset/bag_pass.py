@@ -18,14 +18,14 @@ from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.formats import Calibration
 from fusionloc.calib.transforms import invert
 from fusionloc.dataset.associate import Pair, StreamAssociator
-from fusionloc.dataset.bagread import Bag, message_bytes
+from fusionloc.dataset.bagread import Bag, MessageRef, message_bytes
 from fusionloc.dataset.deskew import TIME_FIELDS, point_times_ns
 from fusionloc.dataset.options import BuildOptions
 from fusionloc.dataset.pointcloud import decode_pointcloud2
 from fusionloc.dataset.poses import GrowingTrack, PoseSource, PoseTrack
 from fusionloc.dataset.probe import BagReport
 from fusionloc.dataset.render import RenderContext, Runner, SampleJob
-from fusionloc.errors import DatasetError
+from fusionloc.errors import BagError, DatasetError
 
 log = logging.getLogger("fusionloc.dataset.build")
 
@@ -57,13 +57,26 @@ class Written:
             del column[i]
 
 
-def settle(results: list[tuple[Any, str | None]], written: Written, progress: Any) -> None:
+BAD_MESSAGES = ("bad_scan", "bad_image", "bad_pose")  # skip reasons of malformed messages
+
+
+def check_bad_messages(report: BagReport, limit: int) -> None:
+    """Fail once a bag has more malformed messages than ``limit`` (``--max-bad-messages``)."""
+    bad = {k: report.skipped[k] for k in BAD_MESSAGES if report.skipped[k]}
+    if sum(bad.values()) > limit:
+        counts = ", ".join(f"{k} {v}" for k, v in bad.items())
+        raise DatasetError(f"{report.path}: {sum(bad.values())} malformed messages ({counts}), more than "
+                           f"--max-bad-messages {limit}")
+
+
+def settle(results: list[tuple[Any, str | None]], written: Written, progress: Any, bad_limit: int) -> None:
     """Book finished samples: a worker's skip reason removes the sample and counts it."""
     for (name, report), reason in results:
         if reason is not None:
             written.drop(name)
             report.frames -= 1
             report.skipped[reason] += 1
+            check_bad_messages(report, bad_limit)
         progress.update(1)
 
 
@@ -106,18 +119,23 @@ class BagPass:
         refs = (self.report.lidar_topic, self.report.image_topic)
         for conn, _, raw in self.bag.messages(topics, prefetch=READ_AHEAD, refs=refs):
             if conn.topic == self.report.lidar_topic:
-                stamp = self.bag.stamp_ns(raw, conn.topic)
                 self.report.scans += 1
-                self.report.seen(conn.topic, stamp)
-                self._gate(self.associator.add_scan(stamp, (raw, conn.msgtype)))
+                stamp = self._stamp(raw, conn.topic, "bad_scan")
+                if stamp is not None:
+                    self._gate(self.associator.add_scan(stamp, (raw, conn.msgtype)))
             elif conn.topic == self.report.image_topic:
-                stamp = self.bag.stamp_ns(raw, conn.topic)
                 self.report.images += 1
-                self.report.seen(conn.topic, stamp)
-                self._gate(self.associator.add_image(stamp, (raw, conn.msgtype)))
+                stamp = self._stamp(raw, conn.topic, "bad_image")
+                if stamp is not None:
+                    self._gate(self.associator.add_image(stamp, (raw, conn.msgtype)))
             else:
                 assert self.pose_source is not None and isinstance(self.track, GrowingTrack)
-                for stamp, T in self.pose_source.poses(raw):
+                try:
+                    poses = self.pose_source.poses(message_bytes(raw))
+                except BagError as err:
+                    self._bad("bad_pose", err, count=False)
+                    continue
+                for stamp, T in poses:
                     self.track.append(stamp, T)
                 self._release(final=False)
         self._gate(self.associator.finish())
@@ -129,15 +147,46 @@ class BagPass:
         for topic, count in self.report.out_of_order.items():
             log.warning("%s: %s: %d header stamps earlier than the previous one", self.bag.path, topic, count)
 
-    def _gate(self, pairs: list[Pair]) -> None:
-        for pair in pairs:
-            raw, msgtype = pair.scan
+    def _stamp(self, raw: bytes | MessageRef, topic: str, reason: str) -> int | None:
+        """The header stamp of a scan or image message, or None for a malformed one (skipped)."""
+        try:
+            stamp = self.bag.stamp_ns(raw, topic)
+        except BagError as err:
+            self._bad(reason, err)
+            return None
+        self.report.seen(topic, stamp)
+        return stamp
+
+    def _bad(self, reason: str, err: BagError, count: bool = True) -> None:
+        """A malformed message: the build fails, or with --skip-bad-messages it is skipped and counted."""
+        if not self.opts.max_bad_messages:
+            raise BagError(f"{err} (--skip-bad-messages skips malformed messages)") from err
+        log.warning("%s; skipped", err)
+        self.report.skipped[reason] += 1
+        if count:
+            self.progress.update(1)
+        check_bad_messages(self.report, self.opts.max_bad_messages)
+
+    def _scan(self, pair: Pair) -> tuple[dict[str, NDArray[Any]], str | None] | None:
+        """The decoded scan of a pair and its time field (with --deskew), or None for a malformed one."""
+        raw, msgtype = pair.scan
+        try:
             msg = self.bag.deserialize(message_bytes(raw), msgtype, self.report.lidar_topic)
             tfield = _time_field([f.name for f in msg.fields]) if self.opts.deskew else None
             if self.opts.deskew and tfield is None:
                 raise DatasetError(f"{self.source}: --deskew needs a per-point time field ({', '.join(TIME_FIELDS)});"
                                    f" fields: {', '.join(f.name for f in msg.fields)}")
-            cloud = decode_pointcloud2(msg, [tfield] if tfield else [], source=self.source)
+            return decode_pointcloud2(msg, [tfield] if tfield else [], source=self.source), tfield
+        except BagError as err:
+            self._bad("bad_scan", err)
+            return None
+
+    def _gate(self, pairs: list[Pair]) -> None:
+        for pair in pairs:
+            decoded = self._scan(pair)
+            if decoded is None:
+                continue
+            cloud, tfield = decoded
             if len(cloud["xyz"]) == 0:
                 self._skip("empty_scan")
                 continue
@@ -187,4 +236,4 @@ class BagPass:
                         f"{self.bag.path}: {self.report.image_topic}", ready.points, pair.image_stamp_ns, ready.times,
                         window if ready.times is not None else None,
                         self.report.T_body_lidar if ready.times is not None else None)
-        settle(self.runner.submit((name, self.report), job), self.written, self.progress)
+        settle(self.runner.submit((name, self.report), job), self.written, self.progress, self.opts.max_bad_messages)

@@ -11,6 +11,7 @@ and listing the topics present with their types. Bags are opened read-only.
 from __future__ import annotations
 
 import heapq
+import logging
 import os
 import queue
 import struct
@@ -19,10 +20,15 @@ from collections.abc import Collection, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fusionloc.dataset.rosmsg import ros_typestore
 from fusionloc.errors import BagError
+
+if TYPE_CHECKING:
+    from fusionloc.dataset.bagsalvage import Salvage
+
+log = logging.getLogger(__name__)
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 IMAGE = "sensor_msgs/msg/Image"
@@ -45,6 +51,27 @@ def bag_root(path: str | os.PathLike[str]) -> Path:
     if p.is_file() and p.name == "metadata.yaml":
         return p.parent
     return p
+
+
+ROS1_MAGIC = b"#ROSBAG V2.0\n"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def check_bag_kind(path: Path) -> None:
+    """Refuse a path that is not a ROS1 bag, a rosbag2 folder or an mcap file, by its first bytes."""
+    if path.is_dir():
+        if not (path / "metadata.yaml").is_file():
+            raise BagError(f"{path}: not a ROS1 bag, rosbag2 folder or mcap file (a folder without metadata.yaml)")
+        return
+    with open(path, "rb") as f:
+        head = f.read(len(ROS1_MAGIC))
+    for magic, suffix in ((ROS1_MAGIC, ".bag"), (MCAP_MAGIC, ".mcap")):
+        if head.startswith(magic):
+            if path.suffix != suffix:
+                raise BagError(f"{path}: holds a {suffix} recording; name it *{suffix}")
+            return
+    found = "an empty file" if not head else f"a file starting with {head[:8]!r}"
+    raise BagError(f"{path}: not a ROS1 bag, rosbag2 folder or mcap file ({found})")
 
 
 def header_stamp_ns(raw: bytes | memoryview, is_ros2: bool) -> int:
@@ -129,15 +156,26 @@ class Bag:
     def __enter__(self) -> Bag:
         from rosbags.highlevel import AnyReader
 
+        from fusionloc.dataset.bagsalvage import SalvagingReader
+
         if not self.path.exists():
             raise BagError(f"{self.path}: bag not found")
+        check_bag_kind(self.path)
         is2 = self.path.suffix != ".bag"
         try:
             reader = AnyReader([self.path], default_typestore=ros_typestore("ros2" if is2 else "ros1"))
+            if not is2:
+                reader.readers = [SalvagingReader(self.path)]
             reader.open()
         except Exception as err:  # rosbags raises several error types for unreadable bags
             raise BagError(f"{self.path}: cannot open bag ({_reason(err)})") from err
         self._reader = reader
+        salvage = self.salvage
+        if salvage is not None:
+            if not salvage.messages:
+                reader.close()
+                raise BagError(f"{self.path}: {salvage.describe()}; no message is readable")
+            log.warning("%s: %s", self.path, salvage.describe())
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -147,6 +185,12 @@ class Bag:
         if self._fd is not None:
             os.close(self._fd)
             self._fd = None
+
+    @property
+    def salvage(self) -> Salvage | None:
+        """What was read of a ROS1 bag with a damaged or missing index (None for an intact bag)."""
+        readers = getattr(self._reader, "readers", [])
+        return getattr(readers[0], "salvage", None) if readers else None
 
     @property
     def is_ros2(self) -> bool:
@@ -163,19 +207,23 @@ class Bag:
     def resolve_topic(self, topic: str | None, msgtypes: Collection[str], role: str) -> str:
         """``topic`` checked to exist with one of ``msgtypes``, or the only topic of those types."""
         present = self.topics
+        candidates = {t: m for t, m in present.items() if m in msgtypes}
+        kinds = " or ".join(msgtypes)
         if topic is not None:
             if topic not in present:
-                raise BagError(f"{self.path}: {role} topic {topic} not found; topics: {_describe(present)}")
+                raise BagError(f"{self.path}: {role} topic {topic} not found; topics of type {kinds}: "
+                               f"{_describe(candidates)}")
             if present[topic] not in msgtypes:
                 raise BagError(f"{self.path}: {role} topic {topic} has type {present[topic]}, "
-                               f"expected one of {', '.join(msgtypes)}")
+                               f"expected one of {', '.join(msgtypes)}; such topics: {_describe(candidates)}")
             return topic
-        matches = sorted(t for t, m in present.items() if m in msgtypes)
-        if len(matches) == 1:
-            return matches[0]
-        what = "no" if not matches else "several"
-        raise BagError(f"{self.path}: {what} {role} topics of type {' or '.join(msgtypes)} "
-                       f"(name one with the {role} topic option); topics: {_describe(present)}")
+        if len(candidates) == 1:
+            return next(iter(candidates))
+        if candidates:
+            raise BagError(f"{self.path}: several {role} topics of type {kinds}: {_describe(candidates)} "
+                           f"(name one with the {role} topic option)")
+        raise BagError(f"{self.path}: no {role} topic of type {kinds} among its {len(present)} topics "
+                       f"(types present: {', '.join(sorted(set(present.values()))) or 'none'})")
 
     def messages(self, topics: Collection[str], prefetch: int = 0,
                  refs: Collection[str] = ()) -> Iterator[tuple[Any, int, Any]]:

@@ -103,6 +103,19 @@ class BagWriter:
         self._connections[topic] = (conn, msgtype)
         return conn
 
+    @property
+    def types(self) -> dict[str, Any]:
+        """The message classes of the bag's typestore, for :meth:`add_message`."""
+        return dict(self._types)
+
+    def add_message(self, topic: str, stamp_ns: int, msg: Any) -> None:
+        """Any message built from :attr:`types`, as it is (a malformed one too, for tests)."""
+        self._write(topic, stamp_ns, msg)
+
+    def header(self, topic: str, stamp_ns: int, frame_id: str) -> Any:
+        """A ``std_msgs/Header`` for a message of ``topic`` built for :meth:`add_message`."""
+        return self._header(topic, stamp_ns, frame_id)
+
     def _write(self, topic: str, stamp_ns: int, msg: Any, latching: bool = False) -> None:
         msgtype = msg.__msgtype__
         conn = self._connection(topic, msgtype, latching)

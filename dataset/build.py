@@ -110,7 +110,7 @@ def build_split(bags: Sequence[str | os.PathLike[str]], out: str | os.PathLike[s
                         done = prepare_partial(partial, opts, bags, calib, resume)
                         context = RenderContext(partial, camera, calib.T_cam_lidar, size_wh, opts.range_mode,
                                                 opts.densify, opts.png_compression, opts.pose_tolerance_ns,
-                                                opts.max_pose_gap_ns)
+                                                opts.max_pose_gap_ns, opts.max_bad_messages > 0)
                     elif bag_camera.size != camera.size or not np.allclose(bag_camera.K, camera.K):
                         raise DatasetError(f"{bag.path}: intrinsics differ from {bags[0]} (one split, one camera)")
                     assert context is not None and size_wh is not None
@@ -120,7 +120,7 @@ def build_split(bags: Sequence[str | os.PathLike[str]], out: str | os.PathLike[s
                     BagPass(bag, opts, calib, camera, size_wh, report, track, pose_source, runner, context,
                                written, done, bar).run()
                 reports.append(report)
-            settle(runner.drain(), written, bar)
+            settle(runner.drain(), written, bar, opts.max_bad_messages)
     finally:
         runner.close()
     assert camera is not None and size_wh is not None

@@ -33,6 +33,7 @@ class BuildOptions:
     deskew: bool = False
     densify: bool = False
     png_compression: int = 1
+    max_bad_messages: int = 0  # malformed scans, images or poses skipped per bag; more fail the build
     workers: int = 0  # render processes beside the reading one; 0 = render threads in this process
 
 

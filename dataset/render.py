@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import concurrent.futures as cf
+import logging
 import multiprocessing
 import os
 from collections import deque
@@ -25,7 +26,9 @@ from fusionloc.dataset.images import decode_image, resize_rgb
 from fusionloc.dataset.png import encode_png
 from fusionloc.dataset.poses import PoseTrack
 from fusionloc.dataset.rangechannel import densify_mm, range_channel_mm
-from fusionloc.errors import DatasetError
+from fusionloc.errors import BagError, DatasetError
+
+log = logging.getLogger("fusionloc.dataset.build")
 
 
 @dataclass(frozen=True)
@@ -41,6 +44,7 @@ class RenderContext:
     png_compression: int
     pose_tolerance_ns: int = 0
     max_pose_gap_ns: int = 0
+    skip_bad_messages: bool = False  # a malformed image is a skip reason, not an error
 
 
 def _init_worker() -> None:
@@ -86,8 +90,14 @@ def sample_rgb(job: SampleJob) -> NDArray[np.uint8]:
 def render_sample(job: SampleJob) -> str | None:
     """Write one sample's PNGs; returns a skip reason or None when written."""
     ctx = job.context
-    rgb = sample_rgb(job)
-    points = job.points_lidar
+    try:
+        rgb = sample_rgb(job)
+    except BagError as err:
+        if not ctx.skip_bad_messages:
+            raise BagError(f"{err} (--skip-bad-messages skips malformed messages)") from err
+        log.warning("%s; skipped", err)
+        return "bad_image"
+    points: NDArray[np.floating[Any]] = job.points_lidar
     if job.point_times_ns is not None:
         assert job.track is not None and job.T_body_lidar is not None
         moved = deskew_points(points, job.point_times_ns, job.image_stamp_ns, job.track, job.T_body_lidar,

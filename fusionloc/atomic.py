@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from fusionloc.errors import OutputExistsError
+from fusionloc.errors import OutputError, OutputExistsError
 
 
 def _umask() -> int:
@@ -27,20 +28,36 @@ def _chmod_default(path: Path, *, directory: bool) -> None:
 def atomic_path(path: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary file path in the target's folder; rename it onto ``path`` on success.
 
-    On an exception the temporary file is removed and ``path`` is left untouched.
+    On an exception the temporary file is removed and ``path`` is left untouched; an ``OSError``
+    (a folder at ``path``, a full disk, no permission) becomes an :class:`OutputError` naming ``path``.
     """
     target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    if target.is_dir():
+        raise OutputError(f"{target}: is a folder, expected a file path (a folder is never replaced by a file)")
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    except OSError as err:
+        raise output_error(target, err) from err
     os.close(fd)
     tmp = Path(tmp_name)
     _chmod_default(tmp, directory=False)
     try:
         yield tmp
         os.replace(tmp, target)
+    except OSError as err:
+        raise output_error(target, err) from err
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def output_error(target: Path, err: OSError) -> OutputError:
+    """The one-line error for an ``OSError`` while writing ``target`` (a full disk says so)."""
+    reason = err.strerror or str(err)
+    if err.errno == errno.ENOSPC:
+        reason = "no space left on the device; nothing was replaced, free space and rerun"
+    return OutputError(f"{target}: cannot write ({reason})")
 
 
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:

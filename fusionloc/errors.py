@@ -50,3 +50,7 @@ class FilterError(FusionlocError):
 
 class OutputExistsError(FusionlocError):
     """An output exists and ``--overwrite`` was not given."""
+
+
+class OutputError(FusionlocError):
+    """An output cannot be written: a folder where a file goes, a full disk, no permission."""

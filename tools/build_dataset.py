@@ -7,7 +7,7 @@ import os
 from collections.abc import Sequence
 
 from fusionloc.errors import FusionlocError
-from fusionloc.tools.cli import add_verbose, non_negative_int, positive_float, run_main, size_wxh
+from fusionloc.tools.cli import add_verbose, non_negative_int, positive_float, positive_int, run_main, size_wxh
 
 
 def default_workers() -> int:
@@ -32,7 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     topics.add_argument("--camera-info", metavar="FILE",
                         help="intrinsics YAML (ROS camera_info or OpenCV); default: the CameraInfo topic, "
                              "else the calibration's intrinsics")
-    poses = parser.add_argument_group("pose source (one of)")
+    poses = parser.add_argument_group("pose source (one of; default: the bag's only Odometry, PoseStamped, "
+                                      "PoseWithCovarianceStamped or TransformStamped topic)")
     poses.add_argument("--pose-topic", help="Odometry, PoseStamped, PoseWithCovarianceStamped, TransformStamped "
                                             "or tf topic")
     poses.add_argument("--pose-parent", help="tf parent (world) frame, with a tf --pose-topic")
@@ -58,6 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--densify", action="store_true", help="also write range_dense/ (5x5 nearest-return fill)")
     out.add_argument("--png-compression", type=int, choices=range(10), default=1, metavar="0-9",
                      help="PNG compression level (default 1)")
+    out.add_argument("--skip-bad-messages", action="store_true",
+                     help="skip malformed scans, images and poses (counted in the summary and dataset.yaml) "
+                          "instead of failing")
+    out.add_argument("--max-bad-messages", type=positive_int, default=10, metavar="N",
+                     help="with --skip-bad-messages, fail when a bag has more than N malformed messages (default 10)")
     out.add_argument("--overwrite", action="store_true", help="rebuild an existing split")
     out.add_argument("--resume", action="store_true", help="continue an interrupted build of this split")
     out.add_argument("--workers", type=non_negative_int, default=default_workers(),
@@ -79,8 +85,8 @@ def _build(args: argparse.Namespace) -> int:
                                         ("--calib", args.calib)) if not value]
     if missing:
         raise FusionlocError(f"missing {', '.join(missing)} (or use --summary OUT)")
-    if bool(args.pose_topic) == bool(args.poses):
-        raise FusionlocError("give exactly one pose source: --pose-topic TOPIC or --poses FILE.tum")
+    if args.pose_topic and args.poses:
+        raise FusionlocError("give one pose source: --pose-topic TOPIC or --poses FILE.tum, not both")
     calib = read_calibration(args.calib)
     camera = read_camera_yaml(args.camera_info) if args.camera_info else None
     track = None
@@ -95,7 +101,8 @@ def _build(args: argparse.Namespace) -> int:
         sync_tolerance_ns=None if args.sync_tolerance is None else round(args.sync_tolerance * 1e9),
         pose_tolerance_ns=round(args.pose_tolerance * 1e9), max_pose_gap_ns=round(args.max_pose_gap * 1e9),
         range_mode=args.range_mode, deskew=args.deskew, densify=args.densify,
-        png_compression=args.png_compression, workers=args.workers)
+        png_compression=args.png_compression, workers=args.workers,
+        max_bad_messages=args.max_bad_messages if args.skip_bad_messages else 0)
     result = build_split(args.bags, args.out, opts, calib, calibration_source=args.calib, camera_file=camera,
                          tum_track=track, overwrite=args.overwrite, resume=args.resume,
                          progress=not args.no_progress)

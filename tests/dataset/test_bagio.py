@@ -225,11 +225,14 @@ def test_topic_resolution_lists_topics(tmp_path):
         bag.add_image("/b", 1, "cam", np.zeros((2, 2, 3), np.uint8))
     with Bag(path) as bag:
         assert bag.resolve_topic("/a", ["sensor_msgs/msg/Image"], "image") == "/a"
-        with pytest.raises(BagError, match=r"several image topics.*topics: /a \(sensor_msgs/msg/Image\), /b"):
+        with pytest.raises(BagError, match=r"several image topics of type sensor_msgs/msg/Image: "
+                                           r"/a \(sensor_msgs/msg/Image\), /b"):
             bag.resolve_topic(None, ["sensor_msgs/msg/Image"], "image")
-        with pytest.raises(BagError, match=r"t.bag: no lidar topics of type sensor_msgs/msg/PointCloud2"):
+        with pytest.raises(BagError, match=r"t.bag: no lidar topic of type sensor_msgs/msg/PointCloud2 among its 2 "
+                                           r"topics \(types present: sensor_msgs/msg/Image\)"):
             bag.resolve_topic(None, [POINTCLOUD2], "lidar")
-        with pytest.raises(BagError, match=r"lidar topic /points not found; topics: /a \(sensor_msgs/msg/Image\)"):
+        with pytest.raises(BagError, match=r"lidar topic /points not found; topics of type "
+                                           r"sensor_msgs/msg/PointCloud2: none"):
             bag.resolve_topic("/points", [POINTCLOUD2], "lidar")
         with pytest.raises(BagError, match="has type sensor_msgs/msg/Image, expected one of"):
             bag.resolve_topic("/a", [POINTCLOUD2], "lidar")
@@ -262,13 +265,15 @@ def test_unindexed_and_missing_bags(tmp_path):
     at = data.index(b"index_pos=") + len(b"index_pos=")
     data[at:at + 8] = bytes(8)  # a bag whose recording was never indexed
     path.write_bytes(bytes(data))
-    with pytest.raises(BagError, match=r"u.bag: cannot open bag \(.*index"):
-        Bag(path).__enter__()
+    with Bag(path) as bag:  # every chunk is intact: all of it is read, and the salvage says so
+        assert len(list(bag.messages(["/img"]))) == 20
+        assert bag.salvage is not None and bag.salvage.chunks_read == bag.salvage.chunks_expected == 1
+        assert bag.salvage.describe().startswith("the bag was never indexed")
     with pytest.raises(BagError, match="nope.bag: bag not found"):
         Bag(tmp_path / "nope.bag").__enter__()
     garbage = tmp_path / "g.bag"
     garbage.write_bytes(b"not a bag at all")
-    with pytest.raises(BagError, match="g.bag: cannot open bag"):
+    with pytest.raises(BagError, match="g.bag: not a ROS1 bag, rosbag2 folder or mcap file"):
         Bag(garbage).__enter__()
 
 

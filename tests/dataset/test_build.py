@@ -170,7 +170,7 @@ def test_safety_overwrite_add_split_and_compatibility(drive, tmp_path, capsys):
     # another calibration or stored size is refused
     other = yaml.safe_load((root / "calib.yaml").read_text())
     other["T_cam_lidar"][0][3] += 0.01
-    other.pop("translation_m")
+    other["translation_m"][0] += 0.01
     (tmp_path / "other.yaml").write_text(yaml.safe_dump(other))
     assert _build(root / "drive.bag", out, "test2", tmp_path / "other.yaml") == 1
     assert "calibration.T_cam_lidar" in capsys.readouterr().err
@@ -226,7 +226,8 @@ def test_bad_inputs_one_line_errors(drive, tmp_path, capsys):
     bag = root / "drive.bag"
     out = tmp_path / "ds"
     cases = [
-        (["--lidar-topic", "/nope"], "lidar topic /nope not found; topics:"),
+        (["--lidar-topic", "/nope"], "lidar topic /nope not found; topics of type sensor_msgs/msg/PointCloud2: "
+                                     "/velodyne_points (sensor_msgs/msg/PointCloud2)"),
         (["--image-topic", "/velodyne_points"], "expected one of sensor_msgs/msg/Image"),
         (["--pose-topic", "/tf_static", "--pose-parent", "world", "--pose-child", "base_link"], "no transform world->"),
     ]
@@ -247,8 +248,8 @@ def test_bad_inputs_one_line_errors(drive, tmp_path, capsys):
     assert _build(bag, out, "train", tmp_path / "broken.yaml") == 1
     assert "T_cam_lidar" in capsys.readouterr().err
     assert build_dataset.main([str(bag), "-o", str(out), "--split", "train", "--calib", str(root / "calib.yaml"),
-                               "--no-progress"]) == 1
-    assert "exactly one pose source" in capsys.readouterr().err
+                               "--pose-topic", "/odom", "--poses", str(tmp_path / "x.tum"), "--no-progress"]) == 1
+    assert "give one pose source: --pose-topic TOPIC or --poses FILE.tum, not both" in capsys.readouterr().err
     assert build_dataset.main(["--summary", str(tmp_path / "nothing")]) == 1
     assert "dataset.yaml missing" in capsys.readouterr().err
     assert not out.exists() or not (out / "train").exists()

@@ -63,6 +63,17 @@ def make_edge_frame(points_lidar: ArrayLike, weights: ArrayLike, distance_image:
     return EdgeFrame(P[keep].astype(np.float32), X[keep].astype(np.float32), np.ascontiguousarray(D_undistorted))
 
 
+def sample_bilinear(D: NDArray[np.float32], u: NDArray[np.float32], v: NDArray[np.float32]) -> NDArray[np.float32]:
+    """``D`` (H,W) at pixels (u, v) (M,), bilinear, 0 outside the image (OpenCV remap)."""
+    n = len(u)
+    rows = -(-n // _REMAP_ROW)
+    pad = rows * _REMAP_ROW - n
+    mu = np.pad(u, (0, pad), constant_values=-10.0).reshape(rows, _REMAP_ROW)
+    mv = np.pad(v, (0, pad), constant_values=-10.0).reshape(rows, _REMAP_ROW)
+    out = cv2.remap(D, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return np.asarray(out, dtype=np.float32).reshape(-1)[:n]
+
+
 class EdgeScorer:
     """Scores extrinsics ``T_cam_lidar`` (4,4) on a fixed set of frames seen by one camera."""
 
@@ -91,32 +102,34 @@ class EdgeScorer:
         u[~front] = -10.0  # outside the image: remap's border gives 0
         return u, v
 
-    def _sample(self, D: NDArray[np.float32], u: NDArray[np.float32], v: NDArray[np.float32]) -> NDArray[np.float32]:
-        n = len(u)
-        rows = -(-n // _REMAP_ROW)
-        pad = rows * _REMAP_ROW - n
-        mu = np.pad(u, (0, pad), constant_values=-10.0).reshape(rows, _REMAP_ROW)
-        mv = np.pad(v, (0, pad), constant_values=-10.0).reshape(rows, _REMAP_ROW)
-        out = cv2.remap(D, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-        return np.asarray(out, dtype=np.float32).reshape(-1)[:n]
-
     def points_in_view(self, T_cam_lidar: ArrayLike) -> int:
         """Number of edge points that project into the (undistorted) image."""
-        T = check_finite(check_shape(T_cam_lidar, (4, 4), "T_cam_lidar"), "T_cam_lidar")
-        u, v = self._pixels(T)
+        u, v = self.pixels(T_cam_lidar)
         return int(((u >= 0) & (u <= self.camera.width - 1) & (v >= 0) & (v <= self.camera.height - 1)).sum())
 
-    def frame_scores(self, T_cam_lidar: ArrayLike) -> NDArray[np.float64]:
-        """Velas eq. 4 per frame: (F,) the weighted sum of D at the projected edge points."""
+    def pixels(self, T_cam_lidar: ArrayLike) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Undistorted pixel coordinates (u, v) (M,) of every edge point (u = -10 behind the camera)."""
         T = check_finite(check_shape(T_cam_lidar, (4, 4), "T_cam_lidar"), "T_cam_lidar")
-        u, v = self._pixels(T)
-        scores = np.zeros(len(self.frames))
+        return self._pixels(T)
+
+    def samples(self, T_cam_lidar: ArrayLike) -> NDArray[np.float32]:
+        """D_f at every projected edge point (M,), frames in order (0 outside the image)."""
+        u, v = self.pixels(T_cam_lidar)
+        out = np.zeros(self.n_points, np.float32)
         for i, frame in enumerate(self.frames):
             a, b = self.bounds[i], self.bounds[i + 1]
             if b > a:
-                sampled = self._sample(frame.distance_image, u[a:b], v[a:b])
-                # einsum's own single-threaded loop: a fixed summation order, unlike a threaded BLAS dot
-                scores[i] = float(np.einsum("i,i->", sampled, self.weights[a:b]))
+                out[a:b] = sample_bilinear(frame.distance_image, u[a:b], v[a:b])
+        return out
+
+    def frame_scores(self, T_cam_lidar: ArrayLike) -> NDArray[np.float64]:
+        """Velas eq. 4 per frame: (F,) the weighted sum of D at the projected edge points."""
+        sampled = self.samples(T_cam_lidar)
+        scores = np.zeros(len(self.frames))
+        for i in range(len(self.frames)):
+            a, b = self.bounds[i], self.bounds[i + 1]
+            # einsum's own single-threaded loop: a fixed summation order, unlike a threaded BLAS dot
+            scores[i] = float(np.einsum("i,i->", sampled[a:b], self.weights[a:b]))
         return scores
 
     def score(self, T_cam_lidar: ArrayLike) -> float:

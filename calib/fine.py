@@ -1,14 +1,22 @@
 """Fine stage: coarse-to-fine 6-DOF search of the edge-alignment score around a start extrinsic.
 
 The extrinsic is searched as ``T = Exp(delta) @ T_start`` with ``delta`` = (rotation vector, translation)
-in the camera frame, inside a box of +-``search_deg`` / +-``search_cm``. A joint grid over
-the three rotations, then levels of cyclic grid scans along each axis that shrink the box
-around the best point, then a local optimiser (Powell) finishes. While a round raises the score
-by more than ``round_gain``, the search runs again in a box of the same size centred on its
-result (at most ``rounds`` rounds): from a start far off along several axes at once, one round
-can stop on a ridge of the score that the next one leaves. The uncertainty per axis is
-the half-width of the score peak at which the score falls by ``uncertainty_drop`` (from the
-curvature at the optimum), or the spread of re-optimised results over a bootstrap of frames.
+in the camera frame, inside the absolute box +-``search_deg`` / +-``search_cm`` around the start.
+A joint grid over the three rotations, then levels of cyclic grid scans along each axis that
+shrink around the best point, then a local optimiser (Powell) finishes. While a round raises the
+score by more than ``round_gain``, the search runs again centred on its result (at most
+``rounds`` rounds), still inside the same absolute box: from a start far off along several axes
+at once, one round can stop on a ridge of the score that the next one leaves. An optimum on the
+box's bound is a warning naming the axis.
+
+Uncertainty per axis: the sandwich (cluster-robust) covariance of the M-estimator
+``delta* = argmax sum_b s_b(delta)`` over clusters b of edge points (image tiles of each frame),
+``Cov = A^-1 B A^-1`` with ``A = -Hessian of S`` and ``B = sum_b (g_b - g_mean)(g_b - g_mean)^T``
+from the clusters' score gradients ``g_b`` at the optimum: how far the optimum would move were
+the scene's edges drawn again, not limited by the search box. Derivatives are central differences
+with steps of one pixel (rotation ``1/f``, translation ``z_median / f``). Optionally (``bootstrap``)
+the spread of full re-searches over resampled frames, in the same absolute box; the larger of the
+two is reported. An axis whose sigma exceeds ``poor_deg`` / ``poor_cm`` is poorly observed.
 Pure numpy/scipy; no I/O.
 """
 
@@ -37,7 +45,12 @@ AXES = ("rot_x_deg", "rot_y_deg", "rot_z_deg", "trans_x_cm", "trans_y_cm", "tran
 
 @dataclass(frozen=True)
 class FineConfig:
-    """Search box (half-widths), grid, local optimiser and uncertainty settings."""
+    """Search box (half-widths), grid, local optimiser and uncertainty settings.
+
+    ``poor_deg`` / ``poor_cm``: an axis is poorly observed when its sigma exceeds these (by
+    default a third of 1 deg / 5 cm, so that an error of that size is flagged at 3 sigma).
+    ``tiles``: the clusters of the sandwich covariance are ``tiles`` x ``tiles`` image tiles per frame.
+    """
 
     search_deg: float = 2.0
     search_cm: float = 10.0
@@ -50,29 +63,31 @@ class FineConfig:
     local_max_evals: int = 400
     rounds: int = 3
     round_gain: float = 1e-3
-    curvature_step_deg: float = 0.05
-    curvature_step_cm: float = 0.3
+    tiles: int = 4
+    curvature_px: float = 2.0
     uncertainty_drop: float = 0.01
     bootstrap: int = 0
     flat_tol: float = 1e-4
-    poor_deg: float = 0.5
-    poor_cm: float = 3.0
+    poor_deg: float = 1.0 / 3.0
+    poor_cm: float = 5.0 / 3.0
 
     def __post_init__(self) -> None:
         if self.rounds < 1:
             raise InputError(f"fine config rounds: expected >= 1, got {self.rounds}")
-        for name in ("search_deg", "search_cm", "shrink", "curvature_step_deg", "curvature_step_cm",
-                     "uncertainty_drop", "flat_tol", "poor_deg", "poor_cm"):
+        for name in ("search_deg", "search_cm", "shrink", "curvature_px", "uncertainty_drop", "flat_tol",
+                     "poor_deg", "poor_cm"):
             if not getattr(self, name) > 0:
                 raise InputError(f"fine config {name}: expected > 0, got {getattr(self, name)}")
-        if self.grid_steps < 3 or self.levels < 1:
-            raise InputError("fine config: expected grid_steps >= 3 and levels >= 1")
+        if self.grid_steps < 3 or self.levels < 1 or self.tiles < 1:
+            raise InputError("fine config: expected grid_steps >= 3, levels >= 1 and tiles >= 1")
 
 
 @dataclass(frozen=True)
 class FineResult:
     """Refined ``T_cam_lidar``, its score (total and per frame), the start score, per-axis
-    uncertainty (deg, cm; in the camera frame) and the axes whose uncertainty is too large."""
+    uncertainty (1 sigma, deg and cm, in the camera frame; inf where the score has no peak), the
+    axes whose uncertainty is too large, the axes whose optimum lies on the search box's bound, and
+    the box's half-widths (deg, cm) around the start."""
 
     T_cam_lidar: NDArray[np.float64]
     score: float
@@ -80,6 +95,8 @@ class FineResult:
     start_score: float
     uncertainty: dict[str, float]
     poorly_observed: list[str] = field(default_factory=list)
+    at_bound: list[str] = field(default_factory=list)
+    search_box: tuple[float, float] = (0.0, 0.0)
     evaluations: int = 0
     seconds: float = 0.0
 
@@ -103,11 +120,16 @@ class _Objective:
 
 def _grid_search(objective: _Objective, config: FineConfig, half: NDArray[np.float64],
                  centre: NDArray[np.float64]) -> tuple[NDArray[np.float64], float, float]:
-    """Cyclic per-axis grid scans with a shrinking box; returns (best delta, best score, the
-    relative score variation seen on the first level, to detect a flat landscape)."""
+    """Cyclic per-axis grid scans around ``centre`` with a shrinking width, inside the absolute
+    box ``|delta| <= half``; returns (best delta, best score, the relative score variation seen
+    on the first level, to detect a flat landscape)."""
     best = centre.copy()
     best_score = objective(best)
     seen = [best_score]
+
+    def inside(trial: NDArray[np.float64]) -> bool:
+        return bool(np.all(np.abs(trial) <= half + 1e-9))
+
     if config.joint_rotation_steps >= 3:
         # a joint grid over the three rotations first: the peak is narrow in 6-D and axis scans
         # from a start rotated about several axes at once can miss it
@@ -115,6 +137,8 @@ def _grid_search(objective: _Objective, config: FineConfig, half: NDArray[np.flo
         for rx, ry, rz in itertools.product(*axes):
             trial = centre.copy()
             trial[:3] += (rx, ry, rz)
+            if not inside(trial):
+                continue
             value = objective(trial)
             seen.append(value)
             if value > best_score:
@@ -124,13 +148,10 @@ def _grid_search(objective: _Objective, config: FineConfig, half: NDArray[np.flo
         for _ in range(config.max_cycles):
             moved = False
             for axis in range(6):
-                offsets = np.linspace(-width[axis], width[axis], config.grid_steps)
-                for off in offsets:
-                    if off == 0.0:
-                        continue
+                for off in np.linspace(-width[axis], width[axis], config.grid_steps):
                     trial = best.copy()
                     trial[axis] += off
-                    if abs(trial[axis] - centre[axis]) > half[axis] + 1e-9:
+                    if off == 0.0 or not inside(trial):
                         continue
                     value = objective(trial)
                     if level == 0:
@@ -157,41 +178,101 @@ def _local(objective: _Objective, start: NDArray[np.float64], config: FineConfig
     return (x, value) if value >= start_value else (start, start_value)
 
 
-def _curvature_uncertainty(objective: _Objective, best: NDArray[np.float64], best_score: float,
-                           config: FineConfig) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Per axis: the second difference of the score and the half-width (units) of the peak where
-    the score falls by ``uncertainty_drop`` under the quadratic model (inf when not a peak)."""
-    steps = np.array([config.curvature_step_deg] * 3 + [config.curvature_step_cm] * 3)
-    curvature = np.zeros(6)
-    for axis in range(6):
-        e = np.zeros(6)
-        e[axis] = steps[axis]
-        plus, minus = objective(best + e), objective(best - e)
-        curvature[axis] = (plus + minus - 2.0 * best_score) / steps[axis] ** 2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        sigma = np.where(curvature < 0, np.sqrt(2.0 * config.uncertainty_drop * abs(best_score) / -curvature), np.inf)
-    return curvature, sigma
+def _search(objective: _Objective, config: FineConfig, half: NDArray[np.float64]
+            ) -> tuple[NDArray[np.float64], float]:
+    """Rounds of grid search and local optimisation, each centred on the last result, all inside
+    the absolute box ``|delta| <= half``; raises on a flat landscape."""
+    best, round_score = np.zeros(6), objective(np.zeros(6))
+    for round_index in range(config.rounds):
+        best, best_score, spread = _grid_search(objective, config, half, best)
+        if round_index == 0 and spread < config.flat_tol:
+            raise CalibrationError(f"fine stage: the score landscape is flat (relative variation {spread:.1e} "
+                                   f"over +-{config.search_deg} deg / +-{config.search_cm} cm): "
+                                   "refusing to claim a result")
+        best, best_score = _local(objective, best, config, half)
+        gained = best_score - round_score > config.round_gain * max(abs(round_score), 1e-300)
+        round_score = best_score
+        if not gained:
+            break
+    return best, round_score
 
 
-def _bootstrap_uncertainty(scorer: EdgeScorer, T_best: NDArray[np.float64], config: FineConfig,
-                           rng: RngLike) -> NDArray[np.float64]:
-    """Standard deviation (units) of re-optimised deltas over frame resamples."""
+def pixel_steps(scorer: EdgeScorer, T: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Per axis (deg, cm), the change that moves an edge point by about one pixel: rotation
+    ``1/f`` rad, translation ``z_median / f`` (median depth of the edge points in view)."""
+    cam = scorer.camera
+    f = 0.5 * (cam.K[0, 0] + cam.K[1, 1])
+    z = (scorer.points.astype(np.float64) @ T[2, :3] + T[2, 3])
+    u, v = scorer.pixels(T)
+    inside = (u >= 0) & (u <= cam.width - 1) & (v >= 0) & (v <= cam.height - 1)
+    z_median = float(np.median(z[inside])) if inside.any() else 1.0
+    return np.array([np.degrees(1.0 / f)] * 3 + [100.0 * z_median / f] * 3)
+
+
+def score_covariance(scorer: EdgeScorer, T_best: NDArray[np.float64], config: FineConfig) -> NDArray[np.float64]:
+    """Covariance (6,6) of the optimum ``T_best`` (4,4) in (deg, cm): the cluster-robust sandwich
+    ``A^-1 B A^-1`` plus the profile term ``2 k |S| A^-1`` (see the module notes). Directions in
+    which ``A`` is not positive definite (no peak), or fewer than 8 clusters, give inf."""
+    cam = scorer.camera
+    h = config.curvature_px * pixel_steps(scorer, T_best)
+    u, v = scorer.pixels(T_best)
+    inside = (u >= 0) & (u <= cam.width - 1) & (v >= 0) & (v <= cam.height - 1)
+    frame_of = np.repeat(np.arange(len(scorer.frames)), np.diff(scorer.bounds))
+    n_tiles = config.tiles
+    tile = (np.minimum(v * n_tiles / cam.height, n_tiles - 1).astype(np.int64) * n_tiles
+            + np.minimum(u * n_tiles / cam.width, n_tiles - 1).astype(np.int64))
+    _, cluster = np.unique((frame_of * n_tiles * n_tiles + tile)[inside], return_inverse=True)
+    n = int(cluster.max(initial=-1)) + 1
+    if n < 8:
+        return np.full((6, 6), np.inf)
+    weights = scorer.weights[inside].astype(np.float64)
+
+    def clusters(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Per-cluster scores (n,) at delta = x * h, each point in its cluster at T_best."""
+        contrib = scorer.samples(apply_delta(T_best, x * h))[inside].astype(np.float64) * weights
+        return np.bincount(cluster, contrib, minlength=n)
+
+    eye = np.eye(6)
+    s0 = float(clusters(np.zeros(6)).sum())
+    plus = np.array([clusters(eye[i]) for i in range(6)])
+    minus = np.array([clusters(-eye[i]) for i in range(6)])
+    G = (plus - minus).T / 2.0  # (n, 6): d s_b / d x, central differences
+    H = np.diag(plus.sum(axis=1) + minus.sum(axis=1) - 2.0 * s0)
+    for i, j in itertools.combinations(range(6), 2):
+        pp, pm, mp, mm = (clusters(a * eye[i] + b * eye[j]).sum() for a, b in ((1, 1), (1, -1), (-1, 1), (-1, -1)))
+        H[i, j] = H[j, i] = (pp - pm - mp + mm) / 4.0
+    lam, V = np.linalg.eigh(-H)  # A = -H, positive definite at a peak
+    good = lam > 1e-9 * max(float(np.abs(lam).max()), 1e-300)
+    A_inv = (V[:, good] / lam[good]) @ V[:, good].T
+    Gc = G - G.mean(axis=0)
+    B = Gc.T @ Gc * n / max(n - 6, 1)
+    cov = A_inv @ B @ A_inv + 2.0 * config.uncertainty_drop * abs(s0) * A_inv
+    cov = cov * np.outer(h, h)
+    unbounded = (V[:, ~good] ** 2).sum(axis=1) > 0.01  # axes with weight in a direction with no peak
+    cov[unbounded, :] = cov[:, unbounded] = np.inf
+    return cov
+
+
+def _bootstrap_uncertainty(scorer: EdgeScorer, T_start: NDArray[np.float64], config: FineConfig,
+                           half: NDArray[np.float64], rng: RngLike) -> NDArray[np.float64]:
+    """Standard deviation (units) of full re-searches in the same absolute box over frame resamples."""
     gen = as_generator(rng)
     n = len(scorer.frames)
-    half = np.array([config.search_deg] * 3 + [config.search_cm] * 3) * config.shrink ** (config.levels - 1)
     deltas = []
     for _ in range(config.bootstrap):
         pick = gen.integers(0, n, n)
         sub = EdgeScorer([scorer.frames[i] for i in pick], scorer.camera)
-        objective = _Objective(sub, T_best)
-        x, _ = _local(objective, np.zeros(6), config, half)
+        try:
+            x, _ = _search(_Objective(sub, T_start), config, half)
+        except CalibrationError:  # a flat resample: that draw constrains nothing
+            return np.full(6, np.inf)
         deltas.append(x)
     return np.std(np.array(deltas), axis=0, ddof=1)
 
 
 def refine(scorer: EdgeScorer, T_start: ArrayLike, config: FineConfig | None = None, *,
            rng: RngLike = 0) -> FineResult:
-    """Maximise the edge score around ``T_start`` (4,4) inside the configured box.
+    """Maximise the edge score around ``T_start`` (4,4) inside the configured absolute box.
 
     Raises :class:`CalibrationError` when no edge point projects into any image or the score
     landscape is flat (no trustworthy optimum).
@@ -205,36 +286,23 @@ def refine(scorer: EdgeScorer, T_start: ArrayLike, config: FineConfig | None = N
         raise CalibrationError("fine stage: no LiDAR edge point projects into the images at the start "
                                "extrinsic (check the initial calibration and the intrinsics)")
     half = np.array([cfg.search_deg] * 3 + [cfg.search_cm] * 3)
-    round_score, evaluations = start_score, 0
-    for round_index in range(cfg.rounds):
-        best, best_score, spread = _grid_search(objective, cfg, half, np.zeros(6))
-        if round_index == 0 and spread < cfg.flat_tol:
-            raise CalibrationError(f"fine stage: the score landscape is flat (relative variation {spread:.1e} "
-                                   f"over +-{cfg.search_deg} deg / +-{cfg.search_cm} cm): refusing to claim a result")
-        best, best_score = _local(objective, best, cfg, half)
-        T_best = apply_delta(objective.T_start, best)
-        gained = best_score - round_score > cfg.round_gain * max(abs(round_score), 1e-300)
-        round_score = best_score
-        if not gained or round_index == cfg.rounds - 1:
-            break
-        evaluations += objective.evaluations
-        objective = _Objective(scorer, T_best)
-    curvature, sigma = _curvature_uncertainty(objective, best, best_score, cfg)
-    if np.all(curvature >= 0):
-        raise CalibrationError("fine stage: the score has no peak on any axis (flat landscape): "
-                               "refusing to claim a result")
+    best, best_score = _search(objective, cfg, half)
+    T_best = apply_delta(T0, best)
+    sigma = np.sqrt(np.diag(score_covariance(scorer, T_best, cfg)))
     if cfg.bootstrap >= 2 and len(scorer.frames) >= 2:
-        sigma = _bootstrap_uncertainty(scorer, T_best, cfg, rng)
+        sigma = np.maximum(sigma, _bootstrap_uncertainty(scorer, T0, cfg, half, rng))
     limits = np.array([cfg.poor_deg] * 3 + [cfg.poor_cm] * 3)
     poorly = [AXES[i] for i in range(6) if not sigma[i] <= limits[i]]
-    at_edge = [AXES[i] for i in range(6) if abs(best[i]) > 0.98 * half[i]]
-    if at_edge:
-        log.warning("fine stage: optimum on the search box boundary along %s; widen --search-deg/--search-cm",
-                    ", ".join(at_edge))
+    at_bound = [AXES[i] for i in range(6) if abs(best[i]) > 0.98 * half[i]]
+    if at_bound:
+        log.warning("fine stage: optimum on the search box's bound along %s (+-%g deg / +-%g cm around the start); "
+                    "the start is farther off than the box or the axis is unconstrained",
+                    ", ".join(at_bound), cfg.search_deg, cfg.search_cm)
     if poorly:
-        log.warning("fine stage: poorly observed axes %s (uncertainty %s)", ", ".join(poorly),
+        log.warning("fine stage: poorly observed axes %s (1 sigma %s)", ", ".join(poorly),
                     ", ".join(f"{sigma[AXES.index(a)]:.3g}" for a in poorly))
     return FineResult(T_cam_lidar=T_best, score=best_score, frame_scores=scorer.frame_scores(T_best),
                       start_score=start_score, uncertainty={a: float(s) for a, s in zip(AXES, sigma, strict=True)},
-                      poorly_observed=poorly, evaluations=evaluations + objective.evaluations,
+                      poorly_observed=poorly, at_bound=at_bound, search_box=(cfg.search_deg, cfg.search_cm),
+                      evaluations=objective.evaluations,
                       seconds=time.perf_counter() - t_start)

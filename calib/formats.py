@@ -278,11 +278,37 @@ def calibration_from_dict(data: dict[str, Any], source: str = "calibration") -> 
                        str(frames.get("camera", "camera_optical")))
 
 
+KITTI_RAW_VELO_TO_CAM = "calib_velo_to_cam.txt"
+KITTI_RAW_CAM_TO_CAM = "calib_cam_to_cam.txt"
+
+
+def kitti_raw_pair(path: PathLike) -> tuple[Path, Path] | None:
+    """(velo_to_cam, cam_to_cam) when ``path`` is either file of a KITTI raw calibration, or a
+    folder holding both; None for anything else. The partner must lie beside the file."""
+    p = Path(path)
+    folder = p if p.is_dir() else p.parent
+    if not p.is_dir() and p.name not in (KITTI_RAW_VELO_TO_CAM, KITTI_RAW_CAM_TO_CAM):
+        return None
+    pair = (folder / KITTI_RAW_VELO_TO_CAM, folder / KITTI_RAW_CAM_TO_CAM)
+    missing = [q for q in pair if not q.is_file()]
+    if p.is_dir() and len(missing) == 2:
+        return None
+    if missing:
+        raise FormatError(f"{missing[0]}: missing; a KITTI raw calibration is the pair {KITTI_RAW_VELO_TO_CAM} + "
+                          f"{KITTI_RAW_CAM_TO_CAM} in one folder")
+    return pair
+
+
 def read_calibration(path: PathLike, image_size: tuple[int, int] | None = None) -> Calibration:
-    """Read our calibration YAML, or a KITTI object calib txt (then ``image_size`` (w, h) is required)."""
+    """Read our calibration YAML, a KITTI raw ``calib_velo_to_cam.txt`` (with ``calib_cam_to_cam.txt``
+    beside it; camera 2 rectified), or a KITTI object calib txt (then ``image_size`` (w, h) is required)."""
     p = Path(path)
     if not p.is_file():
         raise FormatError(f"{p}: calibration file not found")
+    raw_pair = kitti_raw_pair(p)
+    if raw_pair is not None:
+        camera, T = read_kitti_raw_calib(*raw_pair)
+        return Calibration(T, camera, provenance={"source": [str(q) for q in raw_pair], "format": "kitti-raw"})
     if p.suffix == ".txt":
         if image_size is None:
             raise FormatError(f"{p}: a KITTI calibration needs the image size (not stored in the file)")

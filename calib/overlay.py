@@ -1,6 +1,7 @@
 """Overlay PNGs of a calibration run: LiDAR points coloured by range over the image for the
 initial, coarse and final extrinsic, and the edge-alignment view (the image's inverse distance
-transform with the LiDAR edge points at the final extrinsic)."""
+transform with the LiDAR edge points at the final extrinsic); the final ones carry the per-axis
+1-sigma uncertainty and name the poorly observed axes and those on the search bound."""
 
 from __future__ import annotations
 
@@ -44,12 +45,35 @@ def _png(image_bgr: NDArray[np.uint8], path: Path) -> None:
     path.write_bytes(data.tobytes())
 
 
+def uncertainty_lines(run: CalibrationRun) -> list[str]:
+    """The report printed on the final overlays: 1-sigma per axis, poorly observed and bound axes."""
+    unc = run.fine.uncertainty
+    lines = ["1 sigma: " + "  ".join(f"{k} {v:.3g}" for k, v in unc.items())]
+    if run.poorly_observed:
+        lines.append("POORLY OBSERVED: " + ", ".join(run.poorly_observed))
+    if run.fine.at_bound:
+        lines.append("ON THE SEARCH BOUND: " + ", ".join(run.fine.at_bound))
+    return lines
+
+
+def _caption(image_bgr: NDArray[np.uint8], lines: list[str]) -> NDArray[np.uint8]:
+    out = image_bgr.copy()
+    scale = max(0.35, image_bgr.shape[1] / 2400)
+    step = int(24 * scale / 0.5)
+    for k, line in enumerate(lines):
+        colour = (255, 255, 255) if k == 0 else (0, 0, 255)
+        cv2.putText(out, line, (8, step * (k + 1)), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(out, line, (8, step * (k + 1)), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
+    return out
+
+
 def write_overlays(out_dir: Path, recording: Recording, run: CalibrationRun, config: CalibConfig, *,
                    overwrite: bool = False, max_views: int = 6) -> list[Path]:
     """Write the overlay PNGs of up to ``max_views`` frames into ``out_dir`` (atomically, as one folder)."""
     stages = [("initial", run.T_initial), ("coarse", None if run.coarse is None else run.coarse.T_cam_lidar),
               ("final", run.T_cam_lidar)]
     written = []
+    report = uncertainty_lines(run)
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         for k, view in enumerate(run.views[:max_views]):
             image_bgr = cv2.cvtColor(recording.images[view.image].image_rgb, cv2.COLOR_RGB2BGR)
@@ -59,7 +83,8 @@ def write_overlays(out_dir: Path, recording: Recording, run: CalibrationRun, con
                 if T is None:
                     continue
                 name = f"frame{k:02d}_{stage}.png"
-                _png(_draw_points(image_bgr, scan.points_lidar, ranges, T, recording.camera, MAX_RANGE_M), tmp / name)
+                drawn = _draw_points(image_bgr, scan.points_lidar, ranges, T, recording.camera, MAX_RANGE_M)
+                _png(_caption(drawn, report) if stage == "final" else drawn, tmp / name)
                 written.append(out_dir / name)
             D = edge_distance_image(recording.images[view.image].image_rgb, config.edge_alpha, config.edge_gamma)
             heat = cv2.applyColorMap((np.clip(D / max(float(D.max()), 1e-9), 0, 1) * 255).astype(np.uint8),
@@ -67,7 +92,7 @@ def write_overlays(out_dir: Path, recording: Recording, run: CalibrationRun, con
             X = edge_weights(scan.points_lidar, scan.rings)
             edge = X > config.min_edge_weight
             name = f"frame{k:02d}_edges_final.png"
-            _png(_draw_points(heat, scan.points_lidar[edge], X[edge], run.T_cam_lidar, recording.camera,
-                              float(X[edge].max(initial=1.0))), tmp / name)
+            _png(_caption(_draw_points(heat, scan.points_lidar[edge], X[edge], run.T_cam_lidar, recording.camera,
+                                       float(X[edge].max(initial=1.0))), report), tmp / name)
             written.append(out_dir / name)
     return written

@@ -22,9 +22,10 @@ from fusionloc.calib.detect_cloud import CloudDetectConfig, detect_board_cloud
 from fusionloc.calib.detect_image import ImageDetectConfig, detect_board_image
 from fusionloc.calib.edge_score import EdgeFrame, EdgeScorer, make_edge_frame
 from fusionloc.calib.edges import DEFAULT_ALPHA, DEFAULT_GAMMA, edge_distance_image
-from fusionloc.calib.fine import FineConfig, FineResult, refine
+from fusionloc.calib.fine import AXES, FineConfig, FineResult, refine
 from fusionloc.calib.frames import Recording
 from fusionloc.calib.lidar_edges import edge_boundary_points
+from fusionloc.calib.observability import Observability, ObservabilityConfig, check_observability
 from fusionloc.calib.static_segments import StaticConfig, static_segments
 from fusionloc.calib.target import DEFAULT_TARGET, TargetBoard
 from fusionloc.calib.transforms import validate_transform
@@ -44,6 +45,7 @@ class CalibConfig:
     cloud: CloudDetectConfig = field(default_factory=CloudDetectConfig)
     coarse: CoarseConfig = field(default_factory=CoarseConfig)
     fine: FineConfig = field(default_factory=FineConfig)
+    observability: ObservabilityConfig = field(default_factory=ObservabilityConfig)
     edge_alpha: float = DEFAULT_ALPHA
     edge_gamma: float = DEFAULT_GAMMA
     min_edge_weight: float = 0.3
@@ -96,6 +98,14 @@ class CalibrationRun:
     views: list[EdgeView] = field(default_factory=list)
     rejected: dict[str, str] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
+    observability: Observability | None = None
+
+    @property
+    def poorly_observed(self) -> list[str]:
+        """Axes whose sigma is too large or that the observability check found unconstrained."""
+        unconstrained = self.observability.unconstrained_axes if self.observability else ()
+        named = set(self.fine.poorly_observed) | set(unconstrained)
+        return [a for a in AXES if a in named]
 
     def frame_scores(self) -> dict[str, float]:
         return {v.name: float(s) for v, s in zip(self.views, self.fine.frame_scores, strict=True)}
@@ -232,11 +242,14 @@ def calibrate(recording: Recording, config: CalibConfig | None = None, *, target
     # after the target stage the start is close: one round in a small box
     fine_cfg = cfg.fine if targetless else replace(cfg.fine, search_deg=cfg.target_search_deg,
                                                       search_cm=cfg.target_search_cm, rounds=1)
+    scorer = EdgeScorer(frames, recording.camera)
+    observability = check_observability(scorer, T_start, cfg.observability)
+    for warning in observability.warnings:
+        log.warning("observability: %s", warning)
     with _Stage(timings, "fine"):
-        scorer = EdgeScorer(frames, recording.camera)
         fine = refine(scorer, T_start, fine_cfg, rng=gen)
     timings["total"] = time.perf_counter() - start
     log.info("fine: score %.4g (start %.4g), %d evaluations of %d edge points", fine.score, fine.start_score,
              fine.evaluations, scorer.n_points)
     return CalibrationRun(fine.T_cam_lidar, fine, None if T0 is None else np.asarray(T0, dtype=np.float64),
-                          coarse, views, rejected, timings)
+                          coarse, views, rejected, timings, observability)

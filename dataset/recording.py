@@ -3,9 +3,11 @@ into a :class:`fusionloc.calib.frames.Recording`.
 
 Bags: topics by name or, when unambiguous, by type (PointCloud2, Image/CompressedImage,
 CameraInfo); header stamps; the ``ring`` field when present. Intrinsics from the CameraInfo topic
-or a ROS/OpenCV YAML. KITTI folders (``velodyne/*.bin``, ``image_2/*.png``, ``calib/*.txt``):
-scans in scan order, intrinsics and the initial extrinsic from the first frame's calib file
-(frames whose calib differs are refused). Every error is one line naming the file or topic.
+or a ROS/OpenCV YAML. KITTI folders (``velodyne/*.bin``, ``image_2/*.png``, ``calib/``): scans in
+scan order, intrinsics and the initial extrinsic from the raw data set's
+``calib/calib_velo_to_cam.txt`` + ``calib_cam_to_cam.txt`` or else from the first frame's object
+``calib/<frame>.txt`` (frames whose calib differs are refused). Every error is one line naming
+the file or topic.
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 from tqdm import tqdm
 
 from fusionloc.calib.camera import CameraModel
-from fusionloc.calib.formats import read_camera_yaml, read_kitti_object_calib
+from fusionloc.calib.formats import kitti_raw_pair, read_camera_yaml, read_kitti_object_calib, read_kitti_raw_calib
 from fusionloc.calib.frames import CameraImage, LidarScan, Recording
 from fusionloc.dataset.bagread import CAMERA_INFO, IMAGE_TYPES, POINTCLOUD2, Bag
 from fusionloc.dataset.images import camera_from_info, decode_image
@@ -29,6 +31,7 @@ from fusionloc.errors import BagError, DatasetError, FormatError, InputError
 log = logging.getLogger(__name__)
 
 KITTI_STEP_NS = 100_000_000  # KITTI frames carry no stamps: 10 Hz, each image with its scan
+KITTI_RECORD_BYTES = 16  # velodyne/*.bin: float32 x, y, z, reflectance per point
 
 
 @dataclass(frozen=True)
@@ -55,6 +58,11 @@ def load_recording(path: Path, options: InputOptions | None = None, *, progress:
         raise InputError(f"{path}: input not found")
     if is_kitti_folder(path):
         return load_kitti(path, opts, progress=progress)
+    if path.is_dir() and not (path / "metadata.yaml").is_file():
+        found = sorted({p.suffix for p in path.iterdir() if p.is_file() and p.suffix})
+        raise InputError(f"{path}: not a recording folder (found {', '.join(found) or 'no'} files): expected a ROS1 "
+                         ".bag file, a rosbag2 folder (with metadata.yaml), or a KITTI folder with subfolders "
+                         "velodyne/ image_2/ calib/")
     return load_bag(path, opts, progress=progress)
 
 
@@ -119,16 +127,21 @@ def load_kitti(path: Path, opts: InputOptions, *, progress: bool = True) -> Reco
     scans, images = [], []
     camera: CameraModel | None = read_camera_yaml(opts.camera_info_file) if opts.camera_info_file else None
     T_init = None
+    raw_pair = kitti_raw_pair(path / "calib") if (path / "calib").is_dir() else None
+    if raw_pair is not None:
+        raw_camera, T_init = read_kitti_raw_calib(*raw_pair)
+        camera = camera or raw_camera
     for k, scan_path in enumerate(tqdm(bins, desc="reading KITTI", unit="frame", disable=not progress)):
         stem = scan_path.stem
         image_path = path / "image_2" / f"{stem}.png"
         bgr = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise DatasetError(f"{image_path}: missing or unreadable image for scan {scan_path.name}")
-        raw = np.fromfile(scan_path, dtype=np.float32)
-        if raw.size == 0 or raw.size % 4:
-            raise FormatError(f"{scan_path}: expected float32 x y z reflectance records, got {raw.size} values")
-        xyz = raw.reshape(-1, 4)[:, :3].astype(np.float64)
+        size = scan_path.stat().st_size
+        if size == 0 or size % KITTI_RECORD_BYTES:
+            raise FormatError(f"{scan_path}: {size} bytes is not a whole number of x y z reflectance records "
+                              f"({KITTI_RECORD_BYTES} bytes each: 4 float32)")
+        xyz = np.fromfile(scan_path, dtype=np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
         calib_path = path / "calib" / f"{stem}.txt"
         if calib_path.is_file():
             cam_k, T_k = read_kitti_object_calib(calib_path, bgr.shape[1], bgr.shape[0])
@@ -142,5 +155,5 @@ def load_kitti(path: Path, opts: InputOptions, *, progress: bool = True) -> Reco
         scans.append(LidarScan.build(stamp, xyz, scan_ordered=True, source=str(scan_path)))
         images.append(CameraImage(stamp, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)))
     if camera is None:
-        raise InputError(f"{path}: missing intrinsics: no calib/*.txt and no --camera-info FILE")
+        raise InputError(f"{path}: missing intrinsics: no calib/*.txt (object or raw) and no --camera-info FILE")
     return Recording(scans, images, camera, T_init, str(path))

@@ -21,7 +21,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="calib-lidar-cam",
         description="Estimate the LiDAR-camera extrinsic (Velas target + edge alignment, or targetless).")
     parser.add_argument("input", type=Path,
-                        help="ROS1 .bag, rosbag2 folder, or KITTI folder (velodyne/, image_2/, calib/)")
+                        help="ROS1 .bag, rosbag2 folder, or KITTI folder (velodyne/, image_2/, calib/ with "
+                        "object <frame>.txt or raw calib_velo_to_cam.txt + calib_cam_to_cam.txt)")
     parser.add_argument("-o", "--output", type=Path, required=True, help="calibration YAML to write")
     parser.add_argument("--lidar-topic", help="PointCloud2 topic (default: the only one)")
     parser.add_argument("--image-topic", help="Image or CompressedImage topic (default: the only one)")
@@ -29,7 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--camera-info", type=Path, help="intrinsics file (ROS camera_info or OpenCV YAML)")
     parser.add_argument("--target", type=Path, help="board geometry YAML (default: the toolkit's board)")
     parser.add_argument("--targetless", action="store_true", help="skip the target stage; refine --init")
-    parser.add_argument("--init", type=Path, help="initial calibration (our YAML or a KITTI calib txt)")
+    parser.add_argument("--init", type=Path,
+                        help="initial calibration: our YAML, a KITTI object calib txt, or KITTI raw "
+                        "calib_velo_to_cam.txt (calib_cam_to_cam.txt beside it)")
     parser.add_argument("--export", choices=sorted(EXPORT_SUFFIX), action="append", default=[],
                         help="also write this format beside the output (repeatable)")
     parser.add_argument("--overlay", type=Path, help="folder for overlay PNGs")
@@ -38,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--search-cm", type=positive_float, default=None,
                         help="fine search half-width, cm (default 10 targetless, 2 after the target stage)")
     parser.add_argument("--bootstrap", type=positive_int, default=None,
-                        help="uncertainty from this many frame resamples (default: score curvature)")
+                        help="also re-search this many frame resamples; the larger sigma is reported")
     parser.add_argument("--gamma", type=positive_float, default=None, help="IDT decay per pixel (default 0.98)")
     parser.add_argument("--max-frames", type=positive_int, default=None, help="read at most this many scans")
     parser.add_argument("--kitti-frames", type=_frame_range, default=None, metavar="FIRST:LAST",
@@ -109,10 +112,21 @@ def run(args: argparse.Namespace) -> int:
         "mode": "targetless" if args.targetless else "target",
         "frame_scores": result.frame_scores(),
         "start_score": float(result.fine.start_score),
-        "poorly_observed_axes": list(result.fine.poorly_observed),
+        "uncertainty_method": "1 sigma (deg, cm; camera frame): cluster-robust sandwich + score profile"
+        + (f", or {config.fine.bootstrap} frame resamples if larger" if config.fine.bootstrap else ""),
+        "poorly_observed_axes": result.poorly_observed,
+        "search_box": {"half_width_deg": result.fine.search_box[0], "half_width_cm": result.fine.search_box[1],
+                       "around": "initial calibration" if args.targetless else "coarse stage"},
+        "axes_at_search_bound": list(result.fine.at_bound),
         "timings_s": {k: round(float(v), 3) for k, v in result.timings_s.items()},
         "config": config.to_dict(),
     }
+    if result.observability is not None:
+        obs = result.observability
+        extra["observability"] = {"usable_frames": obs.usable_frames, "edge_points_in_view": obs.points_in_view,
+                                  "inverse_depth_spread": round(obs.inverse_depth_spread, 4),
+                                  "edge_direction_ratio": round(obs.edge_direction_ratio, 4),
+                                  "bearing_spread": round(obs.bearing_spread, 4), "warnings": list(obs.warnings)}
     if result.coarse is not None:
         extra["coarse"] = {"T_cam_lidar": [[float(v) for v in row] for row in result.coarse.T_cam_lidar],
                            "poses_used": result.coarse.used,
@@ -134,8 +148,11 @@ def run(args: argparse.Namespace) -> int:
         write_text_atomic(args.output.with_name(args.output.stem + EXPORT_SUFFIX[kind]), exporters[kind](calib))
     write_text_atomic(args.output, text)
     t = result.T_cam_lidar[:3, 3]
-    log.info("wrote %s: t = [%.4f %.4f %.4f] m, score %.4g, uncertainty %s", args.output, *t, result.fine.score,
-             ", ".join(f"{k} {v:.3g}" for k, v in unc.items()))
+    log.info("wrote %s: t = [%.4f %.4f %.4f] m, score %.4g, uncertainty (1 sigma) %s", args.output, *t,
+             result.fine.score, ", ".join(f"{k} {v:.3g}" for k, v in unc.items()))
+    if result.poorly_observed:
+        log.warning("poorly observed axes: %s: these are not trustworthy (see poorly_observed_axes in %s)",
+                    ", ".join(f"{a} (1 sigma {unc[a]:.3g})" for a in result.poorly_observed), args.output)
     return 0
 
 

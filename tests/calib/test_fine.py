@@ -5,8 +5,8 @@ import pytest
 from fusionloc.calib.camera import pinhole
 from fusionloc.calib.edge_score import EdgeScorer, make_edge_frame
 from fusionloc.calib.edges import edge_distance_image
-from fusionloc.calib.fine import FineConfig, refine
-from fusionloc.calib.transforms import from_rotvec, perturb, transform_error, transform_points
+from fusionloc.calib.fine import AXES, FineConfig, refine
+from fusionloc.calib.transforms import from_rotvec, perturb, to_rotvec, transform_error, transform_points
 from fusionloc.errors import CalibrationError, InputError
 
 CAMERA = pinhole(320, 240, 260.0, 260.0, 159.5, 119.5, (-0.05, 0.01, 0.0, 0.0, 0.0))
@@ -51,19 +51,43 @@ def test_refine_recovers_the_extrinsic(clutter):
     assert set(result.uncertainty) == {"rot_x_deg", "rot_y_deg", "rot_z_deg", "trans_x_cm", "trans_y_cm", "trans_z_cm"}
 
 
-def test_further_rounds_reach_an_optimum_beyond_one_box():
+def test_the_search_box_is_absolute_and_its_bound_is_named(caplog):
     rng = np.random.default_rng(3)
     scorer = EdgeScorer([synthetic_frame(rng) for _ in range(3)], CAMERA)
     start = perturb(T_CAM_LIDAR, np.radians([0.3, -0.2, 0.2]), [0.08, -0.02, 0.0])  # 8 cm off, box 5 cm
-    one = refine(scorer, start, FineConfig(search_deg=1.0, search_cm=5.0, rounds=1))
-    more = refine(scorer, start, FineConfig(search_deg=1.0, search_cm=5.0, rounds=4))
-    x_error_m = [abs(r.T_cam_lidar[0, 3] - T_CAM_LIDAR[0, 3]) for r in (one, more)]
-    assert x_error_m[0] > 0.02 and x_error_m[1] < 0.01  # one round stops at the box edge along x
-    rot_deg, trans_m = transform_error(more.T_cam_lidar, T_CAM_LIDAR)
-    assert rot_deg < 0.2 and trans_m < 0.03  # depth is the weak axis of these frames, as above
-    assert more.score > one.score and more.evaluations > one.evaluations
+    with caplog.at_level("WARNING"):
+        boxed = refine(scorer, start, FineConfig(search_deg=1.0, search_cm=5.0, rounds=4))
+    moved_m = abs(boxed.T_cam_lidar[0, 3] - start[0, 3])
+    assert moved_m <= 0.0505  # re-centred rounds stay inside +-5 cm of the start
+    assert "trans_x_cm" in boxed.at_bound and "search box's bound along trans_x_cm" in caplog.text
+    wide = refine(scorer, start, FineConfig(search_deg=1.0, search_cm=10.0, rounds=4))
+    assert abs(wide.T_cam_lidar[0, 3] - T_CAM_LIDAR[0, 3]) < 0.02 and "trans_x_cm" not in wide.at_bound
     with pytest.raises(InputError, match="rounds"):
         FineConfig(rounds=0)
+
+
+def axis_errors(T_est, T_true):
+    """(6,) the error of T_est per axis (deg, cm) in the parametrisation of the search: T_true = Exp(e) T_est."""
+    rotvec, t = to_rotvec(T_true @ np.linalg.inv(T_est))
+    return np.concatenate([np.degrees(rotvec), t * 100])
+
+
+def test_uncertainty_covers_the_truth():
+    # reporting cases: seeds 110-115 (the drop k = 0.01 was chosen on seeds 100-109 of the same kind)
+    z, sigmas = [], []
+    config = FineConfig(search_deg=1.0, search_cm=5.0, joint_rotation_steps=5, levels=3)
+    for seed in range(10, 16):
+        rng = np.random.default_rng(100 + seed)
+        frames = [synthetic_frame(rng, n_quads=int(rng.integers(4, 12)), clutter=(0, 10)[seed % 2])
+                  for _ in range(2 + seed % 3)]
+        start = perturb(T_CAM_LIDAR, np.radians(rng.uniform(-0.5, 0.5, 3)), rng.uniform(-0.025, 0.025, 3))
+        result = refine(EdgeScorer(frames, CAMERA), start, config)
+        sigma = np.array([result.uncertainty[a] for a in AXES])
+        z.append(np.abs(axis_errors(result.T_cam_lidar, T_CAM_LIDAR)) / sigma)
+        sigmas.append(sigma)
+    assert np.mean(np.concatenate(z) <= 3.0) >= 0.9
+    # not capped by the search: the former bootstrap could never exceed 0.086 deg / 0.43 cm
+    assert np.max(np.array(sigmas)[:, 3:]) > 0.43
 
 
 def test_flat_landscape_is_refused():

@@ -41,9 +41,9 @@ def rows(quick: bool) -> list[BenchRow]:
     def ours() -> np.ndarray:
         return lidar_range_image(points_lidar, T_CAM_LIDAR, camera, mode="z")
 
-    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(points_lidar.astype(np.float32)))
-    K = o3d.core.Tensor(camera.K)
-    E = o3d.core.Tensor(T_CAM_LIDAR)
+    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor.from_numpy(points_lidar.astype(np.float32)))
+    K = o3d.core.Tensor.from_numpy(np.ascontiguousarray(camera.K))
+    E = o3d.core.Tensor.from_numpy(np.ascontiguousarray(T_CAM_LIDAR))
 
     def reference() -> np.ndarray:
         depth = cloud.project_to_depth_image(1280, 720, K, E, depth_scale=1.0, depth_max=100.0)

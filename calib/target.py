@@ -56,7 +56,7 @@ class TargetBoard:
         return config_to_dict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, object], source: str = "target") -> TargetBoard:
+    def from_dict(cls, data: object, source: str = "target") -> TargetBoard:
         try:
             return config_from_dict(cls, data, source, InputError)
         except InputError as err:

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import random
+from collections.abc import Sequence
 
 import numpy as np
 
-RngLike = np.random.Generator | int | None
+RngLike = np.random.Generator | int | Sequence[int] | None  # a sequence seeds a SeedSequence
 
 
 def as_generator(rng: RngLike) -> np.random.Generator:

@@ -78,15 +78,11 @@ class InceptionAux(nn.Module):
         return self.fc2(self.dropout(nn.functional.relu(self.fc1(x), inplace=True)))
 
 
-class GoogLeNet(nn.Module):
-    """Inception v1 trunk; with ``num_classes`` set it carries torchvision's three classifiers.
+class GoogLeNetTrunk(nn.Module):
+    """Inception v1 without heads (torchvision's layer names); subclasses add their heads on
+    :meth:`trunk` outputs."""
 
-    ``num_classes=None`` builds the trunk only (no ``fc``, no ``aux1``/``aux2``); subclasses add
-    their own heads on :meth:`trunk` outputs.
-    """
-
-    def __init__(self, in_channels: int = 3, num_classes: int | None = 1000, aux_logits: bool = True,
-                 dropout: float = 0.2, dropout_aux: float = 0.7) -> None:
+    def __init__(self, in_channels: int = 3) -> None:
         super().__init__()
         if in_channels not in (3, 4):
             raise TrainingError(f"in_channels: expected 3 (rgb) or 4 (rgbd), got {in_channels}")
@@ -108,15 +104,6 @@ class GoogLeNet(nn.Module):
         self.maxpool4 = nn.MaxPool2d(2, stride=2, ceil_mode=True)
         self.inception5a = Inception(*cfg["inception5a"])
         self.inception5b = Inception(*cfg["inception5b"])
-        self.num_classes = num_classes
-        if num_classes is not None:
-            if aux_logits:
-                self.aux1 = InceptionAux(512, num_classes, dropout=dropout_aux)
-                self.aux2 = InceptionAux(528, num_classes, dropout=dropout_aux)
-            self.avgpool = nn.AdaptiveAvgPool2d((1, 1))
-            self.dropout = nn.Dropout(p=dropout)
-            self.fc = nn.Linear(1024, num_classes)
-        self.aux_logits = aux_logits and num_classes is not None
 
     def trunk(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Feature maps after inception4a (512 ch), inception4d (528 ch) and inception5b (1024 ch)."""
@@ -128,10 +115,24 @@ class GoogLeNet(nn.Module):
         x = self.maxpool4(self.inception4e(x4d))
         return x4a, x4d, self.inception5b(self.inception5a(x))
 
+
+
+class GoogLeNet(GoogLeNetTrunk):
+    """The trunk with torchvision's three classifiers (``aux1``, ``aux2`` when ``aux_logits``, ``fc``)."""
+
+    def __init__(self, in_channels: int = 3, num_classes: int = 1000, aux_logits: bool = True,
+                 dropout: float = 0.2, dropout_aux: float = 0.7) -> None:
+        super().__init__(in_channels)
+        if aux_logits:
+            self.aux1 = InceptionAux(512, num_classes, dropout=dropout_aux)
+            self.aux2 = InceptionAux(528, num_classes, dropout=dropout_aux)
+        self.avgpool = nn.AdaptiveAvgPool2d((1, 1))
+        self.dropout = nn.Dropout(p=dropout)
+        self.fc = nn.Linear(1024, num_classes)
+        self.aux_logits = aux_logits
+
     def forward(self, x: Tensor) -> Tensor | tuple[Tensor, Tensor, Tensor]:
         """Class logits; in training with aux logits ``(logits, aux2, aux1)`` as torchvision."""
-        if self.num_classes is None:
-            raise TrainingError("GoogLeNet built without classifiers: use trunk()")
         x4a, x4d, x = self.trunk(x)
         logits = self.fc(self.dropout(torch.flatten(self.avgpool(x), 1)))
         if self.training and self.aux_logits:

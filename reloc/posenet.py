@@ -19,7 +19,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from fusionloc.reloc.googlenet import BasicConv2d, GoogLeNet
+from fusionloc.reloc.googlenet import BasicConv2d, GoogLeNetTrunk
 
 HEAD_NAMES = ("aux1", "aux2", "final")
 MIN_CROP_PX = 64
@@ -58,7 +58,7 @@ class PoseFinal(nn.Module):
         return self.fc_xyz(x), self.fc_q(x)
 
 
-class PoseNet(GoogLeNet):
+class PoseNet(GoogLeNetTrunk):
     """GoogLeNet trunk (3 or 4 input channels) with two auxiliary and one final pose head.
 
     ``forward(images (B,C,H,W))`` returns, in training, a list of ``(xyz (B,3), q (B,4))`` for
@@ -66,10 +66,11 @@ class PoseNet(GoogLeNet):
     """
 
     def __init__(self, in_channels: int = 4, dropout_aux: float = 0.7, dropout: float = 0.5) -> None:
-        super().__init__(in_channels=in_channels, num_classes=None)
+        super().__init__(in_channels)
         self.aux1 = PoseAux(512, dropout_aux)
         self.aux2 = PoseAux(528, dropout_aux)
         self.head = PoseFinal(1024, dropout)
+        self.position_scale_m: Tensor
         self.register_buffer("position_scale_m", torch.ones(3))
 
     def set_position_scale(self, scale_m: Tensor) -> None:

@@ -372,6 +372,7 @@ def _finish_average(averaged: AveragedModel, train_set: PoseDataset, loader: Any
     """Re-estimate the averaged network's batch-norm statistics with one pass over the training split
     (the mean of weights has no running statistics of its own), validate it and write checkpoint_swa.pt."""
     net = averaged.module
+    assert isinstance(net, PoseNet)
     train_set.set_epoch(epochs)       # crops of their own, not those of any training epoch
     update_bn(loader, net, device)
     value = None

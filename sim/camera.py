@@ -85,7 +85,7 @@ def dynamic_candidates(scene: Scene, T_map_cam: NDArray[np.float64], camera: Cam
     image coordinates, of each box in front of the camera (none for boxes behind it). None (every
     pixel) when a box crosses the camera plane or the camera sees backwards."""
     view = _camera_view(camera)
-    if scene.dynamic is None or view.image_xy is None:
+    if scene.dynamic is None or view.image_xy is None or view.row_lo is None or view.row_hi is None:
         return None
     corners_cam = transform_points(invert(T_map_cam), box_corners(scene.dynamic.lo, scene.dynamic.hi).reshape(-1, 3))
     corners_cam = corners_cam.reshape(-1, 8, 3)

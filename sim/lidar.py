@@ -81,18 +81,18 @@ def scan_lidar(world: World, T_map_lidar: PoseSource, rng: RngLike = None, *, t_
     gen = as_generator(rng)
     d_lidar, times = beam_directions(spec)
     C, B = times.shape
-    rays = np.empty((C, B, 6), dtype=np.float32)
+    rays_cb = np.empty((C, B, 6), dtype=np.float32)   # (column, beam) rays [origin, direction]
     if callable(T_map_lidar):
         poses = np.asarray(T_map_lidar(times[:, 0]), dtype=np.float64)
         if poses.shape != (C, 4, 4) or not np.all(np.isfinite(poses)):
             raise SimulationError(f"T_map_lidar(times): expected finite poses ({C},4,4), got {poses.shape}")
-        rays[:, :, :3] = poses[:, None, :3, 3]
-        rays[:, :, 3:] = np.matmul(d_lidar, poses[:, :3, :3].transpose(0, 2, 1))
+        rays_cb[:, :, :3] = poses[:, None, :3, 3]
+        rays_cb[:, :, 3:] = np.matmul(d_lidar, poses[:, :3, :3].transpose(0, 2, 1))
     else:
         T = check_shape(T_map_lidar, (4, 4), "T_map_lidar")
-        rays[:, :, :3] = T[:3, 3]
-        rays[:, :, 3:] = d_lidar @ T[:3, :3].T
-    rays = rays.reshape(-1, 6)
+        rays_cb[:, :, :3] = T[:3, 3]
+        rays_cb[:, :, 3:] = d_lidar @ T[:3, :3].T
+    rays = rays_cb.reshape(-1, 6)
     scene = world.scene_at(t_s)
     hits = scene.cast(rays)
     idx, rng_m, cos_inc, refl = lidar_hits(rays, hits.t, hits.tri, hits.normal, scene.reflectivity, scene.texture,

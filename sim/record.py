@@ -352,7 +352,8 @@ def record_calib_sweep(out: str | Path, config: SweepConfig, *, overwrite: bool 
     T_map_base = static_pose(*SWEEP_RIG_XY)
     placements = sweep_poses(config.poses, as_generator([config.seed, 200]))
     T_map_lidar = T_map_base @ rig.T_base_lidar
-    worlds = [world.with_board(board, T_map_lidar @ p.T_lidar_board) for p in placements]
+    T_map_boards = [T_map_lidar @ p.T_lidar_board for p in placements]
+    worlds = [world.with_board(board, T) for T in T_map_boards]
     hold_s = config.hold_scans / VLP16.rate_hz
     scans, cams, odom = _stamps(config.poses * config.hold_scans, config.camera_hz)
 
@@ -367,9 +368,9 @@ def record_calib_sweep(out: str | Path, config: SweepConfig, *, overwrite: bool 
     T_lidar_map = invert(T_map_base @ rig.T_base_lidar)
     board_poses = [{"start_ns": START_STAMP_NS + i * hold_ns, "end_ns": START_STAMP_NS + (i + 1) * hold_ns,
                     "placement": p.to_dict(),
-                    "T_map_board": _nested_list(w.T_map_board),
-                    "T_lidar_board": _nested_list(T_lidar_map @ w.T_map_board)}
-                   for i, (p, w) in enumerate(zip(placements, worlds, strict=True))]
+                    "T_map_board": _nested_list(T_map_board),
+                    "T_lidar_board": _nested_list(T_lidar_map @ T_map_board)}
+                   for i, (p, T_map_board) in enumerate(zip(placements, T_map_boards, strict=True))]
     extra = {"pedestrians": len(world.walkers), "target": board.to_dict(), "board_poses": board_poses}
     return _record(out, config, rig, plan, "calib-sweep", extra, overwrite)
 

@@ -12,6 +12,7 @@ Map frame: x along the avenue, y to its left, z up, metres.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -134,7 +135,8 @@ class Layer:
         self.raycaster = o3d.t.geometry.RaycastingScene()
         offsets = [first_triangle]
         for p in parts:
-            gid = self.raycaster.add_triangles(o3d.core.Tensor(p.vertices), o3d.core.Tensor(p.triangles))
+            gid = self.raycaster.add_triangles(o3d.core.Tensor.from_numpy(p.vertices),
+                                                  o3d.core.Tensor.from_numpy(p.triangles))
             if gid != len(offsets) - 1:
                 raise SimulationError(f"unexpected geometry id {gid} for part {p.name!r}")
             offsets.append(offsets[-1] + len(p.triangles))
@@ -165,12 +167,12 @@ class Scene:
     dynamic layer, so moving objects cost neither a rebuild of the static structure nor a second full cast.
     """
 
-    def __init__(self, static_parts: list[Part], dynamic_parts: list[Part] = (), static: Layer | None = None
+    def __init__(self, static_parts: list[Part], dynamic_parts: Sequence[Part] = (), static: Layer | None = None
                  ) -> None:
         if not static_parts:
             raise SimulationError("scene: no geometry")
-        self.static = Layer(static_parts) if static is None else static
-        self.dynamic = Layer(dynamic_parts, self.static.end) if dynamic_parts else None
+        self.static = Layer(list(static_parts)) if static is None else static
+        self.dynamic = Layer(list(dynamic_parts), self.static.end) if dynamic_parts else None
         self.raycaster = self.static.raycaster
         parts = list(static_parts) + list(dynamic_parts)
         self.albedo = np.concatenate([p.albedo for p in parts])

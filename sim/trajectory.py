@@ -82,7 +82,7 @@ class LoopDrive:
         grid = self._grid
         if "t" not in grid or grid["t"][-1] < t_max:
             n = int(np.ceil((t_max + 1.0) / SPEED_GRID_S)) + 1
-            times = np.arange(n) * SPEED_GRID_S
+            times = np.arange(n, dtype=np.float64) * SPEED_GRID_S
             v_profile = self.base_speed_mps * (1 + self.speed_variation * np.sin(
                 2 * np.pi * times / self.speed_period_s + self.speed_phase_rad))
             v_turn = float(np.sqrt(self.lateral_accel_mps2 * self.radius_m))

@@ -115,7 +115,8 @@ def board_part(board: TargetBoard, T_map_board: NDArray[np.float64], thickness_m
     rectangle corners are among the ray angles, so every outer edge is straight).
     """
     w2, h2 = board.width_m / 2, board.height_m / 2
-    front_v, front_t = [], []
+    front_v: list[NDArray[np.float64]] = []
+    front_t: list[NDArray[np.int64]] = []
     for cx, cy, _ in board.hole_centers_board():
         x0, x1 = (-w2, 0.0) if cx < 0 else (0.0, w2)
         y0, y1 = (-h2, 0.0) if cy < 0 else (0.0, h2)
@@ -143,6 +144,11 @@ def board_part(board: TargetBoard, T_map_board: NDArray[np.float64], thickness_m
     return mb.part("board")
 
 
+def _rgb(values: NDArray[np.float64]) -> tuple[float, float, float]:
+    r, g, b = (float(v) for v in values)
+    return r, g, b
+
+
 def build_world(world_seed: int, condition: Condition | str, *, pedestrians: int | None = None,
                 length_m: float = 160.0, width_m: float = 40.0) -> World:
     """The procedural campus for ``world_seed`` under ``condition`` (name or :class:`Condition`)."""
@@ -160,6 +166,6 @@ def build_world(world_seed: int, condition: Condition | str, *, pedestrians: int
     walkers = tuple(
         Walker(float(walker_rng.uniform(0, L)), float(walker_rng.choice([-1, 1]) * walker_rng.uniform(6.2, 8.8)),
                float(walker_rng.choice([-1, 1]) * walker_rng.uniform(1.0, 1.6)), float(walker_rng.uniform(1.55, 1.9)),
-               tuple(float(c) for c in walker_rng.uniform(0.05, 0.8, 3)))
+               _rgb(walker_rng.uniform(0.05, 0.8, 3)))
         for _ in range(n_walkers))
     return World(int(world_seed), cond, L, float(width_m), tuple(parts), walkers)

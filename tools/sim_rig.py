@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from fusionloc.dataset.rosmsg import BAG_FORMATS
 from fusionloc.tools.cli import add_verbose, non_negative_int, positive_float, positive_int, run_main, size_wxh
@@ -62,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
         summary = record_drive(args.out, DriveConfig(frames=args.frames, pedestrians=args.pedestrians, **common),
                                overwrite=args.overwrite)
     else:
-        target = {} if args.target is None else {"target": read_target(args.target).to_dict()}
+        target: dict[str, Any] = {} if args.target is None else {"target": read_target(args.target).to_dict()}
         summary = record_calib_sweep(args.out, SweepConfig(poses=args.poses, **target, **common),
                                      overwrite=args.overwrite)
     counts = ", ".join(f"{topic} {n}" for topic, n in sorted(summary.counts.items()))

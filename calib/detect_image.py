@@ -103,7 +103,7 @@ def _region_holes(grey: NDArray[np.uint8], cfg: ImageDetectConfig, min_area_px: 
     """Holes of flat image regions: the board is a large region of near-zero gradient, and each
     hole, whatever shows through it (sky, a facade, textured asphalt of the same grey), is a hole
     in that region. Returns ellipse circles (M,3) x, y, r and their contour pixels (K,2)."""
-    smooth = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), cfg.flat_blur_px)
+    smooth = np.asarray(cv2.GaussianBlur(grey.astype(np.float32), (0, 0), cfg.flat_blur_px), dtype=np.float32)
     flat = (sobel_magnitude(smooth) / 8.0 < cfg.flat_gradient).astype(np.uint8)
     count, labels, stats, _ = cv2.connectedComponentsWithStats(flat, connectivity=4)
     circles, rims = [], []
@@ -281,17 +281,18 @@ def detect_board_image(image: NDArray[np.uint8], camera: CameraModel, target: Ta
     Raises :class:`CalibrationError` with the reason when no hypothesis survives the checks.
     """
     cfg = config or ImageDetectConfig()
-    undistorted = camera.undistort_image(np.asarray(image))
-    grey = undistorted if undistorted.ndim == 2 else cv2.cvtColor(undistorted, cv2.COLOR_BGR2GRAY)
-    if grey.dtype != np.uint8:
-        grey = cv2.normalize(grey, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    undistorted = np.asarray(camera.undistort_image(np.asarray(image)))
+    grey_any = undistorted if undistorted.ndim == 2 else np.asarray(cv2.cvtColor(undistorted, cv2.COLOR_BGR2GRAY))
+    if grey_any.dtype != np.uint8:
+        grey_any = np.asarray(cv2.normalize(grey_any, None, 0, 255, cv2.NORM_MINMAX))
+    grey: NDArray[np.uint8] = grey_any.astype(np.uint8, copy=False)
     regions, rim_xy = _region_holes(grey, cfg, 4.0 * np.pi * (camera.K[0, 0] * target.hole_radius_m
                                                                 / cfg.max_distance_m) ** 2)
-    grey = cv2.GaussianBlur(grey, (5, 5), 1.0)
+    grey = np.asarray(cv2.GaussianBlur(grey, (5, 5), 1.0), dtype=np.uint8)
     f = float(camera.K[0, 0])
     r_min = f * target.hole_radius_m / cfg.max_distance_m
     r_max = f * target.hole_radius_m / cfg.min_distance_m
-    edges = cv2.Canny(grey, cfg.canny_high / 2, cfg.canny_high)
+    edges = np.asarray(cv2.Canny(grey, cfg.canny_high / 2, cfg.canny_high), dtype=np.uint8)
     regions = regions[(regions[:, 2] >= r_min) & (regions[:, 2] <= r_max)]
     hypotheses = _hypotheses(_match_patterns(regions, edges, target, cfg), grey, edges, rim_xy, camera, target, cfg)
     if hypotheses:

@@ -76,9 +76,9 @@ def chessboard_max_decay(edges: NDArray[np.floating], gamma: float = DEFAULT_GAM
     if E.min() < 0:
         raise InputError("edges: expected non-negative edge strengths")
     g = np.float32(gamma)
-    along_columns = cv2.transpose(E)  # a copy whose rows are E's columns
+    along_columns = np.asarray(cv2.transpose(E), dtype=np.float32)  # a copy whose rows are E's columns
     decay_along_rows(along_columns, g, 0)  # steps along the image rows (x)
-    M = cv2.transpose(along_columns)
+    M = np.asarray(cv2.transpose(along_columns), dtype=np.float32)
     decay_along_rows(M, g, 0)  # steps along y
     decay_along_rows(M, g, 1)  # diagonal steps (1, 1)
     decay_along_rows(M, g, -1)  # diagonal steps (1, -1)

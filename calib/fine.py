@@ -230,7 +230,7 @@ def score_covariance(scorer: EdgeScorer, T_best: NDArray[np.float64], config: Fi
     def clusters(x: NDArray[np.float64]) -> NDArray[np.float64]:
         """Per-cluster scores (n,) at delta = x * h, each point in its cluster at T_best."""
         contrib = scorer.samples(apply_delta(T_best, x * h))[inside].astype(np.float64) * weights
-        return np.bincount(cluster, contrib, minlength=n)
+        return np.asarray(np.bincount(cluster, contrib, minlength=n), dtype=np.float64)
 
     eye = np.eye(6)
     s0 = float(clusters(np.zeros(6)).sum())

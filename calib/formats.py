@@ -12,7 +12,7 @@ import datetime as _dt
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import yaml
@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from fusionloc import __version__
 from fusionloc.atomic import write_text_atomic
-from fusionloc.calib.camera import CameraModel
+from fusionloc.calib.camera import CameraModel, ModelName
 from fusionloc.calib.target import TargetBoard
 from fusionloc.calib.transforms import invert, make_transform, to_quat_xyzw, validate_transform
 from fusionloc.config import read_yaml_mapping
@@ -74,7 +74,7 @@ def _require(data: dict[str, Any], key: str, source: str) -> Any:
 
 def _checked_camera(model: str, width: Any, height: Any, K: Array, dist: Array, source: str) -> CameraModel:
     try:
-        return CameraModel(model, int(width), int(height), K, dist)
+        return CameraModel(cast(ModelName, model), int(width), int(height), K, dist)  # CameraModel checks it
     except (TypeError, ValueError) as err:
         raise FormatError(f"{source}: image width/height must be integers ({err})") from err
     except FusionlocError as err:

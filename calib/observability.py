@@ -88,8 +88,8 @@ def check_observability(scorer: EdgeScorer, T_cam_lidar: NDArray[np.float64],
         pick = np.flatnonzero(inside & (frame_of == i))
         if len(pick) == 0:
             continue
-        gx = cv2.Sobel(frame.distance_image, cv2.CV_32F, 1, 0, ksize=3)
-        gy = cv2.Sobel(frame.distance_image, cv2.CV_32F, 0, 1, ksize=3)
+        gx = np.asarray(cv2.Sobel(frame.distance_image, cv2.CV_32F, 1, 0, ksize=3), dtype=np.float32)
+        gy = np.asarray(cv2.Sobel(frame.distance_image, cv2.CV_32F, 0, 1, ksize=3), dtype=np.float32)
         g = np.stack([sample_bilinear(gx, u[pick], v[pick]), sample_bilinear(gy, u[pick], v[pick])], axis=1)
         J += (g * scorer.weights[pick, None]).T.astype(np.float64) @ g.astype(np.float64)
     lam, vec = np.linalg.eigh(J)

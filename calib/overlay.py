@@ -76,7 +76,7 @@ def write_overlays(out_dir: Path, recording: Recording, run: CalibrationRun, con
     report = uncertainty_lines(run)
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         for k, view in enumerate(run.views[:max_views]):
-            image_bgr = cv2.cvtColor(recording.images[view.image].image_rgb, cv2.COLOR_RGB2BGR)
+            image_bgr = np.asarray(cv2.cvtColor(recording.images[view.image].image_rgb, cv2.COLOR_RGB2BGR), np.uint8)
             scan = recording.scans[view.scans[0]]
             ranges = np.linalg.norm(scan.points_lidar, axis=1)
             for stage, T in stages:

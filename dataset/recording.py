@@ -153,7 +153,7 @@ def load_kitti(path: Path, opts: InputOptions, *, progress: bool = True) -> Reco
                                    "calibrate frames of one recording day together")
         stamp = k * KITTI_STEP_NS
         scans.append(LidarScan.build(stamp, xyz, scan_ordered=True, source=str(scan_path)))
-        images.append(CameraImage(stamp, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)))
+        images.append(CameraImage(stamp, np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)))
     if camera is None:
         raise InputError(f"{path}: missing intrinsics: no calib/*.txt (object or raw) and no --camera-info FILE")
     return Recording(scans, images, camera, T_init, str(path))

@@ -54,7 +54,8 @@ def rows(quick: bool) -> list[BenchRow]:
     scene = world.scene_at(1.0)
     T_cam_map = np.linalg.inv(drive.poses([1.0])[0] @ rig.T_base_cam)
     rays = o3d.t.geometry.RaycastingScene.create_rays_pinhole(
-        o3d.core.Tensor.from_numpy(np.ascontiguousarray(rig.camera.K)), o3d.core.Tensor.from_numpy(T_cam_map), rig.camera.width, rig.camera.height)
+        o3d.core.Tensor.from_numpy(np.ascontiguousarray(rig.camera.K)), o3d.core.Tensor.from_numpy(T_cam_map),
+        rig.camera.width, rig.camera.height)
     cast_fps = _rate(lambda i: scene.raycaster.cast_rays(rays), n_frames)
     primary = camera_world_rays(drive.poses([1.0])[0] @ rig.T_base_cam, rig.camera)
     hits = scene.cast(primary)

@@ -1,9 +1,19 @@
-"""LiDAR-camera calibration: accuracy on simulated sweeps and on KITTI, run time, score speed.
+"""LiDAR-camera calibration: accuracy on simulated sweeps and on KITTI, run time, edge-image and score speed.
+
+Accuracy rows are distributions over cases (median, 90th percentile, worst), each with the share
+of per-axis errors within 3 sigma of the reported uncertainty and the number of runs whose error
+exceeds 1 deg or 5 cm without a flag (a poorly observed axis, an axis on the search bound, or a
+refusal). Tuning and reporting sets are kept apart (see docs/benchmarks.md):
 
 - ``calib-sim-*``: in-memory sweeps of the rig simulator (12 board poses, random extrinsics
-  within 10 deg / 20 cm of the default rig), coarse stage and final result against the truth.
-- ``calib-kitti-*``: targetless refinement on KITTI frames 1-5 from perturbed starts (up to
-  2 deg / 10 cm), against KITTI's own calibration.
+  within 10 deg / 20 cm of the default rig, seeds 0-9), coarse stage and final result against
+  the truth.
+- ``calib-kitti-tune-*``: targetless refinement on KITTI training frames 1-5 (the frames the
+  method was developed on) from KITTI's calibration and from starts perturbed by 1-2 deg /
+  5-10 cm, against KITTI's own calibration.
+- ``calib-kitti-report-*``: the same on frames no setting was chosen on: ``extra/000114`` +
+  ``extra/002155`` (same calibration day), and the single ``raw-format`` frame (whose runs must
+  be refused: one frame cannot constrain the extrinsic).
 - ``calib-sweep-20-poses-s``: the whole coarse-to-fine run on a 20-pose sweep.
 - ``edge-image-ms-1280x720``: Sobel edges and the exact inverse distance transform of one
   1280x720 image, against OpenCV's own chessboard distance transform of the thresholded edges
@@ -16,13 +26,18 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from fusionloc.bench.common import BenchRow, check, median_seconds
+from fusionloc.calib.fine import AXES
 from fusionloc.calib.frames import Recording
-from fusionloc.calib.transforms import perturb, transform_error
+from fusionloc.calib.pipeline import CalibrationRun
+from fusionloc.calib.transforms import perturb, to_rotvec, transform_error
+from fusionloc.errors import DatasetError, FusionlocError
 
 
 def sim_sweep(poses: int, extrinsic_seed: int) -> tuple[Recording, np.ndarray]:
@@ -34,6 +49,55 @@ def sim_sweep(poses: int, extrinsic_seed: int) -> tuple[Recording, np.ndarray]:
     return sweep.recording, sweep.T_cam_lidar
 
 
+@dataclass
+class _Case:
+    """One calibration run against its truth: per-axis error and 1-sigma (deg, cm), whether it
+    was flagged (poorly observed axis, optimum on the search bound, or refused)."""
+
+    error: NDArray[np.float64]
+    sigma: NDArray[np.float64]
+    flagged: bool
+    refused: bool = False
+
+
+def _case(run: CalibrationRun | None, T_true: NDArray[np.float64]) -> _Case:
+    if run is None:
+        return _Case(np.full(6, np.nan), np.full(6, np.nan), True, True)
+    rotvec, t = to_rotvec(T_true @ np.linalg.inv(run.T_cam_lidar))  # T_true = Exp(e) T_est
+    sigma = np.array([run.fine.uncertainty[a] for a in AXES])
+    return _Case(np.concatenate([np.degrees(rotvec), t * 100]), sigma,
+                 bool(run.poorly_observed or run.fine.at_bound))
+
+
+def _accuracy_rows(prefix: str, cases: list[_Case], rot_median: float | None, cm_median: float | None
+                   ) -> list[BenchRow]:
+    """Median / 90th percentile / worst rotation and translation error, 3-sigma coverage and the
+    unflagged large errors over ``cases`` (refused runs count only in the last row)."""
+    done = [c for c in cases if not c.refused]
+    rows = []
+    if done:
+        e = np.array([c.error for c in done])
+        rot = np.degrees(np.array([np.linalg.norm(np.radians(x[:3])) for x in e]))
+        cm = np.linalg.norm(e[:, 3:], axis=1)
+        for what, values, unit, target in (("rot-deg", rot, "deg", rot_median), ("trans-cm", cm, "cm", cm_median)):
+            for stat, value in (("median", np.median(values)), ("p90", np.quantile(values, 0.9)),
+                                ("worst", np.max(values))):
+                goal = target if stat == "median" else None
+                rows.append(BenchRow(f"{prefix}-{what}-{stat}", float(value), None, unit, None,
+                                     f"<= {goal}" if goal is not None else "",
+                                     check(float(value), "<=", goal) if goal is not None else None))
+        z = np.abs(e) / np.array([c.sigma for c in done])
+        coverage = float(np.mean(z <= 3.0))
+        rows.append(BenchRow(f"{prefix}-sigma-coverage-3", coverage, None, "share of axes", None, ">= 0.9",
+                             check(coverage, ">=", 0.9)))
+    silent = sum(1 for c in done if not c.flagged
+                 and (np.linalg.norm(np.radians(c.error[:3])) > np.radians(1.0) or np.linalg.norm(c.error[3:]) > 5.0))
+    rows.append(BenchRow(f"{prefix}-unflagged-large-errors", float(silent), None,
+                         f"runs of {len(cases)} ({len(cases) - len(done)} refused)", None, "<= 0",
+                         check(float(silent), "<=", 0.0)))
+    return rows
+
+
 def _sim_rows(quick: bool) -> list[BenchRow]:
     from fusionloc.calib.pipeline import calibrate
 
@@ -43,44 +107,69 @@ def _sim_rows(quick: bool) -> list[BenchRow]:
         recording, truth = sim_sweep(12, seed)
         try:
             run = calibrate(recording, progress=False, rng=seed)
-        except Exception as err:  # a failed sweep counts as a miss, reported below
+        except FusionlocError as err:  # a refused sweep counts as flagged, reported below
             logging.getLogger(__name__).warning("sim sweep %d failed: %s", seed, err)
-            coarse.append((np.inf, np.inf))
-            final.append((np.inf, np.inf))
+            final.append(_case(None, truth))
             continue
-        coarse.append(transform_error(run.coarse.T_cam_lidar, truth) if run.coarse else (np.inf, np.inf))
-        final.append(transform_error(run.T_cam_lidar, truth))
-    c, f = np.array(coarse), np.array(final)
-    rows = []
-    for name, arr, rot_max, cm_max in (("calib-sim", f, 0.05, 0.5), ("calib-sim-coarse", c, 1.0, 3.0)):
-        rot, cm = float(np.median(arr[:, 0])), float(np.median(arr[:, 1]) * 100)
-        rows.append(BenchRow(f"{name}-rot-deg-median", rot, None, "deg", None, f"<= {rot_max}",
-                             check(rot, "<=", rot_max)))
-        rows.append(BenchRow(f"{name}-trans-cm-median", cm, None, "cm", None, f"<= {cm_max}", check(cm, "<=", cm_max)))
+        final.append(_case(run, truth))
+        if run.coarse is not None:
+            coarse.append(transform_error(run.coarse.T_cam_lidar, truth))
+    rows = _accuracy_rows("calib-sim", final, 0.03, 0.3)
+    c = np.array(coarse).reshape(-1, 2)
+    rot, cm = float(np.median(c[:, 0])), float(np.median(c[:, 1]) * 100)
+    rows.append(BenchRow("calib-sim-coarse-rot-deg-median", rot, None, "deg", None, "<= 1.0", check(rot, "<=", 1.0)))
+    rows.append(BenchRow("calib-sim-coarse-trans-cm-median", cm, None, "cm", None, "<= 3.0", check(cm, "<=", 3.0)))
     return rows
 
 
-def _kitti_rows(quick: bool) -> list[BenchRow]:
+def _kitti_cases(folder: Path, frames: tuple[int, int], starts: int) -> tuple[list[_Case], float]:
+    """Targetless runs on ``folder``'s frames: from KITTI's calibration (returns how far it moved, cm)
+    and from ``starts`` starts perturbed by 1-2 deg / 5-10 cm, against KITTI's calibration."""
     from fusionloc.calib.pipeline import calibrate
     from fusionloc.dataset.recording import InputOptions, load_recording
 
-    root = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti" / "training"
-    if not root.is_dir():
-        return [BenchRow("calib-kitti-rot-deg-median", float("nan"), None, "deg (no data)", None, "<= 0.2", None)]
-    recording = load_recording(root, InputOptions(kitti_frames=(1, 5)), progress=False)
+    recording = load_recording(folder, InputOptions(kitti_frames=frames), progress=False)
     T_kitti = recording.T_cam_lidar_init
+    if T_kitti is None:
+        raise DatasetError(f"{folder}: no KITTI calibration")
     rng = np.random.default_rng(7)
-    errors = []
-    for _ in range(8):
+    cases, moved_cm = [], float("nan")
+    for k in range(starts + 1):
         axis, shift = rng.normal(size=3), rng.normal(size=3)
         rot = axis / np.linalg.norm(axis) * np.radians(2.0) * rng.uniform(0.5, 1.0)
         trans = shift / np.linalg.norm(shift) * 0.10 * rng.uniform(0.5, 1.0)
-        run = calibrate(recording, targetless=True, T_init=perturb(T_kitti, rot, trans), progress=False)
-        errors.append(transform_error(run.T_cam_lidar, T_kitti))
-    e = np.array(errors)
-    rot, cm = float(np.median(e[:, 0])), float(np.median(e[:, 1]) * 100)
-    return [BenchRow("calib-kitti-rot-deg-median", rot, None, "deg", None, "<= 0.2", check(rot, "<=", 0.2)),
-            BenchRow("calib-kitti-trans-cm-median", cm, None, "cm", None, "<= 5", check(cm, "<=", 5.0))]
+        start = T_kitti if k == 0 else perturb(T_kitti, rot, trans)
+        try:
+            run = calibrate(recording, targetless=True, T_init=start, progress=False)
+        except FusionlocError as err:
+            logging.getLogger(__name__).warning("%s: refused: %s", folder, err)
+            cases.append(_case(None, T_kitti))
+            continue
+        if k == 0:
+            moved_cm = float(np.linalg.norm(run.T_cam_lidar[:3, 3] - T_kitti[:3, 3]) * 100)
+        cases.append(_case(run, T_kitti))
+    return cases, moved_cm
+
+
+def _kitti_rows(quick: bool) -> list[BenchRow]:
+    root = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti"
+    if not root.is_dir():
+        return [BenchRow("calib-kitti-report-rot-deg-median", float("nan"), None, "deg (no data)", None, "<= 0.2")]
+    starts = 3 if quick else 8
+    rows = []
+    for name, parts in (("tune", [(root / "training", (1, 5))]),
+                        ("report", [(root / "extra", (114, 2155)), (root / "raw-format", (0, 0))])):
+        cases, moved = [], []
+        for folder, frames in parts:
+            if folder.is_dir():
+                c, m = _kitti_cases(folder, frames, starts)
+                cases += c
+                moved.append(m)
+        rows += _accuracy_rows(f"calib-kitti-{name}", cases, 0.2, 3.0)
+        worst_move = float(np.nanmax(moved)) if np.isfinite(moved).any() else float("nan")
+        rows.append(BenchRow(f"calib-kitti-{name}-from-kitti-moves-cm", worst_move, None, "cm", None, "<= 2",
+                             check(worst_move, "<=", 2.0)))
+    return rows
 
 
 def _sweep_time_row() -> BenchRow:

@@ -32,6 +32,9 @@ def test_cli_calibrates_a_sweep(sweep_bag, tmp_path):
     assert data["mode"] == "target" and len(data["frame_scores"]) >= 3
     assert set(data["uncertainty"]) == {"rot_x_deg", "rot_y_deg", "rot_z_deg", "trans_x_cm", "trans_y_cm",
                                         "trans_z_cm"}
+    assert data["search_box"] == {"half_width_deg": 0.5, "half_width_cm": 2.0, "around": "coarse stage"}
+    assert data["observability"]["usable_frames"] == len(data["frame_scores"])
+    assert isinstance(data["poorly_observed_axes"], list) and isinstance(data["axes_at_search_bound"], list)
     assert (tmp_path / "calib.kitti_velo_to_cam.txt").is_file() and (tmp_path / "calib.ros_static_tf.txt").is_file()
     assert sorted(p.name for p in (tmp_path / "overlay").iterdir())[0].startswith("frame00_")
     assert main([str(bag), "-o", str(out), "--no-progress"]) == 1  # exists without --overwrite
@@ -78,3 +81,11 @@ def test_kitti_targetless_refinement(kitti_dir):
     assert rot_deg < 0.25 < transform_error(start, T_kitti)[0]
     assert trans_m < 0.1
     assert run.fine.score > run.fine.start_score
+
+
+def test_cli_refuses_one_kitti_frame_in_one_line(kitti_dir, tmp_path, capsys):
+    out = tmp_path / "calib.yaml"
+    rc = main([str(kitti_dir), "-o", str(out), "--targetless", "--kitti-frames", "1:1", "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and len(err.splitlines()) == 1 and not out.exists()
+    assert "1 of 1 frames have >= 100 LiDAR edge points in view" in err and "refusing to refine" in err

@@ -58,7 +58,11 @@ def decode_compressed_bytes(data: Any, fmt: str, source: str = "") -> NDArray[np
     name = str(fmt).lower()
     if "jpeg" not in name and "jpg" not in name and "png" not in name:
         raise BagError(f"{_where(source)}compressed image format {fmt!r} is not supported (supported: jpeg, png)")
-    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    buf = np.frombuffer(data, dtype=np.uint8)
+    try:
+        image = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
+    except cv2.error:  # OpenCV raises on some malformed streams instead of returning None
+        image = None
     if image is None:
         raise BagError(f"{_where(source)}compressed image ({fmt}) cannot be decoded")
     return np.asarray(cv2.cvtColor(image, cv2.COLOR_BGR2RGB), dtype=np.uint8)

@@ -87,7 +87,10 @@ def read_manifest(root: str | os.PathLike[str], split: str) -> Manifest:
     if not path.is_file():
         present = sorted(p.name for p in Path(root).glob("dataset_*.txt")) if Path(root).is_dir() else []
         raise DatasetError(f"{path}: split {split!r} not found (manifests present: {present or 'none'})")
-    lines = path.read_text(encoding="utf-8").splitlines()
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except UnicodeDecodeError as err:
+        raise DatasetError(f"{path}: not a manifest text file (byte {err.start} is not UTF-8)") from err
     paths: list[str] = []
     rows: list[list[float]] = []
     for lineno, line in enumerate(lines[3:], 4):
@@ -137,9 +140,11 @@ def check_dataset_folder(root: str | os.PathLike[str]) -> dict[str, object]:
 def stored_frames(data: dict[str, object], source: str) -> dict[str, object] | None:
     """``{"size_wh": [W, H], "range_mode": "euclidean" | "z"}``: how a dataset (its ``dataset.yaml``
     mapping ``data``) stored its frames; None when it does not say."""
-    size = data.get("stored_size")
-    if not (isinstance(size, list) and len(size) == 2):
+    if "stored_size" not in data:
         return None
+    size = data["stored_size"]
+    if not (isinstance(size, list) and len(size) == 2 and all(type(v) is int and v > 0 for v in size)):
+        raise DatasetError(f"{source}: field 'stored_size' is {size!r}, expected [W, H] in pixels")
     range_info = data.get("range")
     mode = range_info.get("mode", "euclidean") if isinstance(range_info, dict) else "euclidean"
     if mode not in ("euclidean", "z"):

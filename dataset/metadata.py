@@ -40,19 +40,33 @@ def check_compatible(existing: dict[str, Any], calib: Calibration, camera: Camer
                       root: Path, split: str) -> None:
     """Adding a split needs the dataset's calibration, intrinsics and stored size."""
     where = root / "dataset.yaml"
-    others = [s for s in (existing.get("splits") or {}) if s != split]
+    splits = existing.get("splits") or {}
+    if not isinstance(splits, (dict, list)):
+        raise DatasetError(f"{where}: field 'splits' is {splits!r}, expected a mapping of split names")
+    others = [s for s in splits if s != split]
     if not others:
         return
     old_size = existing.get("stored_size")
     if old_size != list(size_wh):
         raise DatasetError(f"{where}: field 'stored_size' is {old_size}, this build stores {list(size_wh)} "
                            "(a dataset has one stored size)")
-    old_T = np.asarray((existing.get("calibration") or {}).get("T_cam_lidar", np.full((4, 4), np.nan)), float)
+    try:
+        old_T = np.asarray(_section(existing, "calibration", where).get("T_cam_lidar"), float)
+    except (TypeError, ValueError):
+        old_T = np.zeros(0)
     if old_T.shape != (4, 4) or not np.allclose(old_T, calib.T_cam_lidar, atol=1e-9):
         raise DatasetError(f"{where}: field 'calibration.T_cam_lidar' differs from this build's calibration "
                            "(a dataset has one calibration)")
-    if existing.get("camera", {}).get("intrinsics") != camera_dict(camera):
+    if _section(existing, "camera", where).get("intrinsics") != camera_dict(camera):
         raise DatasetError(f"{where}: field 'camera.intrinsics' differs from this build's intrinsics")
+
+
+def _section(data: dict[str, Any], key: str, where: Path) -> dict[str, Any]:
+    """The mapping ``data[key]`` (empty when absent); anything else is an error naming the field."""
+    value = data.get(key) or {}
+    if not isinstance(value, dict):
+        raise DatasetError(f"{where}: field '{key}' is {value!r}, expected a mapping")
+    return value
 
 
 def update_dataset_yaml(root: Path, existing: dict[str, Any], opts: BuildOptions, calib: Calibration,

@@ -30,9 +30,12 @@ def split_table(root: str | os.PathLike[str]) -> list[SplitRow]:
     rows = []
     for name, info in splits.items():
         manifest = read_manifest(root, str(name))
-        skipped = (info or {}).get("skipped", {}) if isinstance(info, dict) else {}
+        skipped = (info or {}).get("skipped") or {} if isinstance(info, dict) else {}
+        if not (isinstance(skipped, dict) and all(type(v) is int for v in skipped.values())):
+            raise DatasetError(f"{Path(root) / 'dataset.yaml'}: field 'splits.{name}.skipped' is {skipped!r}, "
+                               "expected counts per reason")
         rows.append(SplitRow(str(name), len(manifest), extent_m(manifest.T_world_cam),
-                             {str(k): int(v) for k, v in dict(skipped).items()}))
+                             {str(k): v for k, v in skipped.items()}))
     return rows
 
 

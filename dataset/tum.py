@@ -43,6 +43,8 @@ def read_tum(path: str | os.PathLike[str]) -> tuple[NDArray[np.int64], NDArray[n
         lines = p.read_text(encoding="utf-8").splitlines()
     except OSError as err:
         raise FormatError(f"{p}: cannot read TUM file ({err.strerror})") from err
+    except UnicodeDecodeError as err:
+        raise FormatError(f"{p}: not a TUM text file (byte {err.start} is not UTF-8)") from err
     stamps: list[int] = []
     values: list[list[float]] = []
     for lineno, line in enumerate(lines, 1):

@@ -52,5 +52,9 @@ class OutputExistsError(FusionlocError):
     """An output exists and ``--overwrite`` was not given."""
 
 
+class UsageError(FusionlocError):
+    """Command-line options that do not go together (the programs exit with status 2, as argparse)."""
+
+
 class OutputError(FusionlocError):
     """An output cannot be written: a folder where a file goes, a full disk, no permission."""

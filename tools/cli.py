@@ -1,7 +1,8 @@
 """Shared entry-point plumbing: parse, run, and turn known errors into one line and exit 1.
 
 Exit codes: 0 success, 1 a known error (one line on stderr, no traceback), 2 bad usage
-(argparse's own convention), 130 interrupted.
+(argparse's own convention, and :class:`UsageError` for options that do not go together),
+130 interrupted.
 """
 
 from __future__ import annotations
@@ -11,13 +12,14 @@ import logging
 import sys
 from collections.abc import Callable, Sequence
 
-from fusionloc.errors import FusionlocError
+from fusionloc.errors import FusionlocError, UsageError
 
 Runner = Callable[[argparse.Namespace], int]
 
 
 def run_main(parser: argparse.ArgumentParser, runner: Runner, argv: Sequence[str] | None) -> int:
-    """Parse ``argv`` with ``parser`` and call ``runner``; map known errors to exit status 1."""
+    """Parse ``argv`` with ``parser`` and call ``runner``; map known errors to exit status 1, options
+    that do not go together to 2."""
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO,
@@ -26,6 +28,9 @@ def run_main(parser: argparse.ArgumentParser, runner: Runner, argv: Sequence[str
     )
     try:
         return runner(args)
+    except UsageError as err:
+        print(f"{parser.prog}: error: {err}", file=sys.stderr)
+        return 2
     except FusionlocError as err:
         print(f"{parser.prog}: error: {err}", file=sys.stderr)
         return 1

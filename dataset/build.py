@@ -24,14 +24,14 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from fusionloc.atomic import replace_dir
+from fusionloc.atomic import atomic_path, replace_dir
 from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.formats import Calibration
 from fusionloc.calib.transforms import validate_transform
 from fusionloc.dataset.bag_pass import BagPass, Written, settle
 from fusionloc.dataset.bagread import Bag
-from fusionloc.dataset.layout import manifest_path, read_dataset_yaml, rgb_relpath, write_manifest
-from fusionloc.dataset.metadata import check_compatible, extent_m, update_dataset_yaml
+from fusionloc.dataset.layout import format_dataset_yaml, format_manifest, manifest_path, read_dataset_yaml, rgb_relpath
+from fusionloc.dataset.metadata import check_compatible, dataset_record, extent_m
 from fusionloc.dataset.options import BuildOptions
 from fusionloc.dataset.poses import PoseTrack
 from fusionloc.dataset.probe import BagReport, open_stream
@@ -132,10 +132,21 @@ def build_split(bags: Sequence[str | os.PathLike[str]], out: str | os.PathLike[s
     poses = np.stack(written.T_world_cam)
     write_tum(partial / "poses.tum", np.asarray(written.stamps_ns, dtype=np.int64), poses,
               comment=f"fusionloc {opts.split}: camera optical frame in the world at image header stamps")
-    (partial / "build.yaml").unlink()
-    replace_dir(partial, final)
-    write_manifest(root, opts.split, [rgb_relpath(opts.split, n) for n in written.names], poses)
     span = extent_m(poses)
-    update_dataset_yaml(root, existing, opts, calib, calibration_source, camera, reports, size_wh,
-                         len(written.names), dict(skipped), span)
+    record = dataset_record(existing, opts, calib, calibration_source, camera, reports, size_wh,
+                            len(written.names), dict(skipped), span)
+    _publish(partial, final, format_manifest([rgb_relpath(opts.split, n) for n in written.names], poses),
+             format_dataset_yaml(record))
     return SplitResult(final, len(written.names), dict(skipped), span)
+
+
+def _publish(partial: Path, final: Path, manifest: str, dataset_yaml: str) -> None:
+    """The finished split goes live: its manifest and the new ``dataset.yaml`` are written beside their
+    targets first (a full disk fails here, with the partial folder kept for ``--resume``), then the
+    split folder, ``dataset.yaml`` and the manifest are renamed into place."""
+    root, split = final.parent, final.name
+    with atomic_path(manifest_path(root, split)) as manifest_tmp, atomic_path(root / "dataset.yaml") as yaml_tmp:
+        manifest_tmp.write_text(manifest, encoding="utf-8")
+        yaml_tmp.write_text(dataset_yaml, encoding="utf-8")
+        (partial / "build.yaml").unlink()
+        replace_dir(partial, final)

@@ -152,5 +152,9 @@ def stored_frames(data: dict[str, object], source: str) -> dict[str, object] | N
     return {"size_wh": [int(size[0]), int(size[1])], "range_mode": mode}
 
 
+def format_dataset_yaml(data: dict[str, object]) -> str:
+    return yaml.safe_dump(data, sort_keys=False)
+
+
 def write_dataset_yaml(root: str | os.PathLike[str], data: dict[str, object]) -> None:
-    write_text_atomic(Path(root) / "dataset.yaml", yaml.safe_dump(data, sort_keys=False))
+    write_text_atomic(Path(root) / "dataset.yaml", format_dataset_yaml(data))

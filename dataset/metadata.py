@@ -14,7 +14,6 @@ from numpy.typing import NDArray
 from fusionloc import __version__
 from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.formats import Calibration, calibration_to_dict
-from fusionloc.dataset.layout import write_dataset_yaml
 from fusionloc.dataset.options import BuildOptions, options_record
 from fusionloc.dataset.probe import BagReport
 from fusionloc.dataset.rangechannel import MAX_RANGE_MM
@@ -69,10 +68,10 @@ def _section(data: dict[str, Any], key: str, where: Path) -> dict[str, Any]:
     return value
 
 
-def update_dataset_yaml(root: Path, existing: dict[str, Any], opts: BuildOptions, calib: Calibration,
-                         calibration_source: str, camera: CameraModel, plans: list[BagReport],
-                         size_wh: tuple[int, int], frames: int, skipped: dict[str, int],
-                         span: tuple[float, float]) -> None:
+def dataset_record(existing: dict[str, Any], opts: BuildOptions, calib: Calibration, calibration_source: str,
+                   camera: CameraModel, plans: list[BagReport], size_wh: tuple[int, int], frames: int,
+                   skipped: dict[str, int], span: tuple[float, float]) -> dict[str, Any]:
+    """The dataset's ``dataset.yaml`` (the ``existing`` one) with this split added or replaced."""
     stored = camera.scaled(*size_wh)
     data: dict[str, Any] = {
         "fusionloc_dataset": 1,
@@ -115,4 +114,4 @@ def update_dataset_yaml(root: Path, existing: dict[str, Any], opts: BuildOptions
                                  "within the tolerance (default: half the median scan period)"},
         "bags": [p.describe() for p in plans],
     }
-    write_dataset_yaml(root, data)
+    return data

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from fusionloc.atomic import atomic_path
-from fusionloc.errors import TrainingError
+from fusionloc.errors import OutputError, TrainingError
 
 FORMAT = "fusionloc-posenet-1"
 LAST = "checkpoint_last.pt"
@@ -26,9 +26,15 @@ CHECKPOINTS = {"best": BEST, "last": LAST, "swa": SWA}
 
 
 def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> None:
-    """Write ``payload`` (tagged with the format name) atomically to ``path``."""
+    """Write ``payload`` (tagged with the format name) atomically to ``path``; a write that fails (a full
+    disk: torch reports it as a RuntimeError of its zip writer) leaves ``path`` as it was."""
     with atomic_path(path) as tmp:
-        torch.save({"format": FORMAT, **payload}, tmp)
+        try:
+            torch.save({"format": FORMAT, **payload}, tmp)
+        except RuntimeError as err:
+            free = shutil.disk_usage(tmp.parent).free
+            raise OutputError(f"{path}: cannot write the checkpoint ({free} bytes free on its file system; "
+                              f"torch: {str(err).splitlines()[0][:120]})") from err
 
 
 def copy_checkpoint(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> None:

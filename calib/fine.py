@@ -9,14 +9,20 @@ score by more than ``round_gain``, the search runs again centred on its result (
 at once, one round can stop on a ridge of the score that the next one leaves. An optimum on the
 box's bound is a warning naming the axis.
 
-Uncertainty per axis: the sandwich (cluster-robust) covariance of the M-estimator
+Uncertainty per axis (docs/method.md), not limited by the search box::
+
+    Cov = A^-1 B A^-1 + 2 k |S| A^-1,   A = -Hessian of S,   B = sum_b (g_b - g_mean)(g_b - g_mean)^T
+
+The first term is the cluster-robust (sandwich) covariance of the M-estimator
 ``delta* = argmax sum_b s_b(delta)`` over clusters b of edge points (image tiles of each frame),
-``Cov = A^-1 B A^-1`` with ``A = -Hessian of S`` and ``B = sum_b (g_b - g_mean)(g_b - g_mean)^T``
 from the clusters' score gradients ``g_b`` at the optimum: how far the optimum would move were
-the scene's edges drawn again, not limited by the search box. Derivatives are central differences
-with steps of one pixel (rotation ``1/f``, translation ``z_median / f``). Optionally (``bootstrap``)
-the spread of full re-searches over resampled frames, in the same absolute box; the larger of the
-two is reported. An axis whose sigma exceeds ``poor_deg`` / ``poor_cm`` is poorly observed.
+the scene's edges drawn again. The second is the score's profile: the half-width, with the other
+axes re-optimised, of the region where the score stays within ``k = uncertainty_drop`` of its
+peak (the model error that does not average out over clusters). Derivatives are central
+differences with steps of ``curvature_px`` pixels (rotation ``1/f``, translation ``z_median / f``
+per pixel). Optionally (``bootstrap``) the spread of full re-searches over resampled frames in
+the same absolute box; the larger is reported. An axis whose sigma exceeds ``poor_deg`` /
+``poor_cm`` is poorly observed.
 Pure numpy/scipy; no I/O.
 """
 

@@ -5,7 +5,9 @@ import pytest
 from fusionloc.calib.camera import pinhole
 from fusionloc.calib.edge_score import EdgeScorer, make_edge_frame
 from fusionloc.calib.edges import edge_distance_image
+from fusionloc.calib.fine import AXES, FineResult
 from fusionloc.calib.observability import ObservabilityConfig, ObservabilityError, check_observability
+from fusionloc.calib.pipeline import CalibrationRun
 from fusionloc.calib.transforms import from_rotvec, transform_points
 from fusionloc.errors import CalibrationError, InputError
 
@@ -79,3 +81,13 @@ def test_one_depth_confounds_translation_with_rotation():
     obs = check_observability(scorer, T_CAM_LIDAR)
     assert obs.inverse_depth_spread < 0.01
     assert set(obs.unconstrained_axes) == {"trans_x_cm", "trans_y_cm"}
+
+
+def test_a_run_reports_the_unconstrained_axes_with_the_poorly_observed_ones():
+    rng = np.random.default_rng(5)
+    frames = [scene(rng, vertical_only=True) for _ in range(3)]
+    scorer = EdgeScorer(frames, CAMERA)
+    obs = check_observability(scorer, T_CAM_LIDAR)
+    fine = FineResult(T_CAM_LIDAR, 1.0, np.ones(3), 0.5, dict.fromkeys(AXES, 0.01), poorly_observed=["trans_z_cm"])
+    run = CalibrationRun(T_CAM_LIDAR, fine, observability=obs)
+    assert run.poorly_observed == ["rot_x_deg", "trans_y_cm", "trans_z_cm"]  # in axis order, no repeats

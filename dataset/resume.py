@@ -39,6 +39,8 @@ def prepare_partial(partial: Path, opts: BuildOptions, bags: Sequence[str | os.P
         shutil.rmtree(partial)
     for sub in ("rgb", "range") + (("range_dense",) if opts.densify else ()):
         (partial / sub).mkdir(parents=True, exist_ok=True)
+        for stale in (partial / sub).glob(".*.tmp"):  # a write cut short by kill -9 or a crash
+            stale.unlink()
     write_text_atomic(partial / "build.yaml", yaml.safe_dump(record, sort_keys=False))
     return _finished_names(partial, opts.densify)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 import random
 import shutil
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,7 +28,11 @@ CHECKPOINTS = {"best": BEST, "last": LAST, "swa": SWA}
 
 def save_checkpoint(path: str | os.PathLike[str], payload: dict[str, Any]) -> None:
     """Write ``payload`` (tagged with the format name) atomically to ``path``; a write that fails (a full
-    disk: torch reports it as a RuntimeError of its zip writer) leaves ``path`` as it was."""
+    disk: torch reports it as a RuntimeError of its zip writer) leaves ``path`` as it was. The temporary
+    file of an earlier write of ``path`` that was killed is removed (one process writes a run's checkpoints)."""
+    target = Path(path)
+    for stale in target.parent.glob(f".{target.name}.*.tmp"):
+        stale.unlink()
     with atomic_path(path) as tmp:
         try:
             torch.save({"format": FORMAT, **payload}, tmp)

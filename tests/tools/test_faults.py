@@ -129,12 +129,14 @@ def test_kill_9_during_a_build_then_rerun_and_resume(drive, reference, tmp_path,
     assert 2 <= len(done) < len(read_manifest(reference, "train"))
     for png in (partial / "rgb").glob("*.png"):  # under a sample's name, only whole files
         assert cv2.imread(str(png)) is not None
+    (partial / "rgb" / ".000099.png.x1y2.tmp").write_bytes(b"\x89PNG")  # a PNG write the kill cut short
     assert build_dataset.main(_args(drive, out, "--resume")) == 1  # other options than the killed build's
     assert "cannot resume, it was started with other bags or options" in capsys.readouterr().err
     assert build_dataset.main(_args(drive, out, "--resume", "--png-compression", "9")) == 0
     assert all((partial.parent / "train" / "range" / n).stat().st_mtime_ns == t for n, t in done.items())
     _same_split(out, reference)
     assert not [p.name for p in out.iterdir() if p.name.startswith(".")]
+    assert not list((out / "train").rglob(".*.tmp"))
     assert _digest(drive / "drive.bag") == before
 
 
@@ -169,7 +171,9 @@ def test_kill_9_during_training_then_resume(small_dataset, tmp_path):
     _killed_after(cmd, lambda: (run / LAST).is_file())
     saved = load_checkpoint(run / LAST)  # what is there under the checkpoint's name is whole
     assert saved["epoch"] == 1
+    stale = run / f".{LAST}.k1l2.tmp"  # a checkpoint write the kill cut short
+    stale.write_bytes(b"PK")
     assert train_reloc.main(_train_args(small_dataset, run, "--resume")) == 0
     resumed = load_checkpoint(run / LAST)
     assert resumed["epoch"] == 2 and resumed["metrics"][0] == saved["metrics"][0]
-    assert len((run / "metrics.csv").read_text().splitlines()) == 3
+    assert len((run / "metrics.csv").read_text().splitlines()) == 3 and not stale.exists()

@@ -71,7 +71,7 @@ class FineConfig:
     round_gain: float = 1e-3
     tiles: int = 4
     curvature_px: float = 2.0
-    uncertainty_drop: float = 0.01
+    uncertainty_drop: float = 0.05
     bootstrap: int = 0
     flat_tol: float = 1e-4
     poor_deg: float = 1.0 / 3.0

@@ -73,7 +73,7 @@ def axis_errors(T_est, T_true):
 
 
 def test_uncertainty_covers_the_truth():
-    # reporting cases: seeds 110-115 (the drop k = 0.01 was chosen on seeds 100-109 of the same kind)
+    # reporting cases: seeds 110-115 (the drop k = 0.05 was chosen on seeds 100-109 of the same kind and KITTI)
     z, sigmas = [], []
     config = FineConfig(search_deg=1.0, search_cm=5.0, joint_rotation_steps=5, levels=3)
     for seed in range(10, 16):

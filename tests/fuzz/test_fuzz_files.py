@@ -45,9 +45,10 @@ def _text(doc):
     return yaml.dump(doc, Dumper=getattr(yaml, "CSafeDumper", yaml.SafeDumper), sort_keys=False)
 
 
-def documents(template):
-    """Text of near-valid documents, arbitrary YAML values, arbitrary text, and arbitrary bytes."""
-    return st.one_of(mutated(template).map(_text), YAML_VALUES.map(_text), st.text(max_size=200),
+def documents(template, frozen=()):
+    """Text of near-valid documents (``frozen`` top-level keys kept), arbitrary YAML values, arbitrary
+    text, and arbitrary bytes."""
+    return st.one_of(mutated(template, frozen).map(_text), YAML_VALUES.map(_text), st.text(max_size=200),
                      st.binary(max_size=200))
 
 
@@ -81,12 +82,24 @@ ROS_CAMERA_INFO = {"image_width": 64, "image_height": 48, "camera_name": "cam",
                    "rectification_matrix": {"rows": 3, "cols": 3, "data": np.eye(3).ravel().tolist()}}
 
 
-@FUZZ
-@given(documents(ROS_CAMERA_INFO))
-def test_ros_camera_info_yaml(content):
-    result = outcome("ROS camera_info YAML", read_camera_yaml, _write("camera_info.yaml", content))
+def _ros_camera(content, reader="ROS camera_info YAML"):
+    result = outcome(reader, read_camera_yaml, _write("camera_info.yaml", content))
     if not failed(result):
         _camera_ok(result)
+
+
+@FUZZ
+@given(documents(ROS_CAMERA_INFO, frozen=("distortion_coefficients",)))
+def test_ros_camera_info_yaml(content):
+    _ros_camera(content)
+
+
+@pytest.mark.xfail(strict=True, raises=ValueError, reason=NOT_OURS + "camera_from_ros: distortion coefficients "
+                   "that are not numbers raise ValueError from numpy")
+@KNOWN_FAILURE
+@given(st.sampled_from(["", "x", ["a"], [[1, 2], [3]], {"data": "k1"}, {"data": [None]}]))
+def test_ros_camera_info_yaml_bad_distortion(value):
+    _ros_camera(_text({**ROS_CAMERA_INFO, "distortion_coefficients": value}), "ROS camera_info YAML, bad D")
 
 
 def _opencv_yaml(values):

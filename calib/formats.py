@@ -75,7 +75,7 @@ def _require(data: dict[str, Any], key: str, source: str) -> Any:
 def _checked_camera(model: str, width: Any, height: Any, K: Array, dist: Array, source: str) -> CameraModel:
     try:
         return CameraModel(cast(ModelName, model), int(width), int(height), K, dist)  # CameraModel checks it
-    except (TypeError, ValueError) as err:
+    except (TypeError, ValueError, OverflowError) as err:
         raise FormatError(f"{source}: image width/height must be integers ({err})") from err
     except FusionlocError as err:
         raise FormatError(f"{source}: {err}") from err
@@ -267,11 +267,15 @@ def calibration_from_dict(data: dict[str, Any], source: str = "calibration") -> 
         raise FormatError(f"{source}: field 'camera' must be a mapping")
     csrc = f"{source}: camera"
     K = _matrix(_require(cam, "K", csrc), (3, 3), source, "camera.K")
+    distortion = _require(cam, "distortion", csrc)
+    if not (isinstance(distortion, list) and all(isinstance(v, (int, float)) for v in distortion)):
+        raise FormatError(f"{source}: field 'camera.distortion' must be a list of numbers, got {distortion!r}")
     camera = _checked_camera(str(_require(cam, "model", csrc)), _require(cam, "width", csrc),
-                             _require(cam, "height", csrc), K,
-                             np.asarray(_require(cam, "distortion", csrc), dtype=np.float64), source)
+                             _require(cam, "height", csrc), K, np.asarray(distortion, dtype=np.float64), source)
     frames = data.get("frames") or {}
     score = data.get("score")
+    if not isinstance(frames, dict) or not (score is None or isinstance(score, (int, float))):
+        raise FormatError(f"{source}: field 'frames' must be a mapping and 'score' a number")
     extra = {k: v for k, v in data.items() if k not in CALIBRATION_KEYS and k != "frames"}
     return Calibration(T, camera, None if score is None else float(score), data.get("uncertainty"),
                        data.get("provenance"), extra, str(frames.get("lidar", "velodyne")),

@@ -60,9 +60,10 @@ def _caption(image_bgr: NDArray[np.uint8], lines: list[str]) -> NDArray[np.uint8
     out = image_bgr.copy()
     scale = max(0.35, image_bgr.shape[1] / 2400)
     step = int(24 * scale / 0.5)
+    width = max(cv2.getTextSize(line, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] for line in lines)
+    cv2.rectangle(out, (0, 0), (width + 16, step * len(lines) + step // 2), (0, 0, 0), -1)
     for k, line in enumerate(lines):
-        colour = (255, 255, 255) if k == 0 else (0, 0, 255)
-        cv2.putText(out, line, (8, step * (k + 1)), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3, cv2.LINE_AA)
+        colour = (255, 255, 255) if k == 0 else (80, 80, 255)
         cv2.putText(out, line, (8, step * (k + 1)), cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
     return out
 

@@ -59,7 +59,8 @@ def test_the_search_box_is_absolute_and_its_bound_is_named(caplog):
         boxed = refine(scorer, start, FineConfig(search_deg=1.0, search_cm=5.0, rounds=4))
     moved_m = abs(boxed.T_cam_lidar[0, 3] - start[0, 3])
     assert moved_m <= 0.0505  # re-centred rounds stay inside +-5 cm of the start
-    assert "trans_x_cm" in boxed.at_bound and "search box's bound along trans_x_cm" in caplog.text
+    assert "trans_x_cm" in boxed.at_bound
+    assert any("search box's bound along" in r.getMessage() and "trans_x_cm" in r.getMessage() for r in caplog.records)
     wide = refine(scorer, start, FineConfig(search_deg=1.0, search_cm=10.0, rounds=4))
     assert abs(wide.T_cam_lidar[0, 3] - T_CAM_LIDAR[0, 3]) < 0.02 and "trans_x_cm" not in wide.at_bound
     with pytest.raises(InputError, match="rounds"):

@@ -1,9 +1,10 @@
 """Write an :class:`~fusionloc.reloc.evaluate.Evaluation` to a folder, atomically, and read back the
 filter settings it used.
 
-``OUT/pred.tum``, ``OUT/pf.tum`` (with the filter), ``OUT/gt.tum``, ``OUT/errors.csv`` (one row per
-frame), ``OUT/metrics.yaml`` (sections ``raw`` and ``pf``, the filter settings and what it did),
-``OUT/trajectory.png`` and ``OUT/error_cdf.png``.
+``OUT/pred.tum``, ``OUT/pf.tum`` (with the filter), ``OUT/map.tum`` and ``OUT/icp.tum`` (with the map),
+``OUT/gt.tum``, ``OUT/errors.csv`` (one row per frame), ``OUT/metrics.yaml`` (sections ``raw``, ``pf``,
+``map``, ``icp``, the filter and map settings and what they did), ``OUT/trajectory.png``,
+``OUT/error_cdf.png`` and, with the map, ``OUT/error_time.png``.
 """
 
 from __future__ import annotations
@@ -20,8 +21,9 @@ from fusionloc.atomic import atomic_dir
 from fusionloc.dataset.tum import stamps_ns_to_text, write_tum
 from fusionloc.errors import FilterError
 from fusionloc.reloc.evaluate import Evaluation
+from fusionloc.reloc.map_likelihood import MapConfig
 from fusionloc.reloc.particle_filter import FilterConfig
-from fusionloc.reloc.plots import plot_error_cdf, plot_trajectory
+from fusionloc.reloc.plots import plot_error_cdf, plot_error_time, plot_trajectory
 
 
 def format_errors_csv(ev: Evaluation) -> str:
@@ -30,12 +32,20 @@ def format_errors_csv(ev: Evaluation) -> str:
     head = ["frame", "stamp_s", "raw_translation_m", "raw_rotation_deg"]
     if ev.filtered is not None:
         head += ["pf_translation_m", "pf_rotation_deg", "pf_event"]
+    mapped = ev.map_errors()
+    if ev.mapped is not None:
+        head += ["map_translation_m", "map_rotation_deg", "map_event", "icp_translation_m", "icp_rotation_deg",
+                 "icp_accepted"]
     out.write(",".join(head) + "\n")
     stamps_text = stamps_ns_to_text(ev.stamps_ns)
     for i, stamp in enumerate(stamps_text):
         row = [str(i), stamp, f"{ev.raw_translation_m[i]:.6f}", f"{ev.raw_rotation_deg[i]:.6f}"]
         if ev.filtered is not None and ev.pf_translation_m is not None and ev.pf_rotation_deg is not None:
             row += [f"{ev.pf_translation_m[i]:.6f}", f"{ev.pf_rotation_deg[i]:.6f}", ev.filtered.events[i]]
+        if ev.mapped is not None:
+            (map_t, map_r), (icp_t, icp_r) = mapped["map"], mapped["icp"]
+            row += [f"{map_t[i]:.6f}", f"{map_r[i]:.6f}", ev.mapped.filtered.events[i], f"{icp_t[i]:.6f}",
+                    f"{icp_r[i]:.6f}", str(int(ev.mapped.icp_accepted[i]))]
         out.write(",".join(row) + "\n")
     return out.getvalue()
 
@@ -45,6 +55,10 @@ def metrics_document(ev: Evaluation, info: dict[str, object] | None = None) -> d
     doc: dict[str, object] = dict(ev.metrics())
     if ev.filtered is not None and ev.pf_config is not None:
         doc["filter"] = {"config": ev.pf_config.to_dict(), "events": ev.filtered.event_counts()}
+    if ev.mapped is not None:
+        doc["map_filter"] = {"map": ev.mapped.map_source, "config": ev.mapped.map_config.to_dict(),
+                             "events": ev.mapped.filtered.event_counts(), "icp": ev.mapped.icp_config.to_dict(),
+                             "icp_accepted": int(ev.mapped.icp_accepted.sum())}
     if info:
         doc.update(info)
     return doc
@@ -65,6 +79,23 @@ def read_filter_config(path: str | os.PathLike[str]) -> FilterConfig:
         raise FilterError(f"{path}: filter config: {err}") from err
 
 
+def read_map_config(path: str | os.PathLike[str]) -> MapConfig | None:
+    """The map model's settings (``map_filter: config:``) of an evaluation's ``metrics.yaml``, or None
+    when it ran without a map."""
+    from fusionloc.reloc.train import read_config
+
+    section = read_config(path).get("map_filter")
+    config = section.get("config") if isinstance(section, dict) else None
+    if config is None:
+        return None
+    if not isinstance(config, dict):
+        raise FilterError(f"{path}: map_filter: config: expected a mapping")
+    try:
+        return MapConfig.from_dict(config)
+    except (FilterError, TypeError) as err:
+        raise FilterError(f"{path}: map_filter: config: {err}") from err
+
+
 def write_evaluation(out_dir: str | os.PathLike[str], ev: Evaluation, *, train_positions_m: NDArray[np.float64]
                      | None = None, info: dict[str, object] | None = None, title: str = "",
                      raw_label: str = "PoseNet", overwrite: bool = False) -> Path:
@@ -74,16 +105,27 @@ def write_evaluation(out_dir: str | os.PathLike[str], ev: Evaluation, *, train_p
         write_tum(tmp / "gt.tum", ev.stamps_ns, ev.T_world_cam_gt, "ground truth T_world_cam")
         if ev.filtered is not None:
             write_tum(tmp / "pf.tum", ev.stamps_ns, ev.filtered.T_world_cam, "particle filter T_world_cam")
+        extra: dict[str, NDArray[np.float64]] = {}
+        if ev.mapped is not None:
+            write_tum(tmp / "map.tum", ev.stamps_ns, ev.mapped.filtered.T_world_cam,
+                      "particle filter with the LiDAR map, T_world_cam")
+            write_tum(tmp / "icp.tum", ev.stamps_ns, ev.mapped.T_world_cam_icp, "+ ICP refinement, T_world_cam")
+            extra = {"PF + map": ev.mapped.filtered.T_world_cam[:, :3, 3], "+ ICP": ev.mapped.T_world_cam_icp[:, :3, 3]}
         (tmp / "errors.csv").write_text(format_errors_csv(ev), encoding="utf-8")
         doc = metrics_document(ev, info)
         (tmp / "metrics.yaml").write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
         filtered_m = None if ev.filtered is None else ev.filtered.T_world_cam[:, :3, 3]
         plot_trajectory(tmp / "trajectory.png", ev.T_world_cam_gt[:, :3, 3], ev.T_world_cam_raw[:, :3, 3],
-                        filtered_m, train_positions_m, title, raw_label)
+                        filtered_m, train_positions_m, title, raw_label, extra)
         trans = {raw_label: ev.raw_translation_m}
         rot = {raw_label: ev.raw_rotation_deg}
         if ev.pf_translation_m is not None and ev.pf_rotation_deg is not None:
             trans[f"{raw_label} + PF"] = ev.pf_translation_m
             rot[f"{raw_label} + PF"] = ev.pf_rotation_deg
+        for name, label in (("map", f"{raw_label} + PF + map"), ("icp", "+ ICP")):
+            if name in (errors := ev.map_errors()):
+                trans[label], rot[label] = errors[name]
         plot_error_cdf(tmp / "error_cdf.png", trans, rot)
+        if ev.mapped is not None:
+            plot_error_time(tmp / "error_time.png", (ev.stamps_ns - ev.stamps_ns[0]) * 1e-9, trans, rot)
     return Path(out_dir)

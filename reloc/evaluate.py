@@ -3,17 +3,33 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fusionloc.errors import FilterError
+from fusionloc.reloc.icp import IcpConfig, IcpRefiner
+from fusionloc.reloc.map_likelihood import MapConfig, MapModel, deskew_camera_points
 from fusionloc.reloc.metrics import check_poses, check_stamps, pose_errors, summarize
-from fusionloc.reloc.particle_filter import FilterConfig, FilteredSequence, filter_sequence
+from fusionloc.reloc.particle_filter import FilterConfig, FilteredSequence, ParticleFilter, Scan, filter_sequence
 from fusionloc.rng import RngLike
 
 Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class MapRun:
+    """The filter with the map (N frames): its output, the ICP-refined poses (N,4,4), which ICP results
+    passed the gates (N,), and the settings."""
+
+    filtered: FilteredSequence
+    T_world_cam_icp: Array
+    icp_accepted: NDArray[np.bool_]
+    map_config: MapConfig
+    icp_config: IcpConfig
+    map_source: str = ""
 
 
 @dataclass(frozen=True)
@@ -29,17 +45,30 @@ class Evaluation:
     pf_translation_m: Array | None = None
     pf_rotation_deg: Array | None = None
     pf_config: FilterConfig | None = None
+    mapped: MapRun | None = None
+
+    def map_errors(self) -> dict[str, tuple[Array, Array]]:
+        """``{'map': (translation m, rotation deg), 'icp': ...}`` per frame with the map, else empty."""
+        if self.mapped is None:
+            return {}
+        return {"map": pose_errors(self.mapped.filtered.T_world_cam, self.T_world_cam_gt, "map-filtered poses",
+                                   "ground-truth poses"),
+                "icp": pose_errors(self.mapped.T_world_cam_icp, self.T_world_cam_gt, "ICP poses",
+                                   "ground-truth poses")}
 
     def metrics(self) -> dict[str, dict[str, float | int]]:
-        """``{'raw': summary, 'pf': summary}`` (``pf`` only with the filter); see :func:`summarize`."""
+        """``{'raw': summary, 'pf': summary, 'map': ..., 'icp': ...}`` (``pf`` only with the filter, ``map``
+        and ``icp`` only with the map); see :func:`summarize`."""
         out = {"raw": summarize(self.raw_translation_m, self.raw_rotation_deg)}
         if self.pf_translation_m is not None and self.pf_rotation_deg is not None:
             out["pf"] = summarize(self.pf_translation_m, self.pf_rotation_deg)
+        for name, (trans, rot) in self.map_errors().items():
+            out[name] = summarize(trans, rot)
         return out
 
-    def medians(self, pf: bool) -> tuple[float, float]:
-        """(translation median (m), rotation median (deg)) of the raw or filtered poses."""
-        section = self.metrics()["pf" if pf else "raw"]
+    def medians(self, name: str) -> tuple[float, float]:
+        """(translation median (m), rotation median (deg)) of a section: 'raw', 'pf', 'map' or 'icp'."""
+        section = self.metrics()[name]
         return float(section["translation_median_m"]), float(section["rotation_median_deg"])
 
 
@@ -69,6 +98,55 @@ def evaluation_of(stamps_ns: NDArray[np.int64], T_world_cam_pred: Array, T_world
         return Evaluation(stamps_ns, T_world_cam_gt, T_world_cam_pred, raw_t, raw_r)
     pf_t, pf_r = pose_errors(filtered.T_world_cam, T_world_cam_gt, "filtered poses", "ground-truth poses")
     return Evaluation(stamps_ns, T_world_cam_gt, T_world_cam_pred, raw_t, raw_r, filtered, pf_t, pf_r, pf_config)
+
+
+def map_filter_sequence(stamps_ns: ArrayLike, T_world_cam_meas: ArrayLike, scans: Iterable[Scan | None],
+                        config: FilterConfig, map_model: MapModel, icp: IcpRefiner, rng: RngLike = 0) -> MapRun:
+    """The filter with the map over measured poses (N,4,4) and each frame's scan (camera frame), then
+    ICP from each estimate with the scan motion-compensated by the filter's velocity."""
+    T_meas = check_poses(T_world_cam_meas, "predicted poses")
+    stamps = check_stamps(stamps_ns, "stamps_ns")
+    pf = ParticleFilter(config, rng, map_model)
+    n = len(T_meas)
+    out_T, out_icp = np.empty((n, 4, 4)), np.empty((n, 4, 4))
+    out_cov, ess = np.empty((n, 6, 6)), np.empty(n)
+    accepted = np.zeros(n, dtype=bool)
+    events: list[str] = []
+    frames = 0
+    for i, scan in enumerate(scans):
+        if i >= n:
+            raise FilterError(f"scans: more scans than the {n} measured poses")
+        result = pf.step(T_meas[i], int(stamps[i]), scan)
+        out_T[i], out_cov[i], ess[i] = result.T_world_cam, result.covariance, result.ess
+        events.append("+".join(result.events))
+        out_icp[i] = result.T_world_cam
+        if scan is not None and np.all(np.isfinite(result.T_world_cam)) and "offmap" not in result.events:
+            v, w = pf.mean_velocity()
+            points = deskew_camera_points(scan[0], scan[1], v, w, result.T_world_cam[:3, :3])
+            refined = icp.refine(result.T_world_cam, points)
+            out_icp[i], accepted[i] = refined.T_world_cam, refined.accepted
+        frames += 1
+    if frames != n:
+        raise FilterError(f"scans: {frames} scans for {n} measured poses")
+    return MapRun(FilteredSequence(out_T, out_cov, ess, events), out_icp, accepted, map_model.config, icp.config)
+
+
+OFFMAP_WARN_FRACTION = 0.05
+INCONSISTENT_WARN_FRACTION = 0.1
+
+
+def map_warning(run: MapRun) -> str | None:
+    """A warning when frames had no scan point in the map's extent or the filter was lost often."""
+    counts = run.filtered.event_counts()
+    frames = len(run.filtered.events)
+    parts = []
+    if counts.get("offmap", 0) > OFFMAP_WARN_FRACTION * frames:
+        parts.append(f"{counts['offmap']} of {frames} scans had no point inside the map's extent (weighed by "
+                     "the CNN alone): is the map of this place and in this frame?")
+    if counts.get("lost", 0) > INCONSISTENT_WARN_FRACTION * frames:
+        parts.append(f"{counts['lost']} of {frames} scans fitted the map poorly at the estimate "
+                     f"({counts.get('reseed', 0)} re-seeds from the CNN)")
+    return "; ".join(parts) or None
 
 
 MEDIAN_CHI3 = 1.5382  # median of the norm of a 3-D standard normal vector
@@ -107,7 +185,20 @@ def noise_matched_config(base: FilterConfig, T_world_cam_pred: ArrayLike, T_worl
                    init_orientation_rad=2.0 * sigma_q, position_noise_m=sigma_p)
 
 
-INCONSISTENT_WARN_FRACTION = 0.1
+
+
+MEDIAN_ABS_NORMAL = 0.6745  # median of |x| for x ~ N(0, 1)
+
+
+def map_seed_config(base: MapConfig, T_world_cam_pred: ArrayLike, T_world_cam_gt: ArrayLike) -> MapConfig:
+    """``base`` with the spread of the particles drawn around a CNN pose set from the regressor's errors
+    on held-out frames (N,4,4): per world axis sqrt(median(eₐ²)) / 0.6745, the σ of a zero-mean normal
+    with that median |e|; a bias counts in full, since the draws must reach the true pose."""
+    T_pred = check_poses(T_world_cam_pred, "held-out predictions")
+    T_gt = check_poses(T_world_cam_gt, "held-out truth")
+    err = T_pred[:, :3, 3] - T_gt[:, :3, 3]
+    std = np.sqrt(np.median(err**2, axis=0)) / MEDIAN_ABS_NORMAL
+    return replace(base, seed_position_std_m=(float(std[0]), float(std[1]), float(std[2])))
 
 
 def filter_warning(filtered: FilteredSequence, config: FilterConfig) -> str | None:

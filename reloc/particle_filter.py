@@ -16,19 +16,29 @@ outlier and is not applied; so is one whose likelihood underflows for every part
 (``degenerate``). After ``recovery_after`` such measurements in a row a fraction of the particles
 is re-seeded around the latest measurement (``reseed``), which recovers from a kidnapping.
 A missing or NaN measurement predicts only.
+
+With a map (:class:`~fusionloc.reloc.map_likelihood.MapModel`) each step also weighs the particles by
+how the frame's scan fits the map, and the CNN only seeds: the first CNN pose and, after
+``recovery_after`` frames in a row whose scan fits the map poorly at the estimate or whose CNN pose
+lies outside the gate of every particle (``lost``), the latest one draw ``init_candidates`` x N
+candidates that the scan's likelihood resamples to N particles; the CNN's likelihood is still
+applied (with its sigmas) but never rejected. A frame whose scan has no point inside the map's grid
+(``offmap``) is weighed by the CNN alone.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fusionloc.calib.transforms import check_shape
+from fusionloc.config import config_from_dict, config_to_dict
 from fusionloc.errors import FilterError
 from fusionloc.reloc import quaternion as quat
+from fusionloc.reloc.map_likelihood import MapModel, deskew_camera_points, voxel_subsample
 from fusionloc.rng import RngLike, as_generator
 
 Array = NDArray[np.float64]
@@ -39,7 +49,11 @@ STATE_DIM = 13
 
 LOG_UNDERFLOW = math.log(np.finfo(np.float64).tiny)  # below this exp() is 0 in float64
 
-EVENTS = ("init", "update", "predict", "outlier", "degenerate", "reseed", "waiting")
+EVENTS = ("init", "update", "predict", "outlier", "degenerate", "reseed", "waiting", "map", "lost", "offmap")
+
+# a frame's scan for the map model: points (M,3) in the camera frame and each point's time (M,) in s
+# after the frame's stamp, or None when the cloud has no per-point times
+Scan = tuple[Array, Array | None]
 
 
 @dataclass(frozen=True)
@@ -102,15 +116,11 @@ class FilterConfig:
         return self.sigma if self.sigma_orientation is None else self.sigma_orientation
 
     def to_dict(self) -> dict[str, object]:
-        return asdict(self)
+        return config_to_dict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, object]) -> FilterConfig:
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise FilterError(f"filter config: unknown fields {unknown}")
-        return cls(**data)  # type: ignore[arg-type]
+    def from_dict(cls, data: object, source: str = "filter config") -> FilterConfig:
+        return config_from_dict(cls, data, source, FilterError)
 
 
 @dataclass(frozen=True)
@@ -149,8 +159,10 @@ def systematic_resample(weights: Array, rng: np.random.Generator) -> NDArray[np.
 class ParticleFilter:
     """Streaming filter: call :meth:`step` with each regressed pose (or None) and its stamp."""
 
-    def __init__(self, config: FilterConfig | None = None, rng: RngLike = None) -> None:
+    def __init__(self, config: FilterConfig | None = None, rng: RngLike = None,
+                 map_model: MapModel | None = None) -> None:
         self.config = config or FilterConfig()
+        self.map_model = map_model
         self.rng = as_generator(rng)
         c = self.config
         n = c.particles
@@ -160,6 +172,7 @@ class ParticleFilter:
         self.initialised = False
         self.last_stamp_ns: int | None = None
         self.inconsistent_run = 0
+        self.coarse_left = 0  # frames still weighed with the map's coarse field after a draw
         self._process_std = np.repeat([c.velocity_noise_m_s, c.angular_velocity_noise_rad_s], 3)[:, None]
         self._init_std = np.repeat(
             [c.init_position_m, c.init_orientation_rad, c.init_velocity_m_s, c.init_angular_velocity_rad_s], 3
@@ -168,19 +181,47 @@ class ParticleFilter:
         self._inv_2sq2 = 1.0 / (2.0 * c.sigma_q**2)
         self._gate_p2 = c.gate_position_m**2
         self._gate_dot = math.cos(math.radians(min(c.gate_orientation_deg, 180.0)) / 2.0)
+        self._position_noise = c.position_noise_m if map_model is None else map_model.config.position_noise_m
+        seed_std = None if map_model is None else map_model.config.seed_position_std_m
+        if seed_std is not None:
+            self._init_std[0:3, 0] = seed_std
+        if map_model is not None:
+            self._init_std[6:9, 0] = map_model.config.seed_velocity_m_s
 
     # -- particle set ----------------------------------------------------------------------------
-    def _seed(self, rows: NDArray[np.intp] | slice, position: Array, quat_xyzw: Array,
-              velocity: Array, angular: Array) -> None:
-        """Draw particles ``rows`` around a pose with the initial spreads (Algorithm 1, line 4)."""
-        k = self.state[:, rows].shape[1]
+    def _draw(self, k: int, position: Array, quat_xyzw: Array, velocity: Array, angular: Array) -> Array:
+        """``k`` states (13,k) around a pose with the initial spreads (Algorithm 1, line 4)."""
         noise = self.rng.standard_normal((12, k)) * self._init_std
         seeded = np.empty((STATE_DIM, k))
         seeded[POS] = position[:, None] + noise[0:3]
         seeded[QUAT] = quat.multiply(quat.exp_rotvec(noise[3:6].T), quat_xyzw).T
         seeded[VEL] = velocity[:, None] + noise[6:9]
         seeded[ANG] = angular[:, None] + noise[9:12]
-        self.state[:, rows] = seeded
+        return seeded
+
+    def _seed(self, rows: NDArray[np.intp] | slice, position: Array, quat_xyzw: Array,
+              velocity: Array, angular: Array) -> None:
+        """Draw particles ``rows`` around a pose with the initial spreads."""
+        self.state[:, rows] = self._draw(self.state[:, rows].shape[1], position, quat_xyzw, velocity, angular)
+
+    def _map_seed(self, position: Array, quat_xyzw: Array, points_cam: Array | None) -> None:
+        """All particles from ``init_candidates`` x N draws around the CNN pose, resampled by the scan's
+        likelihood with the wider ``init_truncation_m`` (and the CNN's); velocities keep the current mean."""
+        assert self.map_model is not None
+        c, n = self.map_model.config, self.config.particles
+        velocity = self.state[VEL] @ self.weights if self.initialised else np.zeros(3)
+        angular = self.state[ANG] @ self.weights if self.initialised else np.zeros(3)
+        candidates = self._draw(c.init_candidates * n, position, quat_xyzw, velocity, angular)
+        loglik, _ = self._log_likelihood(position, quat_xyzw, candidates)
+        if points_cam is not None and len(points_cam):
+            loglik += self.map_model.log_likelihood(candidates[POS], candidates[QUAT], points_cam, coarse=True)[0]
+        w = np.exp(loglik - loglik.max())
+        edges = np.cumsum(w / w.sum())
+        picks = np.searchsorted(edges, (self.rng.random() + np.arange(n)) / n)  # systematic, N of them
+        self.state = candidates[:, np.minimum(picks, len(w) - 1)]
+        self.coarse_left = c.coarse_frames
+        self.log_weights = np.zeros(n)
+        self.weights = np.full(n, 1.0 / n)
 
     def _predict(self, dt_s: float) -> None:
         """Constant-velocity motion (Algorithm 1, line 6) with velocity random walks (and the position's).
@@ -194,18 +235,18 @@ class ParticleFilter:
         step = velocities + 0.5 * dv
         step *= dt_s
         s[POS] += step[0:3]
-        if self.config.position_noise_m > 0:
+        if self._position_noise > 0:
             s[POS] += self.rng.standard_normal((3, s.shape[1]), dtype=np.float32) * np.float32(
-                self.config.position_noise_m * math.sqrt(dt_s))
+                self._position_noise * math.sqrt(dt_s))
         velocities += dv
         q = quat.multiply(quat.exp_rotvec(step[3:6].T), s[QUAT].T)
         q_rows = q.T
         q_rows /= np.sqrt(np.einsum("ij,ij->j", q_rows, q_rows))
         s[QUAT] = q_rows
 
-    def _log_likelihood(self, position: Array, quat_xyzw: Array) -> tuple[Array, bool]:
+    def _log_likelihood(self, position: Array, quat_xyzw: Array, state: Array | None = None) -> tuple[Array, bool]:
         """Per-particle log-likelihood and whether any particle lies inside the gate."""
-        s = self.state
+        s = self.state if state is None else state
         d = s[POS] - position[:, None]
         dp2 = np.einsum("ij,ij->j", d, d)
         absdot = np.abs(quat_xyzw @ s[QUAT])
@@ -243,27 +284,39 @@ class ParticleFilter:
         self.log_weights = np.zeros(n)
         self.weights = np.full(n, 1.0 / n)
 
+    def mean_velocity(self) -> tuple[Array, Array]:
+        """Weighted mean linear (m/s) and angular (rad/s) velocity (3,) each, world frame."""
+        return self.state[VEL] @ self.weights, self.state[ANG] @ self.weights
+
     def effective_sample_size(self) -> float:
         return float(1.0 / np.dot(self.weights, self.weights))
 
     # -- public ----------------------------------------------------------------------------------
-    def step(self, T_world_cam_meas: ArrayLike | None, stamp_ns: int) -> StepResult:
-        """Advance to ``stamp_ns`` and apply the measured pose (4,4); None or NaN predicts only."""
+    def step(self, T_world_cam_meas: ArrayLike | None, stamp_ns: int, scan: Scan | None = None) -> StepResult:
+        """Advance to ``stamp_ns`` and apply the measured pose (4,4); None or NaN predicts only.
+        With a map, ``scan`` is the frame's scan (points (M,3) in the camera frame, times (M,) s or None)."""
         position, quat_xyzw = self._measurement(T_world_cam_meas)
-        return self.step_tq(position, quat_xyzw, stamp_ns)
+        return self.step_tq(position, quat_xyzw, stamp_ns, scan)
 
-    def step_tq(self, position: Array | None, quat_xyzw: Array | None, stamp_ns: int) -> StepResult:
+    def step_tq(self, position: Array | None, quat_xyzw: Array | None, stamp_ns: int,
+                scan: Scan | None = None) -> StepResult:
         """:meth:`step` with the measurement as position (3,) and unit quaternion (4,) x y z w."""
         stamp_ns = int(stamp_ns)
         measured = None if position is None or quat_xyzw is None else (position, quat_xyzw)
+        if scan is not None and self.map_model is None:
+            raise FilterError("scan: the filter has no map; give the ParticleFilter a map_model to use scans")
         if not self.initialised:
             if measured is None:
                 nan = np.full((4, 4), np.nan)
                 return StepResult(nan, np.full((6, 6), np.nan), 0.0, "waiting", ("waiting",))
+            self.last_stamp_ns = stamp_ns
+            if self.map_model is not None:
+                self._map_seed(*measured, self._scan_points(scan))
+                self.initialised = True
+                return self._finish(("init",))
             zero = np.zeros(3)
             self._seed(slice(None), *measured, zero, zero)
             self.initialised = True
-            self.last_stamp_ns = stamp_ns
             self.log_weights[:] = 0.0
             return self._finish(("init",))
 
@@ -272,6 +325,8 @@ class ParticleFilter:
             raise FilterError(f"stamp_ns: stamps must increase, got {stamp_ns} after {self.last_stamp_ns}")
         self._predict((stamp_ns - self.last_stamp_ns) * 1e-9)
         self.last_stamp_ns = stamp_ns
+        if self.map_model is not None:
+            return self._update_map(measured, self._scan_points(scan))
         if measured is None:
             self._normalise()
             return self._finish(("predict",))
@@ -297,6 +352,60 @@ class ParticleFilter:
         self.inconsistent_run = 0
         self.log_weights += loglik  # Algorithm 1, line 7, in log space
         self._normalise()
+        return self._finish(tuple(events))
+
+    def _scan_points(self, scan: Scan | None) -> Array | None:
+        """The scan voxel-subsampled to at most ``scan_points`` points and motion-compensated to the
+        frame's stamp with the particles' mean velocity (zero before the first step)."""
+        if scan is None:
+            return None
+        assert self.map_model is not None
+        c = self.map_model.config
+        points = check_shape(scan[0], (None, 3), "scan points_cam")
+        if not len(points):
+            return points
+        keep = voxel_subsample(points, c.scan_voxel_m, c.scan_points, self.rng)
+        if scan[1] is None or not self.initialised:
+            return points[keep]
+        R = quat.to_matrix(quat.average(self.state[QUAT].T, self.weights))
+        return deskew_camera_points(points[keep], np.asarray(scan[1])[keep], *self.mean_velocity(), R)
+
+    def _update_map(self, measured: tuple[Array, Array] | None, points_cam: Array | None) -> StepResult:
+        """Weigh by the scan's likelihood field and the CNN's pose; re-seed when lost (module docstring)."""
+        assert self.map_model is not None
+        events: list[str] = []
+        loglik = np.zeros(self.config.particles)
+        on_map = False
+        if points_cam is not None and len(points_cam):
+            coarse = self.coarse_left > 0
+            self.coarse_left -= int(coarse)
+            map_loglik, inside = self.map_model.log_likelihood(self.state[POS], self.state[QUAT], points_cam, coarse)
+            on_map = bool(inside.max() > 0)
+            if on_map:
+                loglik += map_loglik
+        if not on_map and points_cam is not None:
+            events.append("offmap")
+        inside_gate = True
+        if measured is not None:
+            cnn_loglik, inside_gate = self._log_likelihood(*measured)
+            loglik += cnn_loglik
+        self.log_weights += loglik
+        self._normalise()
+        if on_map:
+            assert points_cam is not None
+            T, _ = self._estimate()
+            fit = self.map_model.inlier_fraction(T, points_cam)
+            lost = not inside_gate or fit < self.map_model.config.lost_fraction
+            self.inconsistent_run = self.inconsistent_run + 1 if lost else 0
+            events.append("lost" if lost else "map")
+        if measured is not None and self.inconsistent_run >= self.config.recovery_after:
+            self._map_seed(*measured, points_cam)
+            self.inconsistent_run = 0
+            events.append("reseed")
+        if not events:
+            events.append("predict" if measured is None else "update")
+        elif events == ["offmap"]:
+            events.append("predict" if measured is None else "update")
         return self._finish(tuple(events))
 
     def _reseed(self, position: Array, quat_xyzw: Array) -> None:

@@ -38,8 +38,10 @@ def plane_axes(positions_m: Array) -> tuple[int, int]:
 
 
 def plot_trajectory(path: str | os.PathLike[str], gt_m: Array, posenet_m: Array, filtered_m: Array | None = None,
-                    train_m: Array | None = None, title: str = "", raw_label: str = "PoseNet") -> None:
-    """Top view of positions (N,3): training trajectory, test ground truth, PoseNet, filtered (Fig. 5)."""
+                    train_m: Array | None = None, title: str = "", raw_label: str = "PoseNet",
+                    extra_m: Mapping[str, Array] | None = None) -> None:
+    """Top view of positions (N,3): training trajectory, test ground truth, PoseNet, filtered (Fig. 5),
+    and further labelled estimates (the filter with the map, ICP)."""
     i, j = plane_axes(gt_m if train_m is None or not len(train_m) else np.concatenate([gt_m, train_m]))
     plt, fig, (ax,) = _figure()
     if train_m is not None and len(train_m):
@@ -48,6 +50,9 @@ def plot_trajectory(path: str | os.PathLike[str], gt_m: Array, posenet_m: Array,
     ax.plot(gt_m[:, i], gt_m[:, j], "-", color="black", lw=1.5, label="ground truth")
     if filtered_m is not None:
         ax.plot(filtered_m[:, i], filtered_m[:, j], "-", color="tab:blue", lw=1.2, label="particle filter")
+    for (label, positions), colour in zip((extra_m or {}).items(), ("tab:green", "tab:orange", "tab:purple"),
+                                          strict=False):
+        ax.plot(positions[:, i], positions[:, j], "-", color=colour, lw=1.0, label=label)
     names = "xyz"
     ax.set_xlabel(f"{names[i]} (m)")
     ax.set_ylabel(f"{names[j]} (m)")
@@ -77,4 +82,20 @@ def plot_error_cdf(path: str | os.PathLike[str], translation_m: Mapping[str, Arr
         ax.set_ylim(0, 1)
         ax.grid(True, alpha=0.3)
         ax.legend(loc="lower right", fontsize="small")
+    _save(plt, fig, path)
+
+
+def plot_error_time(path: str | os.PathLike[str], time_s: Array, translation_m: Mapping[str, Array],
+                    rotation_deg: Mapping[str, Array]) -> None:
+    """Translation and rotation errors over time (s from the first frame), one curve per label, log scale."""
+    plt, fig, (ax_t, ax_r) = _figure(ncols=2, size=(10.0, 4.2))
+    for ax, series, unit in ((ax_t, translation_m, "translation error (m)"), (ax_r, rotation_deg,
+                                                                               "rotation error (deg)")):
+        for label, errors in series.items():
+            ax.plot(time_s, np.maximum(np.asarray(errors, dtype=np.float64), 1e-4), lw=1.0, label=label)
+        ax.set_yscale("log")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(unit)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(loc="upper right", fontsize="small")
     _save(plt, fig, path)

@@ -7,6 +7,10 @@ and update the particle filter::
 
     reloc = Relocalizer("runs/rgbd", read_calibration("calib.yaml"), FilterConfig())
     T_world_cam, covariance = reloc.step(rgb_uint8, points_lidar, stamp_ns)
+
+With a map (``map_model`` and ``icp``) the filter also weighs each scan against the map (the CNN
+seeds it) and the output pose is the ICP refinement of its estimate when ICP's gates pass, else the
+estimate; ``point_times_s`` (seconds after ``stamp_ns`` per point) lets the scan be motion-compensated.
 """
 
 from __future__ import annotations
@@ -26,6 +30,8 @@ from fusionloc.calib.transforms import check_shape
 from fusionloc.dataset.images import resize_rgb
 from fusionloc.dataset.rangechannel import range_channel_mm
 from fusionloc.errors import FilterError, InputError
+from fusionloc.reloc.icp import IcpRefiner
+from fusionloc.reloc.map_likelihood import MapModel, deskew_camera_points
 from fusionloc.reloc.particle_filter import FilterConfig, ParticleFilter
 from fusionloc.rng import RngLike
 
@@ -78,6 +84,8 @@ class FrameResult:
     T_world_cam_raw: Array
     events: tuple[str, ...]
     ess: float = float("nan")
+    T_world_cam_filter: Array | None = None  # with a map: the filter's estimate before ICP
+    icp_accepted: bool = False
 
 
 class Relocalizer:
@@ -85,7 +93,8 @@ class Relocalizer:
 
     def __init__(self, run: str | os.PathLike[str] | Any, calib: Calibration, pf_config: FilterConfig | None = None,
                  *, use_pf: bool = True, settings: RenderSettings | None = None, device: str = "cpu",
-                 which: str = "best", rng: RngLike = 0) -> None:
+                 which: str = "best", rng: RngLike = 0, map_model: MapModel | None = None,
+                 icp: IcpRefiner | None = None) -> None:
         if isinstance(run, (str, os.PathLike)):
             from fusionloc.reloc.inference import load_run
 
@@ -96,7 +105,10 @@ class Relocalizer:
             size_wh = (int(run.resize_wh[0]), int(run.resize_wh[1]))
             self.settings = settings or RenderSettings(size_wh, "euclidean", "network input size")
         self.calib = calib
-        self.filter = ParticleFilter(pf_config or FilterConfig(), rng) if use_pf else None
+        if (map_model is None) != (icp is None) or (map_model is not None and not use_pf):
+            raise FilterError("map_model and icp go together, and with the particle filter")
+        self.filter = ParticleFilter(pf_config or FilterConfig(), rng, map_model) if use_pf else None
+        self.icp = icp
         self.last: FrameResult | None = None
 
     @property
@@ -128,14 +140,29 @@ class Relocalizer:
         return rgb_stored, range_mm
 
     def step(self, rgb_image: ArrayLike, scan_points_lidar: ArrayLike | None,
-             stamp_ns: int) -> tuple[Array, Array | None]:
+             stamp_ns: int, point_times_s: ArrayLike | None = None) -> tuple[Array, Array | None]:
         """(T_world_cam (4,4), covariance (6,6) or None without the filter) for one frame."""
         rgb, range_mm = self.network_input(rgb_image, scan_points_lidar)
         T_raw = self.predictor.predict(rgb, range_mm)
         if self.filter is None:
             self.last = FrameResult(int(stamp_ns), T_raw, None, T_raw, ())
             return T_raw, None
-        result = self.filter.step(T_raw, int(stamp_ns))
-        self.last = FrameResult(int(stamp_ns), result.T_world_cam, result.covariance, T_raw, result.events,
-                                result.ess)
-        return result.T_world_cam, result.covariance
+        if self.icp is None:
+            result = self.filter.step(T_raw, int(stamp_ns))
+            self.last = FrameResult(int(stamp_ns), result.T_world_cam, result.covariance, T_raw, result.events,
+                                    result.ess)
+            return result.T_world_cam, result.covariance
+        if scan_points_lidar is None:
+            raise FilterError("scan_points_lidar: with a map, a LiDAR scan is needed for every frame")
+        T = self.calib.T_cam_lidar
+        points = check_shape(scan_points_lidar, (None, 3), "scan_points_lidar") @ T[:3, :3].T + T[:3, 3]
+        times = None if point_times_s is None else np.asarray(point_times_s, dtype=np.float64)
+        result = self.filter.step(T_raw, int(stamp_ns), (points, times))
+        T_out, accepted = result.T_world_cam, False
+        if np.all(np.isfinite(T_out)) and "offmap" not in result.events:
+            v, w = self.filter.mean_velocity()
+            refined = self.icp.refine(T_out, deskew_camera_points(points, times, v, w, T_out[:3, :3]))
+            T_out, accepted = refined.T_world_cam, refined.accepted
+        self.last = FrameResult(int(stamp_ns), T_out, result.covariance, T_raw, result.events, result.ess,
+                                result.T_world_cam, accepted)
+        return T_out, result.covariance

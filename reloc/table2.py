@@ -1,4 +1,5 @@
-"""Table 2 of Jo et al. 2019: median pose errors of the four systems on each test split."""
+"""Table 2 of Jo et al. 2019: median pose errors of the four systems on each test split, and with a
+LiDAR map the rows "Proposed + map" and "+ ICP" beside them."""
 
 from __future__ import annotations
 
@@ -11,11 +12,17 @@ from fusionloc.errors import FilterError
 
 @dataclass(frozen=True)
 class System:
-    """One row of Table 2: the network's input channels and whether the particle filter runs."""
+    """One row of Table 2: the network's input channels, whether the particle filter runs, and the
+    evaluation section its errors come from ('raw', 'pf', or with a map 'map' and 'icp')."""
 
     name: str
     channels: str
     pf: bool
+    section: str = ""
+
+    @property
+    def source(self) -> str:
+        return self.section or ("pf" if self.pf else "raw")
 
 
 SYSTEMS = (
@@ -23,6 +30,11 @@ SYSTEMS = (
     System("PoseNet+Depth", "rgbd", False),
     System("PoseNet+PF", "rgb", True),
     System("Proposed", "rgbd", True),
+)
+# beside the paper's rows, with a LiDAR map of the training split (eval-reloc --table ... --map MAP)
+MAP_SYSTEMS = (
+    System("Proposed + map", "rgbd", True, "map"),
+    System("+ ICP", "rgbd", True, "icp"),
 )
 
 # results[system name][split] = (translation median (m), rotation median (deg))
@@ -37,12 +49,13 @@ def format_table2(results: Results, splits: Sequence[str]) -> str:
     """Markdown table: one row per system, columns Error XYZ (m) and Error Q (deg) per split."""
     if not splits:
         raise FilterError("splits: need at least one split")
-    missing = [(s.name, split) for s in SYSTEMS for split in splits if split not in results.get(s.name, {})]
+    systems = SYSTEMS + tuple(s for s in MAP_SYSTEMS if s.name in results)
+    missing = [(s.name, split) for s in systems for split in splits if split not in results.get(s.name, {})]
     if missing:
         raise FilterError(f"table 2: no result for {missing[0][0]} on split {missing[0][1]!r}")
     head = ["Method"] + [f"{split} Error XYZ (m)" for split in splits] + [f"{split} Error Q (deg)" for split in splits]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] + ["---:"] * (2 * len(splits))) + "|"]
-    for system in SYSTEMS:
+    for system in systems:
         row = results[system.name]
         cells = [_cell(row[s][0], 3) for s in splits] + [_cell(row[s][1], 2) for s in splits]
         lines.append("| " + " | ".join([system.name, *cells]) + " |")

@@ -2,8 +2,9 @@
 
 Runs, as a user would, the console programs of the toolkit: a target sweep → ``calib-lidar-cam``
 (error against the simulator's truth), three drives (train / test1 autumn / test2 winter) →
-``build-dataset`` with the *estimated* calibration (Table 1) → ``train-reloc`` rgb and rgbd →
-``eval-reloc --table`` (Table 2) → ``relocalize`` on the test1 recording, and writes
+``build-dataset`` with the *estimated* calibration (Table 1) → ``build-map`` of the train split →
+``train-reloc`` rgb and rgbd → ``eval-reloc --table --map`` (Table 2 with the map rows) →
+``relocalize`` (with and without ``--map``) on the test1 recording, and writes
 ``OUT/report.md`` with the tables, pictures and the exact commands. Sizes come from a preset
 (``demo`` fits 15 minutes on 2 CPU cores; ``tiny`` is the CI smoke test); they are a demo scale,
 not the paper's setting, and the report says so.
@@ -172,6 +173,9 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
             "--split", split, "--calib", demo.path("calib.yaml"), "--pose-topic", "/odom",
             "--size", c.dataset_size, "--overwrite"])
     table1 = demo.run("Table 1", ["build-dataset", "--summary", demo.path("dataset")], capture=True)
+    demo.run("LiDAR map of the train split", [
+        "build-map", demo.path("dataset"), "--split", "train", "-o", demo.path("map"), "--no-progress",
+        "--overwrite"])
 
     # 3. train rgb and rgbd, Table 2
     resize = c.dataset_size
@@ -187,7 +191,8 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     splits = ["val", *(s for s in c.drive_frames if s.startswith("test"))]
     table2 = demo.run("Table 2", [
         "eval-reloc", "--table", demo.path("run_rgb"), demo.path("run_rgbd"), "--splits", *splits,
-        "--sigma-from", "val", "--particles", str(c.particles), "-o", demo.path("table2"), "--overwrite"],
+        "--sigma-from", "val", "--particles", str(c.particles), "--map", demo.path("map"), "-o", demo.path("table2"),
+        "--overwrite"],
         capture=True)
 
     findings = ordering_findings(out / "table2", splits)
@@ -198,6 +203,10 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
         "relocalize", demo.path("drives", "test1", "recording.bag"), "--run", demo.path("run_rgbd"),
         "--calib", demo.path("calib.yaml"), "-o", demo.path("relocalize", "test1_pf.tum"), "--gt", "/odom",
         "--filter-from", demo.path("table2", "test1_rgbd", "metrics.yaml"), "--overwrite"])
+    demo.run("relocalize the test1 recording with the map", [
+        "relocalize", demo.path("drives", "test1", "recording.bag"), "--run", demo.path("run_rgbd"),
+        "--calib", demo.path("calib.yaml"), "--map", demo.path("map"), "-o", demo.path("relocalize_map", "test1.tum"),
+        "--gt", "/odom", "--filter-from", demo.path("table2", "test1_rgbd", "metrics.yaml"), "--overwrite"])
 
     total = time.perf_counter() - total_start
     write_report(demo, preset, calib_line, table1, table2, findings, total)
@@ -245,7 +254,9 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         "",
         "Median errors. test1 (autumn) and test2 (winter) are the paper's test conditions; val is a second drive "
         "in the training season, which also chose the checkpoints (median translation error) and set the "
-        "filter's sigmas (`--sigma-from val`), so its column is not an independent test.",
+        "filter's sigmas (`--sigma-from val`), so its column is not an independent test. The rows "
+        "\"Proposed + map\" and \"+ ICP\" add the LiDAR map of the train split (`build-map`): the filter "
+        "weighs each scan against it and the rgbd network only seeds the particles (docs/method.md).",
         "",
         "```",
         table2.rstrip(),
@@ -260,6 +271,10 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         "## 4. relocalize on the raw test1 recording",
         "",
         *_images(out / "relocalize", out),
+        "",
+        "With the map (`relocalize --map`):",
+        "",
+        *_images(out / "relocalize_map", out),
         "",
         "## Commands",
         "",

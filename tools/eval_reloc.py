@@ -8,6 +8,10 @@ Three modes::
 
 OUT receives pred.tum, pf.tum (with --pf), gt.tum, errors.csv, metrics.yaml, trajectory.png and
 error_cdf.png; the table mode writes OUT/table2.md and one such folder per run, split and filter.
+With ``--map MAPDIR`` (a map of the training split from ``build-map``; RUN or --table) the rgbd
+network also runs through the filter with the map and ICP: map.tum and icp.tum, and Table 2's rows
+"Proposed + map" and "+ ICP" beside the paper's rows. Each frame's scan is read from the split's
+source bags (dataset.yaml), paired as build-dataset paired it.
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from fusionloc.errors import FilterError
+from fusionloc.errors import FilterError, UsageError
 from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main
 from fusionloc.tools.filter_cli import add_filter_arguments, filter_config
 
@@ -42,6 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_filter_arguments(parser)
     parser.add_argument("--sigma-from", metavar="SPLIT", help="set the filter's sigmas, gates and position random "
                         "walk from the run's errors on this held-out split (e.g. val) instead of --sigma")
+    parser.add_argument("--map", type=Path, metavar="MAPDIR", help="LiDAR map of the training split (build-map): "
+                        "also run the filter with the map and ICP (with RUN or --table)")
     parser.add_argument("--device", default="cpu", help="torch device for the network (default cpu)")
     parser.add_argument("--batch-size", type=positive_int, default=32, help="inference batch size")
     parser.add_argument("--which", choices=("best", "last", "swa"), default="best",
@@ -56,18 +62,20 @@ def _mode(args: argparse.Namespace) -> str:
     modes = [name for name, given in (("run", args.run is not None), ("pred", args.pred or args.gt),
                                       ("table", args.table)) if given]
     if len(modes) != 1:
-        raise FilterError("give exactly one of RUN --split NAME, --pred PRED.tum --gt GT.tum, "
-                          f"or --table RUN_RGB RUN_RGBD (got {modes or 'none'})")
+        raise UsageError("give exactly one of RUN --split NAME, --pred PRED.tum --gt GT.tum, "
+                         f"or --table RUN_RGB RUN_RGBD (got {modes or 'none'})")
     mode = modes[0]
     if mode == "run" and not args.split:
-        raise FilterError("RUN needs --split NAME")
+        raise UsageError("RUN needs --split NAME")
     if mode == "pred" and (args.pred is None or args.gt is None):
-        raise FilterError("--pred and --gt go together")
+        raise UsageError("--pred and --gt go together")
     if mode == "table" and not args.splits:
-        raise FilterError("--table needs --splits S1 [S2 ...]")
+        raise UsageError("--table needs --splits S1 [S2 ...]")
+    if args.map is not None and mode == "pred":
+        raise UsageError("--map needs the scans of a dataset split: use it with RUN --split NAME or --table")
     if args.sigma_from and mode == "pred":
-        raise FilterError("--sigma-from needs a run (RUN or --table); with --pred give --sigma-position and "
-                          "--sigma-orientation")
+        raise UsageError("--sigma-from needs a run (RUN or --table); with --pred give --sigma-position and "
+                         "--sigma-orientation")
     return mode
 
 
@@ -99,20 +107,74 @@ def split_truth(dataset: Path, split: str) -> tuple[Any, Any]:
     return check_stamps(stamps_ns, str(path)), manifest.T_world_cam
 
 
-def run_filter_config(predictor: Any, dataset: Path, args: argparse.Namespace) -> Any:
-    """The filter settings: from the flags, or matched to the run's errors on ``--sigma-from``."""
-    config = filter_config(args)
+def run_filter_config(predictor: Any, dataset: Path, args: argparse.Namespace) -> tuple[Any, Any]:
+    """The filter settings and, with ``--map``, the map model's: from the flags, or matched to the
+    run's errors on ``--sigma-from`` (the spread of the particles drawn around a CNN pose too)."""
+    from fusionloc.reloc.map_likelihood import MapConfig
+
+    config, map_config = filter_config(args), MapConfig()
     if not args.sigma_from:
-        return config
+        return config, map_config
     from fusionloc.dataset.layout import read_manifest
-    from fusionloc.reloc.evaluate import noise_matched_config
+    from fusionloc.reloc.evaluate import map_seed_config, noise_matched_config
 
     truth = read_manifest(dataset, args.sigma_from).T_world_cam
     T_pred = predictor.predict_split(dataset, args.sigma_from, batch_size=args.batch_size)
     config = noise_matched_config(config, T_pred, truth)
     log.info("filter sigmas from split %r: position %.3f m, quaternion %.4f", args.sigma_from,
              config.sigma_position_m, config.sigma_orientation)
-    return config
+    map_config = map_seed_config(map_config, T_pred, truth)
+    if args.map is not None:
+        log.info("map seeds from split %r: %s m per world axis", args.sigma_from,
+                 ", ".join(f"{v:.2f}" for v in map_config.seed_position_std_m))
+    return config, map_config
+
+
+def load_map(args: argparse.Namespace, map_config: Any) -> tuple[Any, Any, Any]:
+    """(the map, its likelihood model, the ICP refiner) of ``--map``."""
+    from fusionloc.reloc.icp import IcpRefiner
+    from fusionloc.reloc.lidar_map import read_map
+    from fusionloc.reloc.map_likelihood import MapModel
+
+    lidar_map = read_map(args.map)
+    log.info("map %s: %d points of split %r in frame %r", args.map, len(lidar_map), lidar_map.info.get("split"),
+             lidar_map.frame)
+    return lidar_map, MapModel(lidar_map.points_world, map_config, lidar_map.source), \
+        IcpRefiner(lidar_map.points_world, lidar_map.normals_world)
+
+
+def split_camera_scans(dataset: Path, split: str) -> Any:
+    """Each frame's scan of ``split`` in the camera frame with point times (s after the frame's stamp)."""
+    from fusionloc.reloc.lidar_map import split_scans, split_sources
+
+    _, _, T_cam_lidar = split_sources(dataset, split)
+    for i, scan in enumerate(split_scans(dataset, split)):
+        if scan.frame != i:
+            raise FilterError(f"{dataset / split}: scans of the source bags are not in manifest order "
+                              f"(frame {scan.frame} at position {i})")
+        points = scan.points_lidar @ T_cam_lidar[:3, :3].T + T_cam_lidar[:3, 3]  # p_cam = T_cam_lidar @ p_lidar
+        yield points, None if scan.times_ns is None else (scan.times_ns - scan.stamp_ns) * 1e-9
+
+
+def evaluate_map(ev: Any, dataset: Path, split: str, config: Any, mapping: tuple[Any, Any, Any],
+                 seed: int) -> Any:
+    """``ev`` with the filter-with-map and ICP run over the split's scans."""
+    import dataclasses
+
+    from fusionloc.reloc.evaluate import map_filter_sequence, map_warning
+    from fusionloc.reloc.lidar_map import check_map_frame, split_sources
+
+    lidar_map, model, icp = mapping
+    check_map_frame(lidar_map, split_sources(dataset, split)[1], f"split {split!r} of {dataset}")
+    if lidar_map.info.get("split") == split and Path(str(lidar_map.info.get("dataset", ""))) == dataset.resolve():
+        log.warning("the map was built from split %r itself: its errors are not a test", split)
+    log.info("filtering %d frames of split %r with the map", len(ev.stamps_ns), split)
+    run = map_filter_sequence(ev.stamps_ns, ev.T_world_cam_raw, split_camera_scans(dataset, split), config, model,
+                              icp, seed)
+    warning = map_warning(run)
+    if warning:
+        log.warning("split %r: %s", split, warning)
+    return dataclasses.replace(ev, mapped=dataclasses.replace(run, map_source=str(lidar_map.source)))
 
 
 def evaluate_run(predictor: Any, run_dir: str | Path, dataset: Path, split: str, args: argparse.Namespace,
@@ -145,10 +207,13 @@ def _run_mode(args: argparse.Namespace) -> int:
 
     dataset = run_dataset(args.run, args.dataset)
     predictor = load_run(args.run, device=args.device, which=args.which)
-    ev = evaluate_run(predictor, args.run, dataset, args.split, args,
-                      run_filter_config(predictor, dataset, args) if args.pf else None)
+    config, map_config = run_filter_config(predictor, dataset, args) if args.pf or args.map else (None, None)
+    ev = evaluate_run(predictor, args.run, dataset, args.split, args, config if args.pf else None)
+    if args.map is not None:
+        ev = evaluate_map(ev, dataset, args.split, config, load_map(args, map_config), args.seed)
     info = {"source": {"run": str(args.run), "dataset": str(dataset), "split": args.split,
-                       "channels": predictor.channels, "checkpoint": args.which, "sigma_from": args.sigma_from}}
+                       "channels": predictor.channels, "checkpoint": args.which, "sigma_from": args.sigma_from,
+                       "map": None if args.map is None else str(args.map)}}
     write_evaluation(args.output, ev, train_positions_m=predictor.train_positions_m, info=info,
                      title=f"{args.split} ({predictor.channels})", overwrite=args.overwrite)
     _report(ev, args.output)
@@ -191,23 +256,28 @@ def _table_mode(args: argparse.Namespace) -> int:
     from fusionloc.atomic import atomic_dir
     from fusionloc.reloc.eval_io import write_evaluation
     from fusionloc.reloc.inference import load_run
-    from fusionloc.reloc.table2 import SYSTEMS, format_table2
+    from fusionloc.reloc.table2 import MAP_SYSTEMS, SYSTEMS, format_table2
 
-    results: dict[str, dict[str, tuple[float, float]]] = {s.name: {} for s in SYSTEMS}
+    systems = SYSTEMS + (MAP_SYSTEMS if args.map is not None else ())
+    results: dict[str, dict[str, tuple[float, float]]] = {s.name: {} for s in systems}
     with atomic_dir(args.output, overwrite=args.overwrite) as tmp:
         for run_dir, channels in zip(args.table, ("rgb", "rgbd"), strict=True):
             predictor = load_run(run_dir, device=args.device, which=args.which)
             if predictor.channels != channels:
                 raise FilterError(f"{run_dir}: Table 2 needs a {channels} run here, this run is {predictor.channels}")
             dataset = run_dataset(run_dir, args.dataset)
-            config = run_filter_config(predictor, dataset, args)
+            config, map_config = run_filter_config(predictor, dataset, args)
+            mapping = load_map(args, map_config) if args.map is not None and channels == "rgbd" else None
             for split in args.splits:
                 ev = evaluate_run(predictor, run_dir, dataset, split, args, config)
-                for system in SYSTEMS:
+                if mapping is not None:
+                    ev = evaluate_map(ev, dataset, split, config, mapping, args.seed)
+                for system in systems:
                     if system.channels == channels:
-                        results[system.name][split] = ev.medians(system.pf)
+                        results[system.name][split] = ev.medians(system.source)
                 info = {"source": {"run": str(run_dir), "dataset": str(dataset), "split": split,
-                                   "channels": channels, "checkpoint": args.which, "sigma_from": args.sigma_from}}
+                                   "channels": channels, "checkpoint": args.which, "sigma_from": args.sigma_from,
+                                   "map": None if mapping is None else str(args.map)}}
                 write_evaluation(tmp / f"{split}_{channels}", ev, train_positions_m=predictor.train_positions_m,
                                  info=info, title=f"{split} ({channels})", overwrite=True)
         table = format_table2(results, args.splits)

@@ -4,6 +4,10 @@ For each scan/image pair of the bag (paired as ``build-dataset`` pairs them: one
 the nearest image within half the scan period): render the range channel, regress the camera pose
 and update the filter (Jo et al. 2019, Algorithm 1). Writes the trajectory as TUM; with ``--gt`` (a
 pose topic of the bag, or a TUM file of camera poses) also the evaluation folder of ``eval-reloc``.
+With ``--map MAPDIR`` (``build-map`` of the training split) the filter also weighs each scan against
+the map, the CNN seeds it, and the trajectory is the ICP refinement of its estimate (the estimate
+where ICP's gates fail); ``--filter-from`` then also takes the map settings of that evaluation (the
+spread of the particles drawn around a CNN pose, matched on a held-out split).
 """
 
 from __future__ import annotations
@@ -15,7 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from fusionloc.errors import FilterError
+from fusionloc.errors import FilterError, UsageError
 from fusionloc.tools.cli import add_verbose, positive_float, run_main
 from fusionloc.tools.filter_cli import add_filter_arguments, filter_config
 
@@ -43,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--image-topic", help="Image or CompressedImage topic (auto-detected when unambiguous)")
     parser.add_argument("--sync-tolerance", type=positive_float, metavar="S",
                         help="scan/image pairing tolerance in s (default half the scan period)")
+    parser.add_argument("--map", type=Path, metavar="MAPDIR", help="LiDAR map of the training split (build-map): "
+                        "weigh each scan against it and refine with ICP")
     add_filter_arguments(parser, from_file=True)
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--which", choices=("best", "last", "swa"), default="best",
@@ -91,6 +97,8 @@ def run(args: argparse.Namespace) -> int:
     from fusionloc.reloc.particle_filter import FilteredSequence
     from fusionloc.reloc.relocalizer import Relocalizer
 
+    if args.map is not None and args.no_pf:
+        raise UsageError("--map needs the particle filter (leave out --no-pf)")
     eval_dir = args.eval_dir or args.output.with_name(args.output.stem + "_eval")
     for path in (args.output, *((eval_dir,) if args.gt else ())):
         if path.exists() and not args.overwrite:
@@ -102,11 +110,12 @@ def run(args: argparse.Namespace) -> int:
     with Bag(args.bag) as bag:
         camera, camera_source, _ = recording_camera(bag, args.camera_info_topic, calib, camera_file)
         log.info("intrinsics from the %s", camera_source)
+        map_model, icp = _load_map(args, calib)
         reloc = Relocalizer(args.run, dataclasses.replace(calib, camera=camera), config, use_pf=not args.no_pf,
-                            device=args.device, which=args.which, rng=args.seed)
+                            device=args.device, which=args.which, rng=args.seed, map_model=map_model, icp=icp)
         image = bag.resolve_topic(args.image_topic, IMAGE_TYPES, "image")
         lidar = None
-        if reloc.needs_scan or args.lidar_topic:
+        if reloc.needs_scan or args.lidar_topic or args.map is not None:
             if POINTCLOUD2 not in bag.topics.values():
                 raise FilterError(f"{args.bag}: the run {args.run} uses {reloc.channels} input but the bag has no "
                                   "PointCloud2 topic (use an rgb run)")
@@ -120,30 +129,100 @@ def run(args: argparse.Namespace) -> int:
         cov, ess = np.full((n, 6, 6), np.nan), np.full(n, np.nan)
         events: list[str] = []
         frames = stream_frames(bag, lidar, image, scan_index, image_index)
+        times = _point_times(args.bag, lidar, scan_index) if args.map is not None and lidar is not None else None
+        T_filter, accepted = np.empty((n, 4, 4)), np.zeros(n, dtype=bool)
         for frame, rgb, points in tqdm(frames, total=n, unit="frame", disable=args.no_progress, desc="relocalize"):
-            T, c = reloc.step(rgb, points, int(stamps_ns[frame]))
+            stamp = int(stamps_ns[frame])
+            T, c = reloc.step(rgb, points, stamp, None if times is None else _times_s(next(times), stamp))
             assert reloc.last is not None
             T_out[frame], T_raw[frame] = T, reloc.last.T_world_cam_raw
+            T_filter[frame] = T if reloc.last.T_world_cam_filter is None else reloc.last.T_world_cam_filter
+            accepted[frame] = reloc.last.icp_accepted
             if c is not None:
                 cov[frame], ess[frame] = c, reloc.last.ess
             events.append("+".join(reloc.last.events) or "raw")
-    if not args.no_pf:
+    mapped = None
+    if map_model is not None and icp is not None:
+        from fusionloc.reloc.evaluate import MapRun, map_warning
+
+        mapped = MapRun(FilteredSequence(T_filter, cov, ess, events), T_out, accepted, map_model.config, icp.config,
+                        str(args.map))
+        warning = map_warning(mapped)
+        print(f"ICP accepted on {int(accepted.sum())} of {n} frames (the filter's estimate elsewhere)")
+    elif not args.no_pf:
         from fusionloc.reloc.evaluate import filter_warning
 
         warning = filter_warning(FilteredSequence(T_out, cov, ess, events), config)
-        if warning:
-            log.warning("%s", warning)
-    source = "network poses" if args.no_pf else "particle filter"
+    if not args.no_pf and warning:
+        log.warning("%s", warning)
+    source = "network poses" if args.no_pf else "particle filter" if mapped is None else "particle filter + map + ICP"
     write_tum(args.output, stamps_ns, T_out, f"relocalize {args.bag} with {args.run} ({source}), T_world_cam")
     print(f"wrote {args.output}: {n} frames ({reloc.channels}, {source})")
     if args.gt:
-        _evaluate(args, eval_dir, stamps_ns, T_raw, None if args.no_pf else
-                  FilteredSequence(T_out, cov, ess, events), config, reloc)
+        _evaluate(args, eval_dir, stamps_ns, T_raw, None if args.no_pf or mapped is not None else
+                  FilteredSequence(T_out, cov, ess, events), config, reloc, mapped)
     return 0
 
 
+def _load_map(args: argparse.Namespace, calib: Any) -> tuple[Any, Any]:
+    """(MapModel, IcpRefiner) of ``--map``, or (None, None); the map must be in the run's world frame."""
+    if args.map is None:
+        return None, None
+    from fusionloc.reloc.icp import IcpRefiner
+    from fusionloc.reloc.lidar_map import check_map_frame, read_map, split_sources
+    from fusionloc.reloc.map_likelihood import MapConfig, MapModel
+    from fusionloc.reloc.particle_filter import FilterConfig
+    from fusionloc.reloc.train import CONFIG_FILE, read_config
+
+    lidar_map = read_map(args.map)
+    dataset = read_config(Path(args.run) / CONFIG_FILE).get("dataset")
+    if dataset and (Path(str(dataset)) / "dataset.yaml").is_file() and lidar_map.info.get("split"):
+        frame = split_sources(str(dataset), str(lidar_map.info["split"]))[1]
+        check_map_frame(lidar_map, frame, f"the run's training dataset {dataset}")
+    map_config = None
+    if args.filter_from is not None:
+        from fusionloc.reloc.eval_io import read_map_config
+
+        map_config = read_map_config(args.filter_from)
+    if map_config is None:
+        log.warning("--map without --filter-from METRICS.yaml of an evaluation with --map --sigma-from: the particles "
+                    "are drawn around the CNN pose with the default spread (%g m), too narrow for a CNN with errors "
+                    "of metres", FilterConfig().init_position_m)
+        map_config = MapConfig()
+    return MapModel(lidar_map.points_world, map_config, lidar_map.source), \
+        IcpRefiner(lidar_map.points_world, lidar_map.normals_world)
+
+
+def _point_times(bag_path: Path, lidar: str, scan_index: Any) -> Any:
+    """Per-point stamps (ns) of each frame's scan in frame order, or None where the cloud has no time
+    field; a second reader of the bag beside the frame stream."""
+    import numpy as np
+
+    from fusionloc.dataset.bagread import Bag
+    from fusionloc.dataset.deskew import TIME_FIELDS, point_times_ns
+    from fusionloc.dataset.pointcloud import decode_pointcloud2
+
+    if np.any(np.diff(scan_index) <= 0):
+        raise FilterError(f"{bag_path}: {lidar}: the frames' scans are not in scan order; --map needs one frame "
+                          "per scan")
+    wanted = {int(s) for s in scan_index}
+    with Bag(bag_path) as bag:
+        field: str | None = None
+        for k, (conn, _, raw) in enumerate(bag.messages([lidar])):
+            if k not in wanted:
+                continue
+            msg = bag.deserialize(raw, conn.msgtype, conn.topic)
+            if field is None:
+                field = next((n for n in TIME_FIELDS if n in [f.name for f in msg.fields]), "")
+            yield point_times_ns(decode_pointcloud2(msg, (field,))[field], bag.stamp_ns(raw, lidar)) if field else None
+
+
+def _times_s(times_ns: Any, stamp_ns: int) -> Any:
+    return None if times_ns is None else (times_ns - stamp_ns) * 1e-9
+
+
 def _evaluate(args: argparse.Namespace, eval_dir: Path, stamps_ns: Any, T_raw: Any, filtered: Any, config: Any,
-              reloc: Any) -> None:
+              reloc: Any, mapped: Any = None) -> None:
     from fusionloc.reloc.eval_io import write_evaluation
     from fusionloc.reloc.evaluate import evaluation_of
     from fusionloc.reloc.particle_filter import FilteredSequence
@@ -153,6 +232,16 @@ def _evaluate(args: argparse.Namespace, eval_dir: Path, stamps_ns: Any, T_raw: A
         filtered = FilteredSequence(filtered.T_world_cam[index], filtered.covariance[index], filtered.ess[index],
                                     [filtered.events[i] for i in index])
     ev = evaluation_of(stamps_ns[index], T_raw[index], T_gt, filtered, None if filtered is None else config)
+    if mapped is not None:
+        import dataclasses
+
+        from fusionloc.reloc.evaluate import MapRun
+
+        f = mapped.filtered
+        ev = dataclasses.replace(ev, mapped=MapRun(
+            FilteredSequence(f.T_world_cam[index], f.covariance[index], f.ess[index], [f.events[i] for i in index]),
+            mapped.T_world_cam_icp[index], mapped.icp_accepted[index], mapped.map_config, mapped.icp_config,
+            mapped.map_source))
     info = {"source": {"bag": str(args.bag), "run": str(args.run), "gt": str(args.gt), "channels": reloc.channels,
                        "frames_relocalized": int(len(stamps_ns)), "frames_with_ground_truth": int(len(index))}}
     write_evaluation(eval_dir, ev, train_positions_m=reloc.predictor.train_positions_m, info=info,

@@ -39,7 +39,7 @@ def decode_raw_image(msg: Any, source: str = "") -> NDArray[np.uint8]:
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     row_bytes = w * channels * dtype.itemsize
     data = np.asarray(msg.data, dtype=np.uint8)
-    if step < row_bytes or len(data) < step * h or h == 0 or w == 0:
+    if step < row_bytes or len(data) < step * h or h <= 0 or w <= 0:
         raise BagError(f"{_where(source)}image data holds {len(data)} bytes, expected {h} rows of "
                        f"step {step} >= {row_bytes} ({w} px x {channels} x {dtype.itemsize} B)")
     pixels = np.ndarray((h, w, channels), dtype=dtype, buffer=data, strides=(step, channels * dtype.itemsize,

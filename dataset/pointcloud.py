@@ -45,6 +45,9 @@ def pointcloud2_dtype(msg: Any, source: str = "") -> np.dtype[Any]:
 
 def _check_size(msg: Any, source: str) -> None:
     h, w = int(msg.height), int(msg.width)
+    if min(h, w, int(msg.point_step), int(msg.row_step)) < 0:
+        raise BagError(f"{_where(source)}PointCloud2 height {h}, width {w}, point_step {msg.point_step} and "
+                       f"row_step {msg.row_step}: expected values >= 0")
     need = int(msg.row_step) * (h - 1) + int(msg.point_step) * w if h else 0
     if int(msg.row_step) < int(msg.point_step) * int(msg.width) or len(msg.data) < need:
         raise BagError(f"{_where(source)}PointCloud2 data holds {len(msg.data)} bytes, expected "

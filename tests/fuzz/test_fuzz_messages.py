@@ -88,7 +88,7 @@ def test_pointcloud2(case):
 def raw_images(draw):
     encoding = draw(st.sampled_from([*RAW_ENCODINGS, "RGB8", "bayer_rggb8", "16UC1", ""]))
     code, channels = RAW_ENCODINGS.get(encoding.lower(), ("u1", 3))
-    h, w = draw(st.integers(0, 5)), draw(st.integers(0, 5))
+    h, w = draw(st.integers(-1, 5)), draw(st.integers(-1, 5))
     step = w * channels * np.dtype(code).itemsize + draw(st.integers(-3, 4))
     size = max(step, 0) * h + draw(st.integers(-4, 4))
     data = np.frombuffer(draw(st.binary(min_size=max(size, 0), max_size=max(size, 0))), np.uint8)
@@ -101,7 +101,7 @@ def raw_images(draw):
 def test_image(msg):
     result = outcome("Image", decode_raw_image, msg, "/img")
     if not isinstance(result, Exception):
-        assert result.dtype == np.uint8 and result.shape == (msg.height, msg.width, 3)
+        assert result.dtype == np.uint8 and result.shape == (msg.height, msg.width, 3) and result.size
 
 
 def _encoded(image_fmt):
@@ -163,3 +163,12 @@ def test_pose_message(raw, msgtype, is_ros2):
     if not isinstance(result, Exception):
         _, _, _, tq = result
         assert np.isfinite(tq).all() and abs(np.linalg.norm(tq[3:]) - 1) < 1e-9
+
+
+def test_negative_sizes_found_by_the_long_run_are_errors():
+    fields = [SimpleNamespace(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate("xyz")]
+    cloud = SimpleNamespace(height=3, width=-1, fields=fields, is_bigendian=False, point_step=12, row_step=60,
+                            data=np.zeros(200, np.uint8))
+    assert "expected values >= 0" in str(outcome("PointCloud2", decode_pointcloud2, cloud, source="/points"))
+    image = SimpleNamespace(encoding="rgb8", height=-2, width=2, step=6, is_bigendian=0, data=np.zeros(12, np.uint8))
+    assert "image data holds 12 bytes" in str(outcome("Image", decode_raw_image, image, "/img"))

@@ -4,6 +4,7 @@ relocalized frame (range channel + PoseNet + filter) at the paper's input size."
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
@@ -29,7 +30,7 @@ def step_ms(particles: int, steps: int) -> float:
     """Median time (ms) of one full step (predict, weight, estimate, resample) along a noisy drive."""
     stamps, T_true = vehicle_trajectory(steps + 1, rng=0)
     T_meas, _ = noisy_measurements(T_true, POS_STD_M, ROT_STD_RAD, rng=1)
-    pf = ParticleFilter(FilterConfig(**{**MATCHED.to_dict(), "particles": particles}), rng=2)
+    pf = ParticleFilter(dataclasses.replace(MATCHED, particles=particles), rng=2)
     pf.step(T_meas[0], int(stamps[0]))
     times = np.empty(steps)
     for k in range(1, steps + 1):

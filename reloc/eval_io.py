@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import os
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -50,7 +51,7 @@ def format_errors_csv(ev: Evaluation) -> str:
     return out.getvalue()
 
 
-def metrics_document(ev: Evaluation, info: dict[str, object] | None = None) -> dict[str, object]:
+def metrics_document(ev: Evaluation, info: Mapping[str, object] | None = None) -> dict[str, object]:
     """The content of ``metrics.yaml``: metric sections, filter settings and events, and ``info``."""
     doc: dict[str, object] = dict(ev.metrics())
     if ev.filtered is not None and ev.pf_config is not None:
@@ -82,7 +83,7 @@ def read_filter_config(path: str | os.PathLike[str]) -> FilterConfig:
 def read_map_config(path: str | os.PathLike[str]) -> MapConfig | None:
     """The map model's settings (``map_filter: config:``) of an evaluation's ``metrics.yaml``, or None
     when it ran without a map."""
-    from fusionloc.reloc.train import read_config
+    from fusionloc.reloc.run_config import read_config
 
     section = read_config(path).get("map_filter")
     config = section.get("config") if isinstance(section, dict) else None
@@ -97,7 +98,7 @@ def read_map_config(path: str | os.PathLike[str]) -> MapConfig | None:
 
 
 def write_evaluation(out_dir: str | os.PathLike[str], ev: Evaluation, *, train_positions_m: NDArray[np.float64]
-                     | None = None, info: dict[str, object] | None = None, title: str = "",
+                     | None = None, info: Mapping[str, object] | None = None, title: str = "",
                      raw_label: str = "PoseNet", overwrite: bool = False) -> Path:
     """Write every output of one evaluation into ``out_dir`` (replaced as a whole with ``overwrite``)."""
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:

@@ -1,6 +1,6 @@
 """ICP refinement of the filter's estimate against the map (point-to-plane), with gates.
 
-The scan (camera frame, motion-compensated) is voxel-downsampled and registered to the map (one
+The scan (camera frame, motion-compensated) is voxel-downsampled (at most ``max_points``) and registered to the map (one
 point per ``map_voxel_m`` voxel, with its normal) by Gauss-Newton on the point-to-plane error
 Σ ((T pᵢ - qᵢ) · nᵢ)² over the correspondences (nearest map point) closer than
 ``max_correspondence_m`` (Chen & Medioni 1992; the linearisation of Low 2004: δ = [ω, v],
@@ -34,9 +34,10 @@ class IcpConfig:
     """ICP settings and gates."""
 
     voxel_m: float = 0.5
+    max_points: int = 1500
     map_voxel_m: float = 0.2
     max_correspondence_m: float = 0.5
-    iterations: int = 15
+    iterations: int = 10
     min_fitness: float = 0.6
     max_rmse_m: float = 0.12
     max_correction_m: float = 0.5
@@ -48,6 +49,8 @@ class IcpConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise FilterError(f"icp {name}: expected a finite value > 0, got {value}")
+        if self.max_points < 10:
+            raise FilterError(f"icp max_points: expected >= 10, got {self.max_points}")
         if self.iterations < 1:
             raise FilterError(f"icp iterations: expected >= 1, got {self.iterations}")
         if not 0 < self.min_fitness <= 1:
@@ -87,7 +90,7 @@ class IcpRefiner:
         c = self.config
         T0 = np.asarray(T_world_cam, dtype=np.float64)
         pts = np.asarray(points_cam, dtype=np.float64)
-        src = pts[voxel_subsample(pts, c.voxel_m, len(pts), np.random.default_rng(0))] if len(pts) else pts
+        src = pts[voxel_subsample(pts, c.voxel_m, c.max_points, np.random.default_rng(0))] if len(pts) else pts
         if len(src) < 10:
             return IcpResult(T0, False, 0.0, float("nan"), "too few scan points")
         T = T0.copy()
@@ -105,7 +108,7 @@ class IcpRefiner:
             J = np.hstack([np.cross(p, n), n])  # d r / d [ω, v] of the left perturbation
             delta = np.linalg.lstsq(J, -r, rcond=None)[0]
             T = from_rotvec(delta[:3], delta[3:]) @ T
-            if np.linalg.norm(delta[:3]) < 1e-5 and np.linalg.norm(delta[3:]) < 1e-4:
+            if np.linalg.norm(delta[:3]) < 1e-4 and np.linalg.norm(delta[3:]) < 1e-3:  # 0.006 deg, 1 mm
                 break
         rot_deg, trans_m = transform_error(T, T0)
         if fitness < c.min_fitness:
@@ -124,7 +127,9 @@ def open3d_refine(points_world: Array, normals_world: Array, T_world_cam: Array,
 
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_world))
     target.normals = o3d.utility.Vector3dVector(normals_world)
-    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_cam)).voxel_down_sample(config.voxel_m)
+    pts = np.asarray(points_cam, dtype=np.float64)
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+        pts[voxel_subsample(pts, config.voxel_m, config.max_points, np.random.default_rng(0))]))  # as refine()
     result = o3d.pipelines.registration.registration_icp(
         source, target, config.max_correspondence_m, np.asarray(T_world_cam, dtype=np.float64),
         o3d.pipelines.registration.TransformationEstimationPointToPlane(),

@@ -282,7 +282,7 @@ def write_map(out_dir: str | os.PathLike[str], lidar_map: LidarMap, *, overwrite
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(lidar_map.points_world))
         cloud.normals = o3d.utility.Vector3dVector(lidar_map.normals_world)
-        if not o3d.io.write_point_cloud(str(tmp / MAP_PLY), cloud, write_ascii=False):
+        if not o3d.io.write_point_cloud(tmp / MAP_PLY, cloud, write_ascii=False):
             raise FormatError(f"{Path(out_dir) / MAP_PLY}: Open3D could not write the map")
         (tmp / MAP_YAML).write_text(yaml.safe_dump(lidar_map.info, sort_keys=False), encoding="utf-8")
         if fields is not None:
@@ -307,7 +307,7 @@ def read_map(path: str | os.PathLike[str]) -> LidarMap:
         raise FormatError(f"{meta}: frame: missing; expected the world frame the map points are in")
     if not ply.is_file():
         raise FormatError(f"{ply}: map points not found")
-    cloud = o3d.io.read_point_cloud(str(ply))
+    cloud = o3d.io.read_point_cloud(ply)
     points = np.asarray(cloud.points, dtype=np.float64)
     if len(points) == 0:
         raise FormatError(f"{ply}: the map is empty (no points)")

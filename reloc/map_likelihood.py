@@ -64,7 +64,7 @@ class MapConfig:
     seed_velocity_m_s: float = 2.0
     inlier_m: float = 0.3
     coarse_frames: int = 3
-    lost_fraction: float = 0.5
+    lost_fraction: float = 0.7
 
     def __post_init__(self) -> None:
         for name in ("cell_m", "init_cell_m", "scan_voxel_m", "sigma_m", "truncation_m", "effective_points",

@@ -87,17 +87,20 @@ class Demo:
         shown = shlex.join(argv)
         print(f"\n== {title}\n$ {shown}", flush=True)
         start = time.perf_counter()
+        stdout = ""
         if capture:
             proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=False)
-            sys.stdout.write(proc.stdout)
+            stdout = proc.stdout
+            sys.stdout.write(stdout)
+            returncode = proc.returncode
         else:
-            proc = subprocess.run(cmd, check=False)
+            returncode = subprocess.run(cmd, check=False).returncode
         seconds = time.perf_counter() - start
-        if proc.returncode != 0:
-            raise FusionlocError(f"demo step '{title}' failed (exit {proc.returncode}): {shown}")
+        if returncode != 0:
+            raise FusionlocError(f"demo step '{title}' failed (exit {returncode}): {shown}")
         self.steps.append(StepLog(title, shown, seconds))
         print(f"   ({seconds:.1f} s)", flush=True)
-        return proc.stdout if capture else ""
+        return stdout
 
     def path(self, *parts: str) -> str:
         return str(self.out.joinpath(*parts))

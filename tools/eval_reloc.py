@@ -126,7 +126,7 @@ def run_filter_config(predictor: Any, dataset: Path, args: argparse.Namespace) -
     map_config = map_seed_config(map_config, T_pred, truth)
     if args.map is not None:
         log.info("map seeds from split %r: %s m per world axis", args.sigma_from,
-                 ", ".join(f"{v:.2f}" for v in map_config.seed_position_std_m))
+                 ", ".join(f"{v:.2f}" for v in map_config.seed_position_std_m or ()))
     return config, map_config
 
 

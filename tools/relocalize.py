@@ -172,7 +172,7 @@ def _load_map(args: argparse.Namespace, calib: Any) -> tuple[Any, Any]:
     from fusionloc.reloc.lidar_map import check_map_frame, read_map, split_sources
     from fusionloc.reloc.map_likelihood import MapConfig, MapModel
     from fusionloc.reloc.particle_filter import FilterConfig
-    from fusionloc.reloc.train import CONFIG_FILE, read_config
+    from fusionloc.reloc.run_config import CONFIG_FILE, read_config
 
     lidar_map = read_map(args.map)
     dataset = read_config(Path(args.run) / CONFIG_FILE).get("dataset")

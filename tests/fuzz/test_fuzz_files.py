@@ -308,10 +308,26 @@ def _read_run_config(path):
     return TrainConfig.from_dict(read_config(path), str(path)).validate()
 
 
+RUN_CONFIG = {**TrainConfig(dataset="/data/ds", run_dir="/runs/r").to_dict(), "val_split": "val"}
+UNCHECKED = ("dropout", "dropout_aux", "weight_decay")
+
+
 @FUZZ
-@given(documents({**TrainConfig(dataset="/data/ds", run_dir="/runs/r").to_dict(), "val_split": "val"}))
+@given(documents(RUN_CONFIG, frozen=UNCHECKED))
 def test_run_config_yaml(content):
-    result = outcome("run config.yaml", _read_run_config, _write("config.yaml", content))
+    _run_config(content)
+
+
+@pytest.mark.xfail(strict=True, reason="reloc/run_config.py (owned by the training engineers), TrainConfig.validate: "
+                   "dropout, dropout_aux and weight_decay are not range-checked (1, 5, -1, .nan are accepted)")
+@KNOWN_FAILURE
+@given(st.sampled_from(UNCHECKED), st.sampled_from([1.0, 5.0, -1.0, float("nan")]))
+def test_run_config_yaml_unchecked_fields(key, value):
+    _run_config(_text({**RUN_CONFIG, key: value}), "run config.yaml, unchecked fields")
+
+
+def _run_config(content, reader="run config.yaml"):
+    result = outcome(reader, _read_run_config, _write("config.yaml", content))
     if not failed(result):
         assert isinstance(result, TrainConfig) and result.dataset and result.run_dir
         for name in ("lr", "beta", "weight_decay", "dropout", "dropout_aux", "color_jitter", "rgb_dropout", "shadows"):

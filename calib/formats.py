@@ -97,7 +97,11 @@ def camera_from_ros(width: int, height: int, K9: ArrayLike, D: ArrayLike, distor
         raise FormatError(f"{source}: field 'distortion_model' must be one of "
                           f"{sorted(ROS_DISTORTION_MODELS)}, got {distortion_model!r}")
     K = _matrix(K9, (3, 3), source, "K")
-    dist = np.asarray(D, dtype=np.float64).ravel()
+    try:
+        dist = np.asarray(D, dtype=np.float64).ravel()
+    except (TypeError, ValueError) as err:
+        raise FormatError(f"{source}: field 'distortion_coefficients' must be a list of numbers, got {D!r}"[:200]
+                          ) from err
     if model == "pinhole" and dist.size == 0:
         dist = np.zeros(5)
     return _checked_camera(model, width, height, K, dist, source)
@@ -124,7 +128,10 @@ def read_camera_yaml(path: PathLike) -> CameraModel:
 def _read_opencv_camera(p: Path) -> CameraModel:
     import cv2
 
-    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+    try:
+        fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError) as err:  # the binding raises SystemError on some malformed YAML
+        raise FormatError(f"{p}: not a readable OpenCV FileStorage YAML (OpenCV cannot parse it)") from err
     if not fs.isOpened():
         raise FormatError(f"{p}: not a readable OpenCV FileStorage YAML")
     try:
@@ -141,6 +148,9 @@ def _read_opencv_camera(p: Path) -> CameraModel:
         height = node("image_height").real()
         model_node = fs.getNode("distortion_model")
         model = model_node.string() if not model_node.empty() else "plumb_bob"
+    except cv2.error as err:  # a matrix node whose rows x cols disagree with its data, and the like
+        reason = str(err).strip().splitlines()[-1][-120:] if str(err).strip() else "OpenCV error"
+        raise FormatError(f"{p}: a field is not what OpenCV FileStorage expects ({reason})") from err
     finally:
         fs.release()
     if K is None:
@@ -156,6 +166,8 @@ def read_kitti_txt(path: PathLike) -> dict[str, Any]:
         lines = p.read_text(encoding="utf-8").splitlines()
     except OSError as err:
         raise FormatError(f"{p}: cannot read ({err.strerror})") from err
+    except UnicodeDecodeError as err:
+        raise FormatError(f"{p}: not a UTF-8 text file of 'key: values' lines") from err
     out: dict[str, Any] = {}
     for lineno, line in enumerate(lines, 1):
         if not line.strip():

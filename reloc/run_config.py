@@ -74,6 +74,11 @@ class TrainConfig:
                 raise TrainingError(f"{name}: expected a positive integer, got {getattr(self, name)}")
         if not (self.lr > 0 and math.isfinite(self.lr)) or not self.beta > 0:
             raise TrainingError(f"lr, beta: expected positive finite values, got {self.lr}, {self.beta}")
+        if not (self.weight_decay >= 0 and math.isfinite(self.weight_decay)):
+            raise TrainingError(f"weight_decay: expected a finite value >= 0, got {self.weight_decay}")
+        for name in ("dropout", "dropout_aux"):
+            if not 0 <= getattr(self, name) < 1:
+                raise TrainingError(f"{name}: expected a probability in [0, 1), got {getattr(self, name)}")
         Augmentation(self.color_jitter, self.rgb_dropout, self.shadows)  # raises on values outside [0, 1]
         if not 0 <= self.swa_epochs <= self.epochs:
             raise TrainingError(f"swa_epochs: expected 0 .. epochs ({self.epochs}), got {self.swa_epochs}")

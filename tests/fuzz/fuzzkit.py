@@ -12,7 +12,7 @@ from collections.abc import Callable
 from datetime import timedelta
 from typing import Any
 
-from hypothesis import HealthCheck, Phase, settings
+from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 
 from fusionloc.errors import FusionlocError
@@ -25,8 +25,6 @@ FUZZ = settings(max_examples=PROFILES[PROFILE], deadline=timedelta(seconds=5), d
                 database=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                                       HealthCheck.filter_too_much])
 
-# for the tests of known failures in other people's readers (xfail): find one, do not shrink it
-KNOWN_FAILURE = settings(FUZZ, phases=(Phase.explicit, Phase.generate))
 
 INPUTS: Counter[str] = Counter()
 

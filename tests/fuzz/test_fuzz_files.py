@@ -11,9 +11,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pytest
 import yaml
-from fuzzkit import FUZZ, KNOWN_FAILURE, YAML_VALUES, failed, mutated, outcome
+from fuzzkit import FUZZ, YAML_VALUES, failed, mutated, outcome
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -38,7 +37,6 @@ CAMERA = pinhole(64, 48, 50.0, 51.0, 31.5, 23.5, (-0.1, 0.01, 0.001, -0.001, 0.0
 T = from_rotvec([0.1, -0.2, 0.05], [0.1, -0.3, -0.05])
 CALIB = Calibration(T, CAMERA)
 FOLDER = Path(tempfile.mkdtemp(prefix="fusionloc-fuzz-"))
-NOT_OURS = "calib/formats.py (owned by the calibration engineers), "
 
 
 def _text(doc):
@@ -94,9 +92,7 @@ def test_ros_camera_info_yaml(content):
     _ros_camera(content)
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError, reason=NOT_OURS + "camera_from_ros: distortion coefficients "
-                   "that are not numbers raise ValueError from numpy")
-@KNOWN_FAILURE
+@FUZZ
 @given(st.sampled_from(["", "x", ["a"], [[1, 2], [3]], {"data": "k1"}, {"data": [None]}]))
 def test_ros_camera_info_yaml_bad_distortion(value):
     _ros_camera(_text({**ROS_CAMERA_INFO, "distortion_coefficients": value}), "ROS camera_info YAML, bad D")
@@ -118,9 +114,7 @@ OPENCV_YAML = st.tuples(TOKENS, TOKENS, st.lists(TOKENS, min_size=0, max_size=10
                         st.sampled_from(["plumb_bob", "equidistant", "rational_polynomial", ""])).map(_opencv_yaml)
 
 
-@pytest.mark.xfail(strict=True, raises=SystemError, reason=NOT_OURS + "_read_opencv_camera: cv2.FileStorage "
-                   "raises SystemError (an OpenCV parse error) on malformed YAML, e.g. '%YAML:1.0\\n0'")
-@KNOWN_FAILURE
+@FUZZ
 @given(st.one_of(OPENCV_YAML, st.text(max_size=120).map(lambda t: "%YAML:1.0\n" + t),
                  st.binary(max_size=120).map(lambda b: b"%YAML:1.0\n" + b)))
 def test_opencv_camera_yaml(content):
@@ -149,7 +143,6 @@ def kitti_texts(keys):
     return st.one_of(rows.map(_kitti_lines), st.text(max_size=200))
 
 
-KITTI_NOT_UTF8 = NOT_OURS + "read_kitti_txt: a file that is not UTF-8 raises UnicodeDecodeError"
 NOT_UTF8 = st.binary(min_size=1, max_size=120).filter(lambda b: not _is_utf8(b))
 
 
@@ -179,8 +172,7 @@ def _kitti_object(content, width, height, reader="KITTI object calib"):
         assert np.isfinite(T_cam_lidar).all()
 
 
-@pytest.mark.xfail(strict=True, raises=UnicodeDecodeError, reason=KITTI_NOT_UTF8)
-@KNOWN_FAILURE
+@FUZZ
 @given(NOT_UTF8)
 def test_kitti_object_calib_bytes(content):
     _kitti_object(content, 64, 48, "KITTI object calib, not UTF-8")
@@ -196,8 +188,7 @@ def test_kitti_raw_calib(velo, cam):
     _kitti_raw(velo, cam)
 
 
-@pytest.mark.xfail(strict=True, raises=UnicodeDecodeError, reason=KITTI_NOT_UTF8)
-@KNOWN_FAILURE
+@FUZZ
 @given(NOT_UTF8)
 def test_kitti_raw_calib_bytes(cam):
     _kitti_raw(_kitti_lines([("R", ["1", "0", "0", "0", "1", "0", "0", "0", "1"]), ("T", ["0", "0", "0"])]), cam,
@@ -318,9 +309,7 @@ def test_run_config_yaml(content):
     _run_config(content)
 
 
-@pytest.mark.xfail(strict=True, reason="reloc/run_config.py (owned by the training engineers), TrainConfig.validate: "
-                   "dropout, dropout_aux and weight_decay are not range-checked (1, 5, -1, .nan are accepted)")
-@KNOWN_FAILURE
+@FUZZ
 @given(st.sampled_from(UNCHECKED), st.sampled_from([1.0, 5.0, -1.0, float("nan")]))
 def test_run_config_yaml_unchecked_fields(key, value):
     _run_config(_text({**RUN_CONFIG, key: value}), "run config.yaml, unchecked fields")

@@ -93,11 +93,11 @@ def test_bad_inputs_give_one_line_errors(tum_pair: tuple[Path, Path, np.ndarray]
     assert eval_main(["--pred", str(one), "--gt", str(gt), "-o", out]) == 1
     assert "need at least 2" in _one_line_error(capsys)
 
-    assert eval_main(["--pred", str(pred), "-o", out]) == 1
+    assert eval_main(["--pred", str(pred), "-o", out]) == 2   # options that do not go together: usage
     assert "--pred and --gt go together" in _one_line_error(capsys)
-    assert eval_main(["run_dir", "-o", out]) == 1
+    assert eval_main(["run_dir", "-o", out]) == 2
     assert "--split" in _one_line_error(capsys)
-    assert eval_main(["-o", out]) == 1
+    assert eval_main(["-o", out]) == 2
     assert "exactly one of" in _one_line_error(capsys)
     with pytest.raises(SystemExit) as usage:
         eval_main(["--pred", str(pred), "--gt", str(gt), "--particles", "0", "-o", out])

@@ -7,10 +7,13 @@ import logging
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from fusionloc.errors import InputError, OutputExistsError
 from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main
+
+if TYPE_CHECKING:
+    from fusionloc.calib.pipeline import CalibConfig
 
 log = logging.getLogger("calib-lidar-cam")
 EXPORT_SUFFIX = {"kitti": ".kitti_velo_to_cam.txt", "ros-tf": ".ros_static_tf.txt", "urdf": ".urdf.xml"}
@@ -67,23 +70,12 @@ def _outputs(args: argparse.Namespace) -> list[Path]:
     return out + ([args.overlay] if args.overlay else [])
 
 
-def run(args: argparse.Namespace) -> int:
-    import numpy as np
-    import yaml
-
-    from fusionloc.atomic import write_text_atomic
+def _config(args: argparse.Namespace) -> CalibConfig:
+    """The solver's configuration: the defaults with the flags given."""
     from fusionloc.calib import formats
     from fusionloc.calib.fine import FineConfig
-    from fusionloc.calib.overlay import write_overlays
-    from fusionloc.calib.pipeline import CalibConfig, calibrate
-    from fusionloc.dataset.recording import InputOptions, load_recording
+    from fusionloc.calib.pipeline import CalibConfig
 
-    if not args.overwrite:
-        for path in _outputs(args):
-            if path.exists():
-                raise OutputExistsError(f"{path}: output exists (pass --overwrite to replace it)")
-    if args.targetless and args.init is None and not (args.input / "calib").is_dir():
-        raise InputError("--targetless needs --init FILE (or a KITTI folder with calib/*.txt)")
     config = CalibConfig()
     if args.target:
         config = replace(config, target=formats.read_target(args.target))
@@ -99,6 +91,26 @@ def run(args: argparse.Namespace) -> int:
     config = replace(config, fine=FineConfig(**vars(fine)))
     if args.gamma:
         config = replace(config, edge_gamma=args.gamma)
+    return config
+
+
+def run(args: argparse.Namespace) -> int:
+    import yaml
+
+    from fusionloc.atomic import write_text_atomic
+    from fusionloc.calib import formats
+    from fusionloc.calib.overlay import write_overlays
+    from fusionloc.calib.pipeline import calibrate
+    from fusionloc.calib.run_record import calibration_from_run
+    from fusionloc.dataset.recording import InputOptions, load_recording
+
+    if not args.overwrite:
+        for path in _outputs(args):
+            if path.exists():
+                raise OutputExistsError(f"{path}: output exists (pass --overwrite to replace it)")
+    if args.targetless and args.init is None and not (args.input / "calib").is_dir():
+        raise InputError("--targetless needs --init FILE (or a KITTI folder with calib/*.txt)")
+    config = _config(args)
     options = InputOptions(args.lidar_topic, args.image_topic, args.camera_info_topic, args.camera_info,
                            args.max_frames, args.kitti_frames)
     progress = not args.no_progress
@@ -107,38 +119,10 @@ def run(args: argparse.Namespace) -> int:
     if args.init is not None:
         T_init = formats.read_calibration(args.init, recording.camera.size).T_cam_lidar
     result = calibrate(recording, config, targetless=args.targetless, T_init=T_init, progress=progress)
+    calib = calibration_from_run(result, config, recording.camera,
+                                 [str(args.input)] + ([str(args.init)] if args.init else []),
+                                 targetless=args.targetless)
     unc = result.fine.uncertainty
-    extra: dict[str, Any] = {
-        "mode": "targetless" if args.targetless else "target",
-        "frame_scores": result.frame_scores(),
-        "start_score": float(result.fine.start_score),
-        "uncertainty_method": "1 sigma (deg, cm; camera frame): cluster-robust sandwich + score profile"
-        + (f", or {config.fine.bootstrap} frame resamples if larger" if config.fine.bootstrap else ""),
-        "poorly_observed_axes": result.poorly_observed,
-        "search_box": {"half_width_deg": result.fine.search_box[0], "half_width_cm": result.fine.search_box[1],
-                       "around": "initial calibration" if args.targetless else "coarse stage"},
-        "axes_at_search_bound": list(result.fine.at_bound),
-        "timings_s": {k: round(float(v), 3) for k, v in result.timings_s.items()},
-        "config": config.to_dict(),
-    }
-    if result.observability is not None:
-        obs = result.observability
-        extra["observability"] = {"usable_frames": obs.usable_frames, "edge_points_in_view": obs.points_in_view,
-                                  "inverse_depth_spread": round(obs.inverse_depth_spread, 4),
-                                  "edge_direction_ratio": round(obs.edge_direction_ratio, 4),
-                                  "bearing_spread": round(obs.bearing_spread, 4), "warnings": list(obs.warnings)}
-    if result.coarse is not None:
-        extra["coarse"] = {"T_cam_lidar": [[float(v) for v in row] for row in result.coarse.T_cam_lidar],
-                           "poses_used": result.coarse.used,
-                           "reprojection_rms_px": float(result.coarse.reprojection_rms_px),
-                           "kabsch_rms_m": float(result.coarse.kabsch_rms_m)}
-    if result.rejected:
-        extra["rejected_poses"] = dict(result.rejected)
-    provenance = formats.default_provenance([str(args.input)] + ([str(args.init)] if args.init else []))
-    provenance["tool"] = "calib-lidar-cam"
-    calib = formats.Calibration(np.asarray(result.T_cam_lidar), recording.camera, float(result.fine.score),
-                                {k: (None if not np.isfinite(v) else round(float(v), 4)) for k, v in unc.items()},
-                                provenance, extra)
     text = yaml.safe_dump(formats.calibration_to_dict(calib), sort_keys=False, default_flow_style=None)
     if args.overlay:
         write_overlays(args.overlay, recording, result, config, overwrite=args.overwrite)

@@ -55,9 +55,8 @@ REPLACEMENTS = YAML_VALUES | MATRICES | st.lists(NUMBERS, max_size=17)
 
 
 @st.composite
-def mutated(draw: Any, doc: Any, frozen: tuple[str, ...] = ()) -> Any:
-    """``doc`` (plain YAML values) with one to three places deleted or replaced by arbitrary values;
-    the top-level keys in ``frozen`` are left as they are."""
+def mutated(draw: Any, doc: Any) -> Any:
+    """``doc`` (plain YAML values) with one to three places deleted or replaced by arbitrary values."""
     import copy
 
     doc = copy.deepcopy(doc)
@@ -65,9 +64,6 @@ def mutated(draw: Any, doc: Any, frozen: tuple[str, ...] = ()) -> Any:
         node, parent, key = doc, None, None
         while isinstance(node, (dict, list)) and node and draw(st.booleans()):
             keys = list(node) if isinstance(node, dict) else list(range(len(node)))
-            keys = [k for k in keys if node is not doc or k not in frozen]
-            if not keys:
-                break
             key = draw(st.sampled_from(keys))
             parent, node = node, node[key]
         if parent is None:

@@ -43,10 +43,9 @@ def _text(doc):
     return yaml.dump(doc, Dumper=getattr(yaml, "CSafeDumper", yaml.SafeDumper), sort_keys=False)
 
 
-def documents(template, frozen=()):
-    """Text of near-valid documents (``frozen`` top-level keys kept), arbitrary YAML values, arbitrary
-    text, and arbitrary bytes."""
-    return st.one_of(mutated(template, frozen).map(_text), YAML_VALUES.map(_text), st.text(max_size=200),
+def documents(template):
+    """Text of near-valid documents, arbitrary YAML values, arbitrary text, and arbitrary bytes."""
+    return st.one_of(mutated(template).map(_text), YAML_VALUES.map(_text), st.text(max_size=200),
                      st.binary(max_size=200))
 
 
@@ -87,7 +86,7 @@ def _ros_camera(content, reader="ROS camera_info YAML"):
 
 
 @FUZZ
-@given(documents(ROS_CAMERA_INFO, frozen=("distortion_coefficients",)))
+@given(documents(ROS_CAMERA_INFO))
 def test_ros_camera_info_yaml(content):
     _ros_camera(content)
 
@@ -304,7 +303,7 @@ UNCHECKED = ("dropout", "dropout_aux", "weight_decay")
 
 
 @FUZZ
-@given(documents(RUN_CONFIG, frozen=UNCHECKED))
+@given(documents(RUN_CONFIG))
 def test_run_config_yaml(content):
     _run_config(content)
 

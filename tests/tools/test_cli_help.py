@@ -5,7 +5,8 @@ import sys
 
 import pytest
 
-SCRIPTS = ["calib_lidar_cam", "build_dataset", "export_poses", "train_reloc", "eval_reloc", "relocalize", "sim_rig"]
+SCRIPTS = ["calib_lidar_cam", "build_dataset", "export_poses", "train_reloc", "eval_reloc", "relocalize", "build_map",
+           "sim_rig"]
 
 
 @pytest.mark.parametrize("module", SCRIPTS)
@@ -23,4 +24,4 @@ def test_entry_points_are_installed():
     from importlib.metadata import entry_points
 
     names = {ep.name for ep in entry_points(group="console_scripts") if ep.value.startswith("fusionloc.")}
-    assert {s.replace("_", "-") for s in SCRIPTS} <= names
+    assert {s.replace("_", "-") for s in SCRIPTS} == names   # every installed command is tested above

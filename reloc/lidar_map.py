@@ -30,6 +30,7 @@ import yaml
 from numpy.typing import NDArray
 
 from fusionloc import __version__
+from fusionloc.config import read_yaml_mapping
 from fusionloc.errors import DatasetError, FormatError
 
 Array = NDArray[np.float64]
@@ -299,11 +300,8 @@ def read_map(path: str | os.PathLike[str]) -> LidarMap:
     meta, ply = root / MAP_YAML, root / MAP_PLY
     if not meta.is_file():
         raise FormatError(f"{meta}: map YAML not found; expected a folder written by build-map")
-    try:
-        info = yaml.safe_load(meta.read_text(encoding="utf-8"))
-    except yaml.YAMLError as err:
-        raise FormatError(f"{meta}: invalid YAML ({err})") from err
-    if not isinstance(info, dict) or not info.get("frame"):
+    info = read_yaml_mapping(meta)
+    if not info.get("frame"):
         raise FormatError(f"{meta}: frame: missing; expected the world frame the map points are in")
     if not ply.is_file():
         raise FormatError(f"{ply}: map points not found")

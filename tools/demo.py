@@ -118,11 +118,11 @@ def calibration_error_text(truth_yaml: Path, estimate_yaml: Path) -> str:
 
 def ordering_findings(table_dir: Path, splits: list[str]) -> list[str]:
     """Whether the paper's Table 2 ordering holds on each split, from the evaluations behind the table."""
-    import yaml
+    from fusionloc.config import read_yaml_mapping
 
     lines = []
     for split in splits:
-        m = {ch: yaml.safe_load((table_dir / f"{split}_{ch}" / "metrics.yaml").read_text(encoding="utf-8"))
+        m = {ch: read_yaml_mapping(table_dir / f"{split}_{ch}" / "metrics.yaml")
              for ch in ("rgb", "rgbd")}
         rows = {"PoseNet": ("rgb", "raw"), "PoseNet+Depth": ("rgbd", "raw"), "PoseNet+PF": ("rgb", "pf"),
                 "Proposed": ("rgbd", "pf")}

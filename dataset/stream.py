@@ -4,13 +4,16 @@ sample per scan, the nearest image within half the scan period), then decoded in
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from fusionloc.dataset.associate import associate, scan_period_ns
 from fusionloc.dataset.bagread import Bag
+from fusionloc.dataset.deskew import TIME_FIELDS, point_times_ns
 from fusionloc.dataset.images import decode_image
 from fusionloc.dataset.pointcloud import decode_pointcloud2
 from fusionloc.errors import BagError
@@ -60,3 +63,22 @@ def stream_frames(bag: Bag, lidar: str | None, image: str, scan_index: Any, imag
     if next_frame < len(image_index):
         raise BagError(f"{bag.path}: frame {next_frame} of {len(image_index)} lacks its scan or image "
                           "in the message stream")
+
+
+def scan_point_times(bag_path: str | os.PathLike[str], lidar: str, scan_index: NDArray[np.int64]
+                     ) -> Iterator[NDArray[np.int64] | None]:
+    """Per-point stamps (ns) of each frame's scan in frame order, or None where the cloud has no time
+    field; a second reader of the bag beside :func:`stream_frames`. Needs one frame per scan."""
+    if np.any(np.diff(scan_index) <= 0):
+        raise BagError(f"{bag_path}: {lidar}: the frames' scans are not in scan order; per-point times need one "
+                       "frame per scan")
+    wanted = {int(s) for s in scan_index}
+    with Bag(bag_path) as bag:
+        field: str | None = None
+        for k, (conn, _, raw) in enumerate(bag.messages([lidar])):
+            if k not in wanted:
+                continue
+            msg = bag.deserialize(raw, conn.msgtype, conn.topic)
+            if field is None:
+                field = next((n for n in TIME_FIELDS if n in [f.name for f in msg.fields]), "")
+            yield point_times_ns(decode_pointcloud2(msg, (field,))[field], bag.stamp_ns(raw, lidar)) if field else None

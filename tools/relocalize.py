@@ -85,17 +85,14 @@ def _ground_truth(args: argparse.Namespace, stamps_ns: Any, calib_path: Path) ->
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-    from tqdm import tqdm
-
     from fusionloc.calib.formats import read_calibration, read_camera_yaml
     from fusionloc.dataset.bagread import IMAGE_TYPES, POINTCLOUD2, Bag
     from fusionloc.dataset.probe import recording_camera
-    from fusionloc.dataset.stream import pair_frames, stream_frames
+    from fusionloc.dataset.stream import pair_frames, scan_point_times, stream_frames
     from fusionloc.dataset.tum import write_tum
     from fusionloc.errors import OutputExistsError
-    from fusionloc.reloc.particle_filter import FilteredSequence
     from fusionloc.reloc.relocalizer import Relocalizer
+    from fusionloc.reloc.track import load_map_stage, relocalize_frames
 
     if args.map is not None and args.no_pf:
         raise UsageError("--map needs the particle filter (leave out --no-pf)")
@@ -110,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
     with Bag(args.bag) as bag:
         camera, camera_source, _ = recording_camera(bag, args.camera_info_topic, calib, camera_file)
         log.info("intrinsics from the %s", camera_source)
-        map_model, icp = _load_map(args, calib)
+        map_model, icp = (None, None) if args.map is None else load_map_stage(args.map, args.run, args.filter_from)
         reloc = Relocalizer(args.run, dataclasses.replace(calib, camera=camera), config, use_pf=not args.no_pf,
                             device=args.device, which=args.which, rng=args.seed, map_model=map_model, icp=icp)
         image = bag.resolve_topic(args.image_topic, IMAGE_TYPES, "image")
@@ -124,101 +121,32 @@ def run(args: argparse.Namespace) -> int:
         if len(stamps_ns) < 2:
             raise FilterError(f"{args.bag}: {len(stamps_ns)} scan/image pair(s) on {image}"
                               f"{' and ' + lidar if lidar else ''}, need at least 2")
-        n = len(stamps_ns)
-        T_out, T_raw = np.empty((n, 4, 4)), np.empty((n, 4, 4))
-        cov, ess = np.full((n, 6, 6), np.nan), np.full(n, np.nan)
-        events: list[str] = []
         frames = stream_frames(bag, lidar, image, scan_index, image_index)
-        times = _point_times(args.bag, lidar, scan_index) if args.map is not None and lidar is not None else None
-        T_filter, accepted = np.empty((n, 4, 4)), np.zeros(n, dtype=bool)
-        for frame, rgb, points in tqdm(frames, total=n, unit="frame", disable=args.no_progress, desc="relocalize"):
-            stamp = int(stamps_ns[frame])
-            T, c = reloc.step(rgb, points, stamp, None if times is None else _times_s(next(times), stamp))
-            assert reloc.last is not None
-            T_out[frame], T_raw[frame] = T, reloc.last.T_world_cam_raw
-            T_filter[frame] = T if reloc.last.T_world_cam_filter is None else reloc.last.T_world_cam_filter
-            accepted[frame] = reloc.last.icp_accepted
-            if c is not None:
-                cov[frame], ess[frame] = c, reloc.last.ess
-            events.append("+".join(reloc.last.events) or "raw")
+        times = scan_point_times(args.bag, lidar, scan_index) if args.map is not None and lidar is not None else None
+        track = relocalize_frames(reloc, frames, stamps_ns, times, progress=not args.no_progress)
+    n = len(stamps_ns)
+    T_out, T_raw, accepted = track.T_world_cam, track.T_world_cam_raw, track.icp_accepted
     mapped = None
     if map_model is not None and icp is not None:
         from fusionloc.reloc.evaluate import MapRun, map_warning
 
-        mapped = MapRun(FilteredSequence(T_filter, cov, ess, events), T_out, accepted, map_model.config, icp.config,
+        mapped = MapRun(track.filtered(track.T_world_cam_filter), T_out, accepted, map_model.config, icp.config,
                         str(args.map))
         warning = map_warning(mapped)
         print(f"ICP accepted on {int(accepted.sum())} of {n} frames (the filter's estimate elsewhere)")
     elif not args.no_pf:
         from fusionloc.reloc.evaluate import filter_warning
 
-        warning = filter_warning(FilteredSequence(T_out, cov, ess, events), config)
+        warning = filter_warning(track.filtered(), config)
     if not args.no_pf and warning:
         log.warning("%s", warning)
     source = "network poses" if args.no_pf else "particle filter" if mapped is None else "particle filter + map + ICP"
     write_tum(args.output, stamps_ns, T_out, f"relocalize {args.bag} with {args.run} ({source}), T_world_cam")
     print(f"wrote {args.output}: {n} frames ({reloc.channels}, {source})")
     if args.gt:
-        _evaluate(args, eval_dir, stamps_ns, T_raw, None if args.no_pf or mapped is not None else
-                  FilteredSequence(T_out, cov, ess, events), config, reloc, mapped)
+        _evaluate(args, eval_dir, stamps_ns, T_raw, None if args.no_pf or mapped is not None else track.filtered(),
+                  config, reloc, mapped)
     return 0
-
-
-def _load_map(args: argparse.Namespace, calib: Any) -> tuple[Any, Any]:
-    """(MapModel, IcpRefiner) of ``--map``, or (None, None); the map must be in the run's world frame."""
-    if args.map is None:
-        return None, None
-    from fusionloc.reloc.icp import IcpRefiner
-    from fusionloc.reloc.lidar_map import check_map_frame, read_map, split_sources
-    from fusionloc.reloc.map_likelihood import MapConfig, MapModel
-    from fusionloc.reloc.particle_filter import FilterConfig
-    from fusionloc.reloc.run_config import CONFIG_FILE, read_config
-
-    lidar_map = read_map(args.map)
-    dataset = read_config(Path(args.run) / CONFIG_FILE).get("dataset")
-    if dataset and (Path(str(dataset)) / "dataset.yaml").is_file() and lidar_map.info.get("split"):
-        frame = split_sources(str(dataset), str(lidar_map.info["split"]))[1]
-        check_map_frame(lidar_map, frame, f"the run's training dataset {dataset}")
-    map_config = None
-    if args.filter_from is not None:
-        from fusionloc.reloc.eval_io import read_map_config
-
-        map_config = read_map_config(args.filter_from)
-    if map_config is None:
-        log.warning("--map without --filter-from METRICS.yaml of an evaluation with --map --sigma-from: the particles "
-                    "are drawn around the CNN pose with the default spread (%g m), too narrow for a CNN with errors "
-                    "of metres", FilterConfig().init_position_m)
-        map_config = MapConfig()
-    return MapModel(lidar_map.points_world, map_config, lidar_map.source), \
-        IcpRefiner(lidar_map.points_world, lidar_map.normals_world)
-
-
-def _point_times(bag_path: Path, lidar: str, scan_index: Any) -> Any:
-    """Per-point stamps (ns) of each frame's scan in frame order, or None where the cloud has no time
-    field; a second reader of the bag beside the frame stream."""
-    import numpy as np
-
-    from fusionloc.dataset.bagread import Bag
-    from fusionloc.dataset.deskew import TIME_FIELDS, point_times_ns
-    from fusionloc.dataset.pointcloud import decode_pointcloud2
-
-    if np.any(np.diff(scan_index) <= 0):
-        raise FilterError(f"{bag_path}: {lidar}: the frames' scans are not in scan order; --map needs one frame "
-                          "per scan")
-    wanted = {int(s) for s in scan_index}
-    with Bag(bag_path) as bag:
-        field: str | None = None
-        for k, (conn, _, raw) in enumerate(bag.messages([lidar])):
-            if k not in wanted:
-                continue
-            msg = bag.deserialize(raw, conn.msgtype, conn.topic)
-            if field is None:
-                field = next((n for n in TIME_FIELDS if n in [f.name for f in msg.fields]), "")
-            yield point_times_ns(decode_pointcloud2(msg, (field,))[field], bag.stamp_ns(raw, lidar)) if field else None
-
-
-def _times_s(times_ns: Any, stamp_ns: int) -> Any:
-    return None if times_ns is None else (times_ns - stamp_ns) * 1e-9
 
 
 def _evaluate(args: argparse.Namespace, eval_dir: Path, stamps_ns: Any, T_raw: Any, filtered: Any, config: Any,

@@ -155,6 +155,8 @@ def _read_opencv_camera(p: Path) -> CameraModel:
         fs.release()
     if K is None:
         raise FormatError(f"{p}: field 'camera_matrix' is not a matrix")
+    if not (np.isfinite(width) and np.isfinite(height)):
+        raise FormatError(f"{p}: fields 'image_width', 'image_height' must be finite, got {width}, {height}")
     return camera_from_ros(int(width), int(height), K, D if D is not None else [], model, str(p))
 
 

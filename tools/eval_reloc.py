@@ -79,34 +79,6 @@ def _mode(args: argparse.Namespace) -> str:
     return mode
 
 
-def run_dataset(run_dir: str | Path, dataset: Path | None) -> Path:
-    """The dataset folder of a run: ``dataset`` if given, else the one in RUN/config.yaml."""
-    if dataset is not None:
-        return dataset
-    from fusionloc.reloc.run_config import CONFIG_FILE, read_config
-
-    path = Path(run_dir) / CONFIG_FILE
-    value = read_config(path).get("dataset")
-    if not value:
-        raise FilterError(f"{path}: no 'dataset' field; pass --dataset DIR")
-    return Path(str(value))
-
-
-def split_truth(dataset: Path, split: str) -> tuple[Any, Any]:
-    """(stamps_ns (N,), T_world_cam (N,4,4)) of a split, from its manifest and poses.tum."""
-    from fusionloc.dataset.layout import read_manifest
-    from fusionloc.dataset.tum import read_tum
-    from fusionloc.reloc.metrics import check_stamps
-
-    manifest = read_manifest(dataset, split)
-    path = dataset / split / "poses.tum"
-    stamps_ns, _ = read_tum(path)
-    if len(stamps_ns) != len(manifest):
-        raise FilterError(f"{path}: {len(stamps_ns)} poses but the manifest of split {split!r} has "
-                          f"{len(manifest)} frames")
-    return check_stamps(stamps_ns, str(path)), manifest.T_world_cam
-
-
 def run_filter_config(predictor: Any, dataset: Path, args: argparse.Namespace) -> tuple[Any, Any]:
     """The filter settings and, with ``--map``, the map model's: from the flags, or matched to the
     run's errors on ``--sigma-from`` (the spread of the particles drawn around a CNN pose too)."""
@@ -143,50 +115,6 @@ def load_map(args: argparse.Namespace, map_config: Any) -> tuple[Any, Any, Any]:
         IcpRefiner(lidar_map.points_world, lidar_map.normals_world)
 
 
-def split_camera_scans(dataset: Path, split: str) -> Any:
-    """Each frame's scan of ``split`` in the camera frame with point times (s after the frame's stamp)."""
-    from fusionloc.reloc.lidar_map import split_scans, split_sources
-
-    _, _, T_cam_lidar = split_sources(dataset, split)
-    for i, scan in enumerate(split_scans(dataset, split)):
-        if scan.frame != i:
-            raise FilterError(f"{dataset / split}: scans of the source bags are not in manifest order "
-                              f"(frame {scan.frame} at position {i})")
-        points = scan.points_lidar @ T_cam_lidar[:3, :3].T + T_cam_lidar[:3, 3]  # p_cam = T_cam_lidar @ p_lidar
-        yield points, None if scan.times_ns is None else (scan.times_ns - scan.stamp_ns) * 1e-9
-
-
-def evaluate_map(ev: Any, dataset: Path, split: str, config: Any, mapping: tuple[Any, Any, Any],
-                 seed: int) -> Any:
-    """``ev`` with the filter-with-map and ICP run over the split's scans."""
-    import dataclasses
-
-    from fusionloc.reloc.evaluate import map_filter_sequence, map_warning
-    from fusionloc.reloc.lidar_map import check_map_frame, split_sources
-
-    lidar_map, model, icp = mapping
-    check_map_frame(lidar_map, split_sources(dataset, split)[1], f"split {split!r} of {dataset}")
-    if lidar_map.info.get("split") == split and Path(str(lidar_map.info.get("dataset", ""))) == dataset.resolve():
-        log.warning("the map was built from split %r itself: its errors are not a test", split)
-    log.info("filtering %d frames of split %r with the map", len(ev.stamps_ns), split)
-    run = map_filter_sequence(ev.stamps_ns, ev.T_world_cam_raw, split_camera_scans(dataset, split), config, model,
-                              icp, seed)
-    warning = map_warning(run)
-    if warning:
-        log.warning("split %r: %s", split, warning)
-    return dataclasses.replace(ev, mapped=dataclasses.replace(run, map_source=str(lidar_map.source)))
-
-
-def evaluate_run(predictor: Any, run_dir: str | Path, dataset: Path, split: str, args: argparse.Namespace,
-                 pf_config: Any) -> Any:
-    from fusionloc.reloc.evaluate import evaluate_sequence
-
-    stamps_ns, T_gt = split_truth(dataset, split)
-    log.info("predicting %d frames of split %r with %s", len(stamps_ns), split, run_dir)
-    T_pred = predictor.predict_split(dataset, split, batch_size=args.batch_size)
-    return evaluate_sequence(stamps_ns, T_pred, T_gt, pf_config, args.seed)
-
-
 def _report(ev: Any, out: Path) -> None:
     for section, values in ev.metrics().items():
         print(f"{section:>4}: {values['frames']} frames, translation median {values['translation_median_m']:.3f} m, "
@@ -204,12 +132,15 @@ def _report(ev: Any, out: Path) -> None:
 def _run_mode(args: argparse.Namespace) -> int:
     from fusionloc.reloc.eval_io import write_evaluation
     from fusionloc.reloc.inference import load_run
+    from fusionloc.reloc.split_eval import evaluate_map, evaluate_run, run_dataset
 
     dataset = run_dataset(args.run, args.dataset)
     predictor = load_run(args.run, device=args.device, which=args.which)
     config, map_config = run_filter_config(predictor, dataset, args) if args.pf or args.map else (None, None)
-    ev = evaluate_run(predictor, args.run, dataset, args.split, args, config if args.pf else None)
+    ev = evaluate_run(predictor, args.run, dataset, args.split, config if args.pf else None,
+                      batch_size=args.batch_size, seed=args.seed)
     if args.map is not None:
+        assert config is not None   # run_filter_config ran: --map was given
         ev = evaluate_map(ev, dataset, args.split, config, load_map(args, map_config), args.seed)
     info = {"source": {"run": str(args.run), "dataset": str(dataset), "split": args.split,
                        "channels": predictor.channels, "checkpoint": args.which, "sigma_from": args.sigma_from,
@@ -256,6 +187,7 @@ def _table_mode(args: argparse.Namespace) -> int:
     from fusionloc.atomic import atomic_dir
     from fusionloc.reloc.eval_io import write_evaluation
     from fusionloc.reloc.inference import load_run
+    from fusionloc.reloc.split_eval import evaluate_map, evaluate_run, run_dataset
     from fusionloc.reloc.table2 import MAP_SYSTEMS, SYSTEMS, format_table2
 
     systems = SYSTEMS + (MAP_SYSTEMS if args.map is not None else ())
@@ -269,7 +201,8 @@ def _table_mode(args: argparse.Namespace) -> int:
             config, map_config = run_filter_config(predictor, dataset, args)
             mapping = load_map(args, map_config) if args.map is not None and channels == "rgbd" else None
             for split in args.splits:
-                ev = evaluate_run(predictor, run_dir, dataset, split, args, config)
+                ev = evaluate_run(predictor, run_dir, dataset, split, config, batch_size=args.batch_size,
+                                  seed=args.seed)
                 if mapping is not None:
                     ev = evaluate_map(ev, dataset, split, config, mapping, args.seed)
                 for system in systems:

@@ -325,10 +325,7 @@ def _run_config(content, reader="run config.yaml"):
         assert 0 <= result.dropout < 1 and 0 <= result.dropout_aux < 1
 
 
-@pytest.mark.xfail(strict=True, raises=(OverflowError, ValueError),
-                   reason="calib/formats.py _read_opencv_camera (owned by the calibration engineers): int() of an "
-                          "image_width or image_height of .inf or .nan (found by make fuzz after 9 409 inputs)")
-@pytest.mark.parametrize("size", [".inf", ".nan"])
+@pytest.mark.parametrize("size", [".inf", ".nan"])   # found by make fuzz after 9 409 inputs
 def test_opencv_camera_yaml_infinite_size(size):
     content = _opencv_yaml((size, "48", ["50", "0", "31.5", "0", "51", "23.5", "0", "0", "1"], ["0"] * 5, "plumb_bob"))
     result = outcome("OpenCV YAML, infinite size", read_camera_yaml, _write("opencv.yaml", content))

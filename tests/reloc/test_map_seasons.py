@@ -17,10 +17,10 @@ from fusionloc.reloc.lidar_map import read_map
 from fusionloc.reloc.map_likelihood import MapConfig, MapModel
 from fusionloc.reloc.metrics import pose_errors
 from fusionloc.reloc.particle_filter import FilterConfig
+from fusionloc.reloc.split_eval import split_camera_scans
 from fusionloc.tools.build_dataset import main as build_main
 from fusionloc.tools.build_map import main as map_main
 from fusionloc.tools.eval_reloc import main as eval_main
-from fusionloc.tools.eval_reloc import split_camera_scans
 from fusionloc.tools.relocalize import main as reloc_main
 from fusionloc.tools.sim_rig import main as sim_main
 

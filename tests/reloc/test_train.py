@@ -18,8 +18,8 @@ from fusionloc.reloc.checkpoint import load_checkpoint
 from fusionloc.reloc.data import labels_from_poses, poses_from_labels
 from fusionloc.reloc.inference import load_run
 from fusionloc.reloc.run_config import TrainConfig, read_config
+from fusionloc.reloc.split_eval import run_dataset
 from fusionloc.reloc.train import train
-from fusionloc.tools.eval_reloc import run_dataset
 from fusionloc.tools.train_reloc import build_parser, main, resolve_config
 
 TINY = ["--resize", "80x64", "--crop", "64", "--batch-size", "4", "--workers", "0", "--threads", "1",

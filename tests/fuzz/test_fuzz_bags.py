@@ -54,21 +54,24 @@ def _read_all(path: Path) -> int:
         return count
 
 
+def _read_damaged(reader, name, content):
+    """The number of messages read from damaged bag bytes written as ``name``, or the error."""
+    path = FOLDER / name
+    path.write_bytes(content)
+    return outcome(reader, _read_all, path)
+
+
 @FUZZ
 @given(damaged("ros1"))
 def test_ros1_bag(content):
-    path = FOLDER / "damaged.bag"
-    path.write_bytes(content)
-    result = outcome("ROS1 bag", _read_all, path)
+    result = _read_damaged("ROS1 bag", "damaged.bag", content)
     if not failed(result):
-        assert 0 < result <= MESSAGES
+        assert 0 < result <= MESSAGES   # salvage yields at least the first chunk, or refuses
 
 
 @FUZZ
 @given(damaged("mcap"))
 def test_mcap_file(content):
-    path = FOLDER / "damaged.mcap"
-    path.write_bytes(content)
-    result = outcome("mcap file", _read_all, path)
+    result = _read_damaged("mcap file", "damaged.mcap", content)
     if not failed(result):
         assert 0 <= result <= MESSAGES

@@ -84,6 +84,13 @@ def replace_dir(src: Path, target: Path) -> None:
         os.replace(src, target)
 
 
+def refuse_existing(*paths: str | os.PathLike[str], overwrite: bool) -> None:
+    """Raise :class:`OutputExistsError` for the first of ``paths`` that exists, unless ``overwrite``."""
+    for path in paths:
+        if Path(path).exists() and not overwrite:
+            raise OutputExistsError(f"{path}: output exists (pass --overwrite to replace it)")
+
+
 @contextlib.contextmanager
 def atomic_dir(path: str | os.PathLike[str], *, overwrite: bool = False) -> Iterator[Path]:
     """Yield a temporary folder beside ``path``; on success it replaces ``path`` in one rename.
@@ -92,8 +99,7 @@ def atomic_dir(path: str | os.PathLike[str], *, overwrite: bool = False) -> Iter
     On an exception the temporary folder is removed and ``path`` is left as it was.
     """
     target = Path(path)
-    if target.exists() and not overwrite:
-        raise OutputExistsError(f"{target}: output exists (pass --overwrite to replace it)")
+    refuse_existing(target, overwrite=overwrite)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent))
     _chmod_default(tmp, directory=True)

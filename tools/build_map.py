@@ -35,12 +35,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fusionloc.errors import OutputExistsError
+    from fusionloc.atomic import refuse_existing
     from fusionloc.reloc.lidar_map import MapOptions, build_split_map, write_map
     from fusionloc.reloc.map_likelihood import MapModel
 
-    if args.output.exists() and not args.overwrite:
-        raise OutputExistsError(f"{args.output}: output exists (pass --overwrite to replace it)")
+    refuse_existing(args.output, overwrite=args.overwrite)
     options = MapOptions(voxel_m=args.voxel, min_passes=args.min_passes, pass_gap_s=args.pass_gap,
                          max_range_m=args.max_range)
     lidar_map = build_split_map(args.dataset, args.split, options, progress=not args.no_progress)

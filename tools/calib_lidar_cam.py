@@ -9,7 +9,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from fusionloc.errors import InputError, OutputExistsError
+from fusionloc.atomic import refuse_existing
+from fusionloc.errors import InputError
 from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main
 
 if TYPE_CHECKING:
@@ -104,10 +105,7 @@ def run(args: argparse.Namespace) -> int:
     from fusionloc.calib.run_record import calibration_from_run
     from fusionloc.dataset.recording import InputOptions, load_recording
 
-    if not args.overwrite:
-        for path in _outputs(args):
-            if path.exists():
-                raise OutputExistsError(f"{path}: output exists (pass --overwrite to replace it)")
+    refuse_existing(*_outputs(args), overwrite=args.overwrite)
     if args.targetless and args.init is None and not (args.input / "calib").is_dir():
         raise InputError("--targetless needs --init FILE (or a KITTI folder with calib/*.txt)")
     config = _config(args)

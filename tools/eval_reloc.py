@@ -221,11 +221,10 @@ def _table_mode(args: argparse.Namespace) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
-    from fusionloc.errors import OutputExistsError
+    from fusionloc.atomic import refuse_existing
 
     mode = _mode(args)
-    if args.output.exists() and not args.overwrite:
-        raise OutputExistsError(f"{args.output}: output exists (pass --overwrite to replace it)")
+    refuse_existing(args.output, overwrite=args.overwrite)
     return {"run": _run_mode, "pred": _pred_mode, "table": _table_mode}[mode](args)
 
 

@@ -26,13 +26,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    from fusionloc.atomic import refuse_existing
     from fusionloc.dataset.bagread import Bag
     from fusionloc.dataset.poses import read_pose_track
     from fusionloc.dataset.tum import write_tum
-    from fusionloc.errors import OutputExistsError
 
-    if args.out.exists() and not args.overwrite:
-        raise OutputExistsError(f"{args.out}: output exists (pass --overwrite to replace it)")
+    refuse_existing(args.out, overwrite=args.overwrite)
     with Bag(args.bag) as bag:
         track = read_pose_track(bag, args.topic, args.parent, args.child)
     frames = f"{track.parent or '?'} -> {track.child or '?'}"

@@ -85,21 +85,19 @@ def _ground_truth(args: argparse.Namespace, stamps_ns: Any, calib_path: Path) ->
 
 
 def run(args: argparse.Namespace) -> int:
+    from fusionloc.atomic import refuse_existing
     from fusionloc.calib.formats import read_calibration, read_camera_yaml
     from fusionloc.dataset.bagread import IMAGE_TYPES, POINTCLOUD2, Bag
     from fusionloc.dataset.probe import recording_camera
     from fusionloc.dataset.stream import pair_frames, scan_point_times, stream_frames
     from fusionloc.dataset.tum import write_tum
-    from fusionloc.errors import OutputExistsError
     from fusionloc.reloc.relocalizer import Relocalizer
     from fusionloc.reloc.track import load_map_stage, relocalize_frames
 
     if args.map is not None and args.no_pf:
         raise UsageError("--map needs the particle filter (leave out --no-pf)")
     eval_dir = args.eval_dir or args.output.with_name(args.output.stem + "_eval")
-    for path in (args.output, *((eval_dir,) if args.gt else ())):
-        if path.exists() and not args.overwrite:
-            raise OutputExistsError(f"{path}: output exists (pass --overwrite to replace it)")
+    refuse_existing(args.output, *((eval_dir,) if args.gt else ()), overwrite=args.overwrite)
     calib = read_calibration(args.calib)
     camera_file = read_camera_yaml(args.camera_info) if args.camera_info else None
     config = filter_config(args)

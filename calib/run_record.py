@@ -14,8 +14,9 @@ from fusionloc.calib.pipeline import CalibConfig, CalibrationRun
 
 
 def calibration_from_run(result: CalibrationRun, config: CalibConfig, camera: CameraModel, inputs: list[str],
-                         *, targetless: bool, tool: str = "calib-lidar-cam") -> Calibration:
-    """The :class:`Calibration` to write for ``result`` (from ``inputs``, with ``config``)."""
+                         *, targetless: bool, motion: str = "", tool: str = "calib-lidar-cam") -> Calibration:
+    """The :class:`Calibration` to write for ``result`` (from ``inputs``, with ``config``); ``motion``
+    says whether the scans were moved to their images' times (the recording's note)."""
     unc = result.fine.uncertainty
     extra: dict[str, Any] = {
         "mode": "targetless" if targetless else "target",
@@ -27,6 +28,7 @@ def calibration_from_run(result: CalibrationRun, config: CalibConfig, camera: Ca
         "search_box": {"half_width_deg": result.fine.search_box[0], "half_width_cm": result.fine.search_box[1],
                        "around": "initial calibration" if targetless else "coarse stage"},
         "axes_at_search_bound": list(result.fine.at_bound),
+        "scan_motion": motion or "not recorded",
         "timings_s": {k: round(float(v), 3) for k, v in result.timings_s.items()},
         "config": config.to_dict(),
     }

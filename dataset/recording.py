@@ -15,17 +15,22 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 from tqdm import tqdm
 
 from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.formats import kitti_raw_pair, read_camera_yaml, read_kitti_object_calib, read_kitti_raw_calib
 from fusionloc.calib.frames import CameraImage, LidarScan, Recording
 from fusionloc.dataset.bagread import CAMERA_INFO, IMAGE_TYPES, POINTCLOUD2, Bag
+from fusionloc.dataset.deskew import TIME_FIELDS, point_times_ns
 from fusionloc.dataset.images import camera_from_info, decode_image
 from fusionloc.dataset.pointcloud import decode_pointcloud2
+from fusionloc.dataset.probe import first_message
+from fusionloc.dataset.scan_motion import bag_motion, move_scans_to_images
 from fusionloc.errors import BagError, DatasetError, FormatError, InputError
 
 log = logging.getLogger(__name__)
@@ -36,8 +41,10 @@ KITTI_RECORD_BYTES = 16  # velodyne/*.bin: float32 x, y, z, reflectance per poin
 
 @dataclass(frozen=True)
 class InputOptions:
-    """Topic names (None = detect), an intrinsics file, a cap on the frames read, and for KITTI
-    folders the range of frame numbers (inclusive) to read."""
+    """Topic names (None = detect), an intrinsics file, a cap on the frames read, for KITTI folders
+    the range of frame numbers (inclusive) to read, and for bags whether to move each scan to its
+    image's time with the bag's pose track (``pose_topic``, None = the only one; see
+    :mod:`fusionloc.dataset.scan_motion`)."""
 
     lidar_topic: str | None = None
     image_topic: str | None = None
@@ -45,6 +52,8 @@ class InputOptions:
     camera_info_file: Path | None = None
     max_frames: int | None = None
     kitti_frames: tuple[int, int] | None = None
+    move_to_images: bool = False
+    pose_topic: str | None = None
 
 
 def is_kitti_folder(path: Path) -> bool:
@@ -82,7 +91,8 @@ def load_bag(path: Path, opts: InputOptions, *, progress: bool = True) -> Record
                                  "give --camera-info FILE") from err
         topics = [lidar, image] + ([info] if info else [])
         total = sum(bag.message_count(t) for t in topics)
-        has_ring: bool | None = None
+        fields: tuple[str, ...] | None = None
+        point_times: list[NDArray[np.int64] | None] = []
         for conn, _, raw in tqdm(bag.messages(topics), total=total, desc="reading bag", unit="msg",
                                  disable=not progress):
             if conn.topic == info:
@@ -96,11 +106,13 @@ def load_bag(path: Path, opts: InputOptions, *, progress: bool = True) -> Record
             stamp = bag.stamp_ns(raw, conn.topic)
             msg = bag.deserialize(raw, conn.msgtype, conn.topic)
             if conn.topic == lidar:
-                if has_ring is None:
-                    has_ring = any(f.name == "ring" for f in msg.fields)
-                cloud = decode_pointcloud2(msg, ("ring",) if has_ring else (), source=f"{bag.path}: {lidar}")
+                if fields is None:
+                    fields = _cloud_fields(msg, opts.move_to_images)
+                cloud = decode_pointcloud2(msg, fields, source=f"{bag.path}: {lidar}")
                 scans.append(LidarScan.build(stamp, cloud["xyz"], cloud.get("ring"),
                                              source=f"{bag.path}: {lidar} scan at {stamp} ns"))
+                time_field = next((f for f in fields if f != "ring"), None)
+                point_times.append(None if time_field is None else point_times_ns(cloud[time_field], stamp))
             else:
                 images.append(CameraImage(stamp, decode_image(msg, f"{bag.path}: {image}")))
         if not scans:
@@ -110,9 +122,34 @@ def load_bag(path: Path, opts: InputOptions, *, progress: bool = True) -> Record
         if camera is None:
             raise InputError(f"{bag.path}: missing intrinsics: camera-info topic {info} has no messages; "
                              "give --camera-info FILE")
-    scans.sort(key=lambda s: s.stamp_ns)
+        notes = {"motion": "not moved: the scans as recorded"}
+        if opts.move_to_images:
+            scans, notes["motion"] = _moved_scans(bag, lidar, scans, point_times, images, opts.pose_topic)
+    order = np.argsort([s.stamp_ns for s in scans], kind="stable")
     images.sort(key=lambda i: i.stamp_ns)
-    return Recording(scans, images, camera, None, str(path))
+    return Recording([scans[i] for i in order], images, camera, None, str(path), notes)
+
+
+def _cloud_fields(msg: Any, with_times: bool) -> tuple[str, ...]:
+    """The optional fields to decode: ``ring`` and, for moving scans, the first per-point time field."""
+    names = [f.name for f in msg.fields]
+    times = next((n for n in TIME_FIELDS if n in names), None) if with_times else None
+    return tuple(n for n in ("ring" if "ring" in names else None, times) if n is not None)
+
+
+def _moved_scans(bag: Bag, lidar: str, scans: list[LidarScan], point_times: list[NDArray[np.int64] | None],
+                 images: list[CameraImage], pose_topic: str | None) -> tuple[list[LidarScan], str]:
+    """The scans moved to their images' times, and what was done (for the calibration file)."""
+    lidar_frame = str(first_message(bag, lidar).header.frame_id).lstrip("/")
+    motion, how = bag_motion(bag, lidar_frame, pose_topic)
+    if motion is None:
+        log.warning("%s: scans not moved to their images' times: %s; on a moving rig each scan and its image "
+                    "disagree by the motion between their stamps", bag.path, how)
+        return scans, f"not moved: {how}"
+    moved, count = move_scans_to_images(scans, point_times, images, motion)
+    per_point = "per-point times" if all(t is not None for t in point_times) else "scan stamps (no time field)"
+    log.info("%s: %d of %d scans moved to their images' times (%s, %s)", bag.path, count, len(scans), how, per_point)
+    return moved, f"{count} of {len(scans)} scans moved to their images' times: {how}, {per_point}"
 
 
 def load_kitti(path: Path, opts: InputOptions, *, progress: bool = True) -> Recording:
@@ -156,4 +193,5 @@ def load_kitti(path: Path, opts: InputOptions, *, progress: bool = True) -> Reco
         images.append(CameraImage(stamp, np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)))
     if camera is None:
         raise InputError(f"{path}: missing intrinsics: no calib/*.txt (object or raw) and no --camera-info FILE")
-    return Recording(scans, images, camera, T_init, str(path))
+    notes = {"motion": "not moved (KITTI frames: each image is taken as the LiDAR sweeps past the camera)"}
+    return Recording(scans, images, camera, T_init, str(path), notes)

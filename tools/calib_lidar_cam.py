@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from fusionloc.atomic import refuse_existing
-from fusionloc.errors import InputError
+from fusionloc.errors import InputError, UsageError
 from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main
 
 if TYPE_CHECKING:
@@ -47,6 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--bootstrap", type=positive_int, default=None,
                         help="also re-search this many frame resamples; the larger sigma is reported")
     parser.add_argument("--gamma", type=positive_float, default=None, help="IDT decay per pixel (default 0.98)")
+    parser.add_argument("--pose-topic", help="targetless on a moving rig: the pose topic (Odometry, PoseStamped, "
+                        "...) with which each scan is moved to its image's time (default: the bag's only one)")
+    parser.add_argument("--no-deskew", action="store_true",
+                        help="targetless: use the scans as recorded, not moved to their images' times")
     parser.add_argument("--max-frames", type=positive_int, default=None, help="read at most this many scans")
     parser.add_argument("--kitti-frames", type=_frame_range, default=None, metavar="FIRST:LAST",
                         help="KITTI folders: use the frames with these indices (inclusive), e.g. 1:5")
@@ -108,9 +112,12 @@ def run(args: argparse.Namespace) -> int:
     refuse_existing(*_outputs(args), overwrite=args.overwrite)
     if args.targetless and args.init is None and not (args.input / "calib").is_dir():
         raise InputError("--targetless needs --init FILE (or a KITTI folder with calib/*.txt)")
+    if (args.pose_topic or args.no_deskew) and not args.targetless:
+        raise UsageError("--pose-topic and --no-deskew go with --targetless (a target sweep is recorded still)")
     config = _config(args)
     options = InputOptions(args.lidar_topic, args.image_topic, args.camera_info_topic, args.camera_info,
-                           args.max_frames, args.kitti_frames)
+                           args.max_frames, args.kitti_frames,
+                           move_to_images=args.targetless and not args.no_deskew, pose_topic=args.pose_topic)
     progress = not args.no_progress
     recording = load_recording(args.input, options, progress=progress)
     T_init = None
@@ -119,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
     result = calibrate(recording, config, targetless=args.targetless, T_init=T_init, progress=progress)
     calib = calibration_from_run(result, config, recording.camera,
                                  [str(args.input)] + ([str(args.init)] if args.init else []),
-                                 targetless=args.targetless)
+                                 targetless=args.targetless, motion=recording.notes.get("motion", ""))
     unc = result.fine.uncertainty
     text = yaml.safe_dump(formats.calibration_to_dict(calib), sort_keys=False, default_flow_style=None)
     if args.overlay:

@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from fusionloc.reloc.icp import IcpRefiner
-from fusionloc.reloc.lidar_map import check_map_frame, read_map, split_sources
+from fusionloc.reloc.lidar_map import LidarMap, check_map_frame, read_map, split_sources
 from fusionloc.reloc.map_likelihood import MapConfig, MapModel
 from fusionloc.reloc.particle_filter import FilterConfig, FilteredSequence
 from fusionloc.reloc.relocalizer import Relocalizer
@@ -69,11 +69,24 @@ def relocalize_frames(reloc: Relocalizer, frames: Iterable[tuple[int, NDArray[np
     return track
 
 
+def map_stage(lidar_map: LidarMap, map_config: MapConfig | None, settings_hint: str) -> tuple[MapModel, IcpRefiner]:
+    """The likelihood model and the ICP refiner of a map. Without ``map_config`` (settings matched to
+    the network's errors) the defaults are used, with a warning: ``settings_hint`` names the option
+    that would have given them."""
+    if map_config is None:
+        log.warning("map stage without %s: the particles are drawn around the CNN pose with the default spread "
+                    "(%g m), too narrow for a CNN with errors of metres", settings_hint,
+                    FilterConfig().init_position_m)
+        map_config = MapConfig()
+    return MapModel(lidar_map.points_world, map_config, lidar_map.source), \
+        IcpRefiner(lidar_map.points_world, lidar_map.normals_world)
+
+
 def load_map_stage(map_path: str | os.PathLike[str], run_dir: str | os.PathLike[str],
                    filter_from: str | os.PathLike[str] | None) -> tuple[MapModel, IcpRefiner]:
-    """The map model and ICP of a map folder, checked to be in the frame of the run's training
-    dataset, with the map settings of an earlier ``eval-reloc --map --sigma-from`` (``filter_from``,
-    its metrics.yaml) or the defaults."""
+    """:func:`map_stage` of a map folder, checked to be in the frame of the run's training dataset,
+    with the map settings of an earlier ``eval-reloc --map --sigma-from`` (``filter_from``, its
+    metrics.yaml) or the defaults."""
     from fusionloc.reloc.eval_io import read_map_config
 
     lidar_map = read_map(map_path)
@@ -82,10 +95,4 @@ def load_map_stage(map_path: str | os.PathLike[str], run_dir: str | os.PathLike[
         frame = split_sources(str(dataset), str(lidar_map.info["split"]))[1]
         check_map_frame(lidar_map, frame, f"the run's training dataset {dataset}")
     map_config = read_map_config(filter_from) if filter_from is not None else None
-    if map_config is None:
-        log.warning("--map without --filter-from METRICS.yaml of an evaluation with --map --sigma-from: the particles "
-                    "are drawn around the CNN pose with the default spread (%g m), too narrow for a CNN with errors "
-                    "of metres", FilterConfig().init_position_m)
-        map_config = MapConfig()
-    return MapModel(lidar_map.points_world, map_config, lidar_map.source), \
-        IcpRefiner(lidar_map.points_world, lidar_map.normals_world)
+    return map_stage(lidar_map, map_config, "--filter-from METRICS.yaml of an evaluation with --map --sigma-from")

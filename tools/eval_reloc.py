@@ -80,22 +80,21 @@ def _mode(args: argparse.Namespace) -> str:
 
 
 def run_filter_config(predictor: Any, dataset: Path, args: argparse.Namespace) -> tuple[Any, Any]:
-    """The filter settings and, with ``--map``, the map model's: from the flags, or matched to the
-    run's errors on ``--sigma-from`` (the spread of the particles drawn around a CNN pose too)."""
-    from fusionloc.reloc.map_likelihood import MapConfig
-
-    config, map_config = filter_config(args), MapConfig()
+    """The filter settings and, with ``--sigma-from``, the map model's: from the flags, or matched to
+    the run's errors on ``--sigma-from`` (the spread of the particles drawn around a CNN pose too)."""
+    config = filter_config(args)
     if not args.sigma_from:
-        return config, map_config
+        return config, None
     from fusionloc.dataset.layout import read_manifest
     from fusionloc.reloc.evaluate import map_seed_config, noise_matched_config
+    from fusionloc.reloc.map_likelihood import MapConfig
 
     truth = read_manifest(dataset, args.sigma_from).T_world_cam
     T_pred = predictor.predict_split(dataset, args.sigma_from, batch_size=args.batch_size)
     config = noise_matched_config(config, T_pred, truth)
     log.info("filter sigmas from split %r: position %.3f m, quaternion %.4f", args.sigma_from,
              config.sigma_position_m, config.sigma_orientation)
-    map_config = map_seed_config(map_config, T_pred, truth)
+    map_config = map_seed_config(MapConfig(), T_pred, truth)
     if args.map is not None:
         log.info("map seeds from split %r: %s m per world axis", args.sigma_from,
                  ", ".join(f"{v:.2f}" for v in map_config.seed_position_std_m or ()))
@@ -104,15 +103,13 @@ def run_filter_config(predictor: Any, dataset: Path, args: argparse.Namespace) -
 
 def load_map(args: argparse.Namespace, map_config: Any) -> tuple[Any, Any, Any]:
     """(the map, its likelihood model, the ICP refiner) of ``--map``."""
-    from fusionloc.reloc.icp import IcpRefiner
     from fusionloc.reloc.lidar_map import read_map
-    from fusionloc.reloc.map_likelihood import MapModel
+    from fusionloc.reloc.track import map_stage
 
     lidar_map = read_map(args.map)
     log.info("map %s: %d points of split %r in frame %r", args.map, len(lidar_map), lidar_map.info.get("split"),
              lidar_map.frame)
-    return lidar_map, MapModel(lidar_map.points_world, map_config, lidar_map.source), \
-        IcpRefiner(lidar_map.points_world, lidar_map.normals_world)
+    return (lidar_map, *map_stage(lidar_map, map_config, "--sigma-from SPLIT"))
 
 
 def _report(ev: Any, out: Path) -> None:

@@ -85,3 +85,17 @@ def test_map_command_errors(campus: dict[str, Path], tmp_path: Path, capsys: pyt
     assert reloc_main([str(campus["root"] / "test1" / "recording.bag"), "--run", "run", "--calib", "c.yaml",
                        "--map", str(campus["map"]), "--no-pf", "-o", str(tmp_path / "t.tum")]) == 2
     assert "--map needs the particle filter" in capsys.readouterr().err
+
+
+def test_map_stage_without_matched_settings_warns(campus: dict[str, Path], caplog: pytest.LogCaptureFixture) -> None:
+    from fusionloc.reloc.track import map_stage
+
+    lidar_map = read_map(campus["map"])
+    matched = MapConfig(seed_position_std_m=(25.0, 1.5, 0.3))
+    with caplog.at_level("WARNING"):
+        model, _ = map_stage(lidar_map, matched, "--sigma-from SPLIT")
+    assert model.config == matched and not caplog.records
+    with caplog.at_level("WARNING"):
+        model, _ = map_stage(lidar_map, None, "--sigma-from SPLIT")
+    assert model.config == MapConfig()
+    assert any("without --sigma-from SPLIT" in r.getMessage() for r in caplog.records)

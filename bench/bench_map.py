@@ -1,6 +1,7 @@
 """LiDAR map stage: one filter step with the map at 1 000 particles against the same likelihood field
 read through a SciPy KD-tree of the map, and one ICP refinement against Open3D's registration_icp,
-on the synthetic road of :mod:`fusionloc.reloc.map_synthetic`."""
+on the synthetic road of :mod:`fusionloc.reloc.map_synthetic` and on the simulated campus (a map of
+one summer pass of the avenue, scans of an autumn pass)."""
 
 from __future__ import annotations
 
@@ -76,5 +77,51 @@ def icp_row(quick: bool) -> BenchRow:
     return BenchRow("icp-refine-ms", ours, reference, "ms/frame", reference / ours, "<= 30 ms", check(ours, "<=", 30.0))
 
 
+def _campus_icp_cases(scans: int) -> tuple[IcpRefiner, list[tuple[np.ndarray, np.ndarray]]]:
+    """The ICP of a map of ``scans`` summer scans along a campus the demo does not use (world seed 11,
+    one scan every 0.1 s of a drive), and autumn scans of 10 poses of the same drive, each with a start
+    0.25 m / 0.5 deg off."""
+    from fusionloc.calib.transforms import from_rotvec
+    from fusionloc.reloc.lidar_map import MapOptions, accumulate_map, range_mask
+    from fusionloc.sim.lidar import scan_lidar
+    from fusionloc.sim.record import default_rig
+    from fusionloc.sim.trajectory import loop_drive
+    from fusionloc.sim.world import World, build_world
+
+    summer, autumn = build_world(11, "train"), build_world(11, "test1")
+    T_map_lidar = loop_drive(summer.length_m, 1).poses(np.arange(scans) * 0.1) @ default_rig().T_base_lidar
+    rng = np.random.default_rng(0)
+
+    def scan(world: World, T: np.ndarray) -> np.ndarray:
+        p = scan_lidar(world, T, rng)
+        xyz = np.stack([p["x"], p["y"], p["z"]], axis=1).astype(np.float64)
+        return xyz[range_mask(xyz, MapOptions())]
+
+    options = MapOptions()
+    points, _ = accumulate_map(((i, scan(summer, T) @ T[:3, :3].T + T[:3, 3]) for i, T in enumerate(T_map_lidar)),
+                               options)
+    icp = IcpRefiner(points, estimate_normals(points, options.voxel_m))
+    cases = []
+    for i, T in enumerate(T_map_lidar[5::max(1, scans // 10)][:10]):
+        start = T @ from_rotvec([0.0, 0.0, np.radians(0.5)], [0.25 * np.cos(i), 0.25 * np.sin(i), 0.05])  # LiDAR frame
+        cases.append((start, scan(autumn, T)))
+    return icp, cases
+
+
+def campus_icp_row(quick: bool) -> BenchRow:
+    """Median ms of one gated ICP refinement on the campus over 10 autumn scans; reference: Open3D's
+    registration_icp on the same scan and the map within 30 m (it rebuilds its KD-tree each call)."""
+    icp, cases = _campus_icp_cases(60 if quick else 120)
+    ours, reference = [], []
+    for start, points in cases:
+        near = np.linalg.norm(icp.points[:, :2] - start[:2, 3], axis=1) < 30.0
+        target = icp.points[near], icp.normals[near]
+        ours.append(median_seconds(lambda s=start, p=points: icp.refine(s, p), 3))
+        reference.append(median_seconds(lambda s=start, p=points, m=target: open3d_refine(*m, s, p, icp.config),
+                                        1 if quick else 3))
+    ms, ref_ms = float(np.median(ours) * 1e3), float(np.median(reference) * 1e3)
+    return BenchRow("icp-refine-campus-ms", ms, ref_ms, "ms/frame", ref_ms / ms, "<= 30 ms", check(ms, "<=", 30.0))
+
+
 def rows(quick: bool) -> list[BenchRow]:
-    return [map_update_row(quick), icp_row(quick)]
+    return [map_update_row(quick), icp_row(quick), campus_icp_row(quick)]

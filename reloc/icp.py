@@ -7,10 +7,13 @@ point per ``map_voxel_m`` voxel, with its normal) by Gauss-Newton on the point-t
 rᵢ + (pᵢ × nᵢ) · ω + nᵢ · v). It is Open3D's ``registration_icp`` with
 ``TransformationEstimationPointToPlane``, but over a SciPy KD-tree of the whole map built once:
 Open3D rebuilds the target's KD-tree on every call, which alone takes longer than the frame
-(``bench/bench_map.py`` times both). The result is accepted when its fitness (fraction of scan
-points with a correspondence) is at least ``min_fitness``, the RMSE of its point-to-plane residuals
-at most ``max_rmse_m``, and it moves the estimate by at most ``max_correction_m`` /
-``max_correction_deg``; otherwise the filter's pose is kept (the fallback).
+(``bench/bench_map.py`` times both). The iterations run on ``coarse_points`` of the scan
+points until they converge, then ``fine_iterations`` more on all ``max_points``: the
+correspondences are what costs, and most iterations need only a few hundred. The result is
+accepted when its fitness (fraction of scan points with a correspondence) is at least
+``min_fitness``, the RMSE of its point-to-plane residuals at most ``max_rmse_m``, and it moves the
+estimate by at most ``max_correction_m`` / ``max_correction_deg``; otherwise the filter's pose is
+kept (the fallback).
 """
 
 from __future__ import annotations
@@ -35,6 +38,8 @@ class IcpConfig:
 
     voxel_m: float = 0.5
     max_points: int = 1500
+    coarse_points: int = 500
+    fine_iterations: int = 2
     map_voxel_m: float = 0.2
     max_correspondence_m: float = 0.5
     iterations: int = 10
@@ -49,10 +54,12 @@ class IcpConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise FilterError(f"icp {name}: expected a finite value > 0, got {value}")
-        if self.max_points < 10:
-            raise FilterError(f"icp max_points: expected >= 10, got {self.max_points}")
-        if self.iterations < 1:
-            raise FilterError(f"icp iterations: expected >= 1, got {self.iterations}")
+        if not 10 <= self.coarse_points <= self.max_points:
+            raise FilterError(f"icp points: expected 10 <= coarse_points <= max_points, got {self.coarse_points} "
+                              f"and {self.max_points}")
+        if not 1 <= self.fine_iterations <= self.iterations:
+            raise FilterError(f"icp iterations: expected 1 <= fine_iterations <= iterations, got "
+                              f"{self.fine_iterations} and {self.iterations}")
         if not 0 < self.min_fitness <= 1:
             raise FilterError(f"icp min_fitness: expected in (0, 1], got {self.min_fitness}")
 
@@ -93,23 +100,25 @@ class IcpRefiner:
         src = pts[voxel_subsample(pts, c.voxel_m, c.max_points, np.random.default_rng(0))] if len(pts) else pts
         if len(src) < 10:
             return IcpResult(T0, False, 0.0, float("nan"), "too few scan points")
-        T = T0.copy()
-        fitness, rmse = 0.0, float("nan")
-        for _ in range(c.iterations):
-            world = src @ T[:3, :3].T + T[:3, 3]
-            dist, idx = self.tree.query(world, distance_upper_bound=c.max_correspondence_m)
-            ok = np.isfinite(dist)
-            fitness = float(ok.mean())
-            if ok.sum() < 6:
-                return IcpResult(T0, False, fitness, float("nan"), "no correspondences")
-            p, q, n = world[ok], self.points[idx[ok]], self.normals[idx[ok]]
-            r = np.einsum("ij,ij->i", p - q, n)
-            rmse = float(np.sqrt(np.mean(r**2)))
-            J = np.hstack([np.cross(p, n), n])  # d r / d [ω, v] of the left perturbation
-            delta = np.linalg.lstsq(J, -r, rcond=None)[0]
-            T = from_rotvec(delta[:3], delta[3:]) @ T
-            if np.linalg.norm(delta[:3]) < 1e-4 and np.linalg.norm(delta[3:]) < 1e-3:  # 0.006 deg, 1 mm
-                break
+        coarse = src[np.random.default_rng(1).permutation(len(src))[:c.coarse_points]]
+        T, fitness, rmse = T0, 0.0, float("nan")
+        # iterate on a subset until it converges, then polish on all points (the gates see the last pass)
+        for source, iterations in ((coarse, c.iterations - c.fine_iterations), (src, c.fine_iterations)):
+            for _ in range(iterations):
+                world = source @ T[:3, :3].T + T[:3, 3]
+                dist, idx = self.tree.query(world, distance_upper_bound=c.max_correspondence_m)
+                ok = np.isfinite(dist)
+                fitness = float(ok.mean())
+                if ok.sum() < 6:
+                    return IcpResult(T0, False, fitness, float("nan"), "no correspondences")
+                p, q, n = world[ok], self.points[idx[ok]], self.normals[idx[ok]]
+                r = np.einsum("ij,ij->i", p - q, n)
+                rmse = float(np.sqrt(np.mean(r**2)))
+                J = np.hstack([np.cross(p, n), n])  # d r / d [ω, v] of the left perturbation
+                delta = np.linalg.lstsq(J, -r, rcond=None)[0]
+                T = from_rotvec(delta[:3], delta[3:]) @ T
+                if np.linalg.norm(delta[:3]) < 1e-4 and np.linalg.norm(delta[3:]) < 1e-3:  # 0.006 deg, 1 mm
+                    break
         rot_deg, trans_m = transform_error(T, T0)
         if fitness < c.min_fitness:
             return IcpResult(T0, False, fitness, rmse, f"fitness {fitness:.2f} < {c.min_fitness}")

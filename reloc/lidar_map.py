@@ -10,6 +10,10 @@ split's ground-truth track when the cloud has a per-point time field
 (:func:`fusionloc.dataset.deskew.deskew_points`), then mapped by
 ``p_world = T_world_cam(t_image) @ T_cam_lidar @ p_lidar``.
 
+The map also keeps its route, ``MAP/route.tum``: the split's ground-truth camera poses, the places
+and headings from which it was seen. The filter draws some of its candidates along it, so that it
+can find itself on the map however far off the CNN is.
+
 Consistency rule (optional, ``min_passes``): a voxel is kept only when it was seen on at least that
 many passes; observations of one voxel more than ``pass_gap_s`` apart belong to separate passes, so
 a pedestrian or a car that moved between two passes is dropped while the static scene stays.
@@ -31,12 +35,14 @@ from numpy.typing import NDArray
 
 from fusionloc import __version__
 from fusionloc.config import read_yaml_mapping
+from fusionloc.dataset.poses import PoseTrack
+from fusionloc.dataset.tum import read_tum, write_tum
 from fusionloc.errors import DatasetError, FormatError
 
 Array = NDArray[np.float64]
 log = logging.getLogger(__name__)
 
-MAP_PLY, MAP_YAML = "map.ply", "map.yaml"
+MAP_PLY, MAP_YAML, ROUTE_TUM = "map.ply", "map.yaml", "route.tum"
 NORMAL_NEIGHBOURS = 20
 DESKEW_TOLERANCE_NS = 150_000_000  # a scan's first and last points lie up to one revolution beyond a pose
 
@@ -64,12 +70,15 @@ class MapOptions:
 
 @dataclass(frozen=True)
 class LidarMap:
-    """Map points (N,3) and unit normals (N,3) in the world frame ``frame``, with its ``map.yaml``."""
+    """Map points (N,3) and unit normals (N,3) in the world frame ``frame``, with its ``map.yaml``,
+    and the camera poses it was built from (its route, ``T_world_cam`` at the image stamps; None for a
+    map without one)."""
 
     points_world: Array
     normals_world: Array
     info: dict[str, Any]
     source: str = ""
+    route: PoseTrack | None = None
 
     @property
     def frame(self) -> str:
@@ -229,8 +238,6 @@ def build_split_map(dataset: str | os.PathLike[str], split: str, options: MapOpt
     from tqdm import tqdm
 
     from fusionloc.dataset.deskew import deskew_points
-    from fusionloc.dataset.poses import PoseTrack
-    from fusionloc.dataset.tum import read_tum
 
     opts = options or MapOptions()
     bags, world_frame, T_cam_lidar = split_sources(dataset, split)
@@ -269,7 +276,9 @@ def build_split_map(dataset: str | os.PathLike[str], split: str, options: MapOpt
         "tool": {"name": "build-map", "version": __version__},
         "created": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
     }
-    return LidarMap(points, estimate_normals(points, opts.voxel_m), info, str(dataset))
+    info["route"] = f"{ROUTE_TUM}: the {len(T_world_cam)} poses of {split}/poses.tum"
+    route = PoseTrack(stamps_ns, T_world_cam, world_frame, "camera")
+    return LidarMap(points, estimate_normals(points, opts.voxel_m), info, str(dataset), route)
 
 
 def write_map(out_dir: str | os.PathLike[str], lidar_map: LidarMap, *, overwrite: bool = False,
@@ -286,6 +295,9 @@ def write_map(out_dir: str | os.PathLike[str], lidar_map: LidarMap, *, overwrite
         if not o3d.io.write_point_cloud(tmp / MAP_PLY, cloud, write_ascii=False):
             raise FormatError(f"{Path(out_dir) / MAP_PLY}: Open3D could not write the map")
         (tmp / MAP_YAML).write_text(yaml.safe_dump(lidar_map.info, sort_keys=False), encoding="utf-8")
+        if lidar_map.route is not None:
+            write_tum(tmp / ROUTE_TUM, lidar_map.route.stamps_ns, lidar_map.route.T_parent_child,
+                      comment="the map's route: the camera poses (T_world_cam) its scans were taken from")
         if fields is not None:
             fields.save_fields(tmp)
     return Path(out_dir)
@@ -313,7 +325,10 @@ def read_map(path: str | os.PathLike[str]) -> LidarMap:
         raise FormatError(f"{ply}: NaN or inf in the map points")
     normals = (np.asarray(cloud.normals, dtype=np.float64) if cloud.has_normals()
                else estimate_normals(points, float(info.get("voxel_m", 0.1))))
-    return LidarMap(points, normals, info, str(root))
+    route_tum = root / ROUTE_TUM
+    route = PoseTrack.from_unsorted(*read_tum(route_tum), str(info["frame"]), "camera", str(route_tum)) \
+        if route_tum.is_file() else None
+    return LidarMap(points, normals, info, str(root), route)
 
 
 def check_map_frame(lidar_map: LidarMap, world_frame: str, what: str) -> None:

@@ -28,6 +28,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+from fusionloc.dataset.poses import PoseTrack
 from fusionloc.errors import FilterError
 
 Array = NDArray[np.float64]
@@ -48,6 +49,11 @@ class MapConfig:
     the filter's ``recovery_after`` lost frames in a row the particles are drawn again around the CNN.
     For ``coarse_frames`` frames after such a draw the particles are weighed with the coarse field, whose
     wider truncation holds them while their velocities (unknown at a draw) settle.
+    ``route_fraction`` of the candidates of a draw lie along the map's route instead (a route pose,
+    ``route_spread_m`` per horizontal axis and a tenth of it vertically, with the route's heading and
+    velocity), when the map has one: however far off the CNN is, some candidates lie where the robot is.
+    ``far_frames``: after this many frames in a row whose CNN pose lies beyond the gate of every
+    particle the particles are drawn again as well (a scan may fit a look-alike place).
     """
 
     cell_m: float = 0.1
@@ -65,6 +71,9 @@ class MapConfig:
     inlier_m: float = 0.3
     coarse_frames: int = 3
     lost_fraction: float = 0.7
+    route_fraction: float = 0.5
+    route_spread_m: float = 1.0
+    far_frames: int = 10
 
     def __post_init__(self) -> None:
         for name in ("cell_m", "init_cell_m", "scan_voxel_m", "sigma_m", "truncation_m", "effective_points",
@@ -77,6 +86,8 @@ class MapConfig:
             raise FilterError(f"map scan_points: expected >= 10, got {self.scan_points}")
         if self.coarse_frames < 0:
             raise FilterError(f"map coarse_frames: expected >= 0, got {self.coarse_frames}")
+        if self.far_frames < 1:
+            raise FilterError(f"map far_frames: expected >= 1, got {self.far_frames}")
         if self.init_candidates < 1:
             raise FilterError(f"map init_candidates: expected >= 1, got {self.init_candidates}")
         if not (math.isfinite(self.position_noise_m) and self.position_noise_m >= 0):
@@ -90,6 +101,10 @@ class MapConfig:
             raise FilterError(f"map inlier_m: at most truncation_m ({self.truncation_m} m), got {self.inlier_m}")
         if not 0 < self.lost_fraction < 1:
             raise FilterError(f"map lost_fraction: expected in (0, 1), got {self.lost_fraction}")
+        if not 0 <= self.route_fraction < 1:
+            raise FilterError(f"map route_fraction: expected in [0, 1), got {self.route_fraction}")
+        if not (math.isfinite(self.route_spread_m) and self.route_spread_m >= 0):
+            raise FilterError(f"map route_spread_m: expected a finite value >= 0, got {self.route_spread_m}")
 
     def to_dict(self) -> dict[str, object]:
         data = asdict(self)
@@ -249,12 +264,22 @@ class MapModel:
     """The likelihood field of a map (points (N,3) in the world frame) with its settings."""
 
     def __init__(self, points_world: Array, config: MapConfig | None = None,
-                 cache_dir: str | os.PathLike[str] | None = None) -> None:
+                 cache_dir: str | os.PathLike[str] | None = None, route: PoseTrack | None = None) -> None:
         """``cache_dir``: where the two fields are kept as ``field_<cell>_<max>.npz`` (``build-map``
-        writes those of the default settings beside the map); a field not there is computed."""
+        writes those of the default settings beside the map); a field not there is computed.
+        ``route``: the camera poses the map was recorded from (``T_world_cam``), or None."""
         self.config = config or MapConfig()
         c = self.config
         pts = np.asarray(points_world, dtype=np.float64)
+        # the route's positions (K,3), quaternions (K,4) x y z w and velocities (K,3) m/s
+        self.route: tuple[Array, Array, Array] | None = None
+        if route is not None:
+            from scipy.spatial.transform import Rotation
+
+            xyz = route.T_parent_child[:, :3, 3].copy()
+            t_s = (route.stamps_ns - route.stamps_ns[0]) * 1e-9
+            velocity = np.gradient(xyz, t_s, axis=0) if len(xyz) > 1 else np.zeros_like(xyz)
+            self.route = xyz, Rotation.from_matrix(route.T_parent_child[:, :3, :3]).as_quat(), velocity
         self.field = self._field(pts, c.cell_m, c.truncation_m, cache_dir)
         self.coarse_field = self._field(pts, c.init_cell_m, c.init_truncation_m, cache_dir)
 

@@ -18,12 +18,18 @@ is re-seeded around the latest measurement (``reseed``), which recovers from a k
 A missing or NaN measurement predicts only.
 
 With a map (:class:`~fusionloc.reloc.map_likelihood.MapModel`) each step also weighs the particles by
-how the frame's scan fits the map, and the CNN only seeds: the first CNN pose and, after
-``recovery_after`` frames in a row whose scan fits the map poorly at the estimate or whose CNN pose
-lies outside the gate of every particle (``lost``), the latest one draw ``init_candidates`` x N
-candidates that the scan's likelihood resamples to N particles; the CNN's likelihood is still
-applied (with its sigmas) but never rejected. A frame whose scan has no point inside the map's grid
-(``offmap``) is weighed by the CNN alone.
+how the frame's scan fits the map, and the CNN only seeds: at the first CNN pose and after
+``recovery_after`` frames in a row whose scan fits the map poorly at the estimate (``lost``),
+``init_candidates`` x N candidates are drawn around the latest CNN pose and, when the map has a
+route, along it; the scan's likelihood resamples them to N particles. A CNN pose far from the
+particles does not make the filter lost: in another season the CNN can be tens of metres off
+while the scan fits. But a scan can also fit a look-alike place, so after the map's
+``far_frames`` frames in a row whose CNN pose lies beyond the gate of every particle (``far``)
+the weakest ``reseed_fraction`` of the particles are drawn around the CNN pose, and that frame's
+scan alone (without the CNN) weighs them all: they stay only if they fit as well. The CNN's
+likelihood is applied (with its sigmas) truncated at the gate: a particle beyond the gate is
+weighed as one on it, so that a CNN far off does not drag the particles off the fit. A frame
+whose scan has no point inside the map's grid (``offmap``) is weighed by the CNN alone.
 """
 
 from __future__ import annotations
@@ -49,7 +55,7 @@ STATE_DIM = 13
 
 LOG_UNDERFLOW = math.log(np.finfo(np.float64).tiny)  # below this exp() is 0 in float64
 
-EVENTS = ("init", "update", "predict", "outlier", "degenerate", "reseed", "waiting", "map", "lost", "offmap")
+EVENTS = ("init", "update", "predict", "outlier", "degenerate", "reseed", "waiting", "map", "lost", "offmap", "far")
 
 # a frame's scan for the map model: points (M,3) in the camera frame and each point's time (M,) in s
 # after the frame's stamp, or None when the cloud has no per-point times
@@ -173,6 +179,7 @@ class ParticleFilter:
         self.last_stamp_ns: int | None = None
         self.inconsistent_run = 0
         self.coarse_left = 0  # frames still weighed with the map's coarse field after a draw
+        self.far_run = 0  # frames in a row whose CNN pose lay beyond the gate of every particle (with a map)
         self._process_std = np.repeat([c.velocity_noise_m_s, c.angular_velocity_noise_rad_s], 3)[:, None]
         self._init_std = np.repeat(
             [c.init_position_m, c.init_orientation_rad, c.init_velocity_m_s, c.init_angular_velocity_rad_s], 3
@@ -185,8 +192,8 @@ class ParticleFilter:
         seed_std = None if map_model is None else map_model.config.seed_position_std_m
         if seed_std is not None:
             self._init_std[0:3, 0] = seed_std
-        if map_model is not None:
-            self._init_std[6:9, 0] = map_model.config.seed_velocity_m_s
+        if map_model is not None:  # a ground rig's vertical speed is a tenth of its horizontal one at most
+            self._init_std[6:9, 0] = map_model.config.seed_velocity_m_s * np.array([1.0, 1.0, 0.1])
 
     # -- particle set ----------------------------------------------------------------------------
     def _draw(self, k: int, position: Array, quat_xyzw: Array, velocity: Array, angular: Array) -> Array:
@@ -205,15 +212,31 @@ class ParticleFilter:
         self.state[:, rows] = self._draw(self.state[:, rows].shape[1], position, quat_xyzw, velocity, angular)
 
     def _map_seed(self, position: Array, quat_xyzw: Array, points_cam: Array | None) -> None:
-        """All particles from ``init_candidates`` x N draws around the CNN pose, resampled by the scan's
-        likelihood with the wider ``init_truncation_m`` (and the CNN's); velocities keep the current mean."""
+        """All particles from ``init_candidates`` x N candidates, drawn around the CNN pose and (the
+        map's ``route_fraction``) along its route, resampled by the scan's likelihood with the wider
+        ``init_truncation_m`` and the CNN's truncated at the gate; velocities around the current mean,
+        or the route's."""
         assert self.map_model is not None
         c, n = self.map_model.config, self.config.particles
         velocity = self.state[VEL] @ self.weights if self.initialised else np.zeros(3)
         angular = self.state[ANG] @ self.weights if self.initialised else np.zeros(3)
-        candidates = self._draw(c.init_candidates * n, position, quat_xyzw, velocity, angular)
-        loglik, _ = self._log_likelihood(position, quat_xyzw, candidates)
-        if points_cam is not None and len(points_cam):
+        total = c.init_candidates * n
+        route = self.map_model.route
+        scanned = points_cam is not None and len(points_cam) > 0
+        on_route = int(round(c.route_fraction * total)) if route is not None and scanned else 0
+        candidates = self._draw(total - on_route, position, quat_xyzw, velocity, angular)
+        if on_route:
+            assert route is not None
+            picked = self.rng.integers(0, len(route[0]), on_route)
+            along = self._draw(on_route, np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), velocity, angular)
+            spread = c.route_spread_m * np.array([1.0, 1.0, 0.1])
+            along[POS] = route[0][picked].T + self.rng.standard_normal((3, on_route)) * spread[:, None]
+            along[QUAT] = quat.multiply(along[QUAT].T, route[1][picked]).T  # the drawn rotation noise, then the route's
+            along[VEL] += route[2][picked].T - velocity[:, None]
+            candidates = np.concatenate([candidates, along], axis=1)
+        loglik, _ = self._log_likelihood(position, quat_xyzw, candidates, truncated=scanned)
+        if scanned:
+            assert points_cam is not None
             loglik += self.map_model.log_likelihood(candidates[POS], candidates[QUAT], points_cam, coarse=True)[0]
         w = np.exp(loglik - loglik.max())
         edges = np.cumsum(w / w.sum())
@@ -244,15 +267,20 @@ class ParticleFilter:
         q_rows /= np.sqrt(np.einsum("ij,ij->j", q_rows, q_rows))
         s[QUAT] = q_rows
 
-    def _log_likelihood(self, position: Array, quat_xyzw: Array, state: Array | None = None) -> tuple[Array, bool]:
-        """Per-particle log-likelihood and whether any particle lies inside the gate."""
+    def _log_likelihood(self, position: Array, quat_xyzw: Array, state: Array | None = None,
+                        truncated: bool = False) -> tuple[Array, bool]:
+        """Per-particle log-likelihood and whether any particle lies inside the gate. ``truncated``:
+        each squared distance is capped at the gate's, so that a particle beyond the gate is weighed
+        as one on it (a measurement far off then moves no particle)."""
         s = self.state if state is None else state
         d = s[POS] - position[:, None]
         dp2 = np.einsum("ij,ij->j", d, d)
         absdot = np.abs(quat_xyzw @ s[QUAT])
+        inside = bool(np.any((dp2 <= self._gate_p2) & (absdot >= self._gate_dot)))
+        if truncated:
+            dp2, absdot = np.minimum(dp2, self._gate_p2), np.maximum(absdot, self._gate_dot)
         # ‖q̂ - q‖² on the nearer hemisphere = 2 - 2|⟨q̂, q⟩|
         loglik = -(dp2 * self._inv_2sp2 + (2.0 - 2.0 * absdot) * self._inv_2sq2)
-        inside = bool(np.any((dp2 <= self._gate_p2) & (absdot >= self._gate_dot)))
         return loglik, inside
 
     def _normalise(self) -> None:
@@ -376,6 +404,12 @@ class ParticleFilter:
         events: list[str] = []
         loglik = np.zeros(self.config.particles)
         on_map = False
+        probation = measured is not None and self.far_run >= self.map_model.config.far_frames
+        if probation:
+            assert measured is not None
+            self._reseed(*measured)  # a look-alike place? candidates at the CNN's, which this scan alone weighs
+            self.far_run = 0
+            events.append("reseed")
         if points_cam is not None and len(points_cam):
             coarse = self.coarse_left > 0
             self.coarse_left -= int(coarse)
@@ -385,23 +419,27 @@ class ParticleFilter:
                 loglik += map_loglik
         if not on_map and points_cam is not None:
             events.append("offmap")
-        inside_gate = True
         if measured is not None:
-            cnn_loglik, inside_gate = self._log_likelihood(*measured)
-            loglik += cnn_loglik
+            cnn_loglik, inside_gate = self._log_likelihood(*measured, truncated=on_map)
+            if not (probation and on_map):
+                loglik += cnn_loglik
+            self.far_run = 0 if inside_gate else self.far_run + 1
+            if not inside_gate:
+                events.append("far")
         self.log_weights += loglik
         self._normalise()
         if on_map:
             assert points_cam is not None
             T, _ = self._estimate()
             fit = self.map_model.inlier_fraction(T, points_cam)
-            lost = not inside_gate or fit < self.map_model.config.lost_fraction
+            lost = fit < self.map_model.config.lost_fraction
             self.inconsistent_run = self.inconsistent_run + 1 if lost else 0
             events.append("lost" if lost else "map")
         if measured is not None and self.inconsistent_run >= self.config.recovery_after:
             self._map_seed(*measured, points_cam)
-            self.inconsistent_run = 0
+            self.inconsistent_run = self.far_run = 0
             events.append("reseed")
+
         if not events:
             events.append("predict" if measured is None else "update")
         elif events == ["offmap"]:

@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 from tqdm import tqdm
 
 from fusionloc.reloc.icp import IcpRefiner
-from fusionloc.reloc.lidar_map import LidarMap, check_map_frame, read_map, split_sources
+from fusionloc.reloc.lidar_map import ROUTE_TUM, LidarMap, check_map_frame, read_map, split_sources
 from fusionloc.reloc.map_likelihood import MapConfig, MapModel
 from fusionloc.reloc.particle_filter import FilterConfig, FilteredSequence
 from fusionloc.reloc.relocalizer import Relocalizer
@@ -78,7 +78,10 @@ def map_stage(lidar_map: LidarMap, map_config: MapConfig | None, settings_hint: 
                     "(%g m), too narrow for a CNN with errors of metres", settings_hint,
                     FilterConfig().init_position_m)
         map_config = MapConfig()
-    return MapModel(lidar_map.points_world, map_config, lidar_map.source), \
+    if lidar_map.route is None:
+        log.warning("map %s has no route (%s): the particles are drawn around the CNN pose only, so a CNN far "
+                    "off never reaches the true pose; rebuild the map with build-map", lidar_map.source, ROUTE_TUM)
+    return MapModel(lidar_map.points_world, map_config, lidar_map.source, lidar_map.route), \
         IcpRefiner(lidar_map.points_world, lidar_map.normals_world)
 
 

@@ -99,3 +99,23 @@ def test_map_stage_without_matched_settings_warns(campus: dict[str, Path], caplo
         model, _ = map_stage(lidar_map, None, "--sigma-from SPLIT")
     assert model.config == MapConfig()
     assert any("without --sigma-from SPLIT" in r.getMessage() for r in caplog.records)
+
+
+def test_route_candidates_find_the_robot_however_far_off_the_cnn(campus: dict[str, Path]) -> None:
+    """A CNN 25 m off with a seed spread of 2 m: only the candidates drawn along the map's route reach
+    the true pose, and a CNN pose beyond the gate does not drag the particles away from the fit."""
+    stamps, T_gt = read_tum(campus["data"] / "test1" / "poses.tum")
+    rng = np.random.default_rng(5)
+    T_cnn = T_gt.copy()
+    T_cnn[:, :3, 3] += [25.0, 0.5, 0.0] + rng.normal(0, [1.0, 0.3, 0.05], (len(T_gt), 3))
+    lidar_map = read_map(campus["map"])
+    assert lidar_map.route is not None and len(lidar_map.route) == 90
+    config = FilterConfig(sigma_position_m=2.0, sigma_orientation=0.01, init_position_m=2.0)
+    icp = IcpRefiner(lidar_map.points_world, lidar_map.normals_world)
+    errors = {}
+    for name, route in (("route", lidar_map.route), ("none", None)):
+        model = MapModel(lidar_map.points_world, MapConfig(), campus["map"], route)
+        run = map_filter_sequence(stamps, T_cnn, split_camera_scans(campus["data"], "test1"), config, model, icp, rng=2)
+        errors[name] = pose_errors(run.T_world_cam_icp[10:], T_gt[10:], "icp", "gt")[0]
+    assert np.median(errors["route"]) <= 0.10 and np.percentile(errors["route"], 95) <= 0.3, errors["route"]
+    assert np.median(errors["none"]) > 5.0  # drawn around the CNN alone, no candidate reaches the robot

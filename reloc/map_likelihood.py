@@ -53,7 +53,8 @@ class MapConfig:
     ``route_spread_m`` per horizontal axis and a tenth of it vertically, with the route's heading and
     velocity), when the map has one: however far off the CNN is, some candidates lie where the robot is.
     ``far_frames``: after this many frames in a row whose CNN pose lies beyond the gate of every
-    particle the particles are drawn again as well (a scan may fit a look-alike place).
+    particle the scan is tried around the CNN pose, and the particles are drawn again when it fits
+    there by more than ``far_margin`` (log-likelihood, coarse field) better (a look-alike place).
     """
 
     cell_m: float = 0.1
@@ -74,10 +75,11 @@ class MapConfig:
     route_fraction: float = 0.5
     route_spread_m: float = 1.0
     far_frames: int = 10
+    far_margin: float = 20.0
 
     def __post_init__(self) -> None:
         for name in ("cell_m", "init_cell_m", "scan_voxel_m", "sigma_m", "truncation_m", "effective_points",
-                     "seed_velocity_m_s",
+                     "seed_velocity_m_s", "far_margin",
                      "init_truncation_m", "inlier_m"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):

@@ -25,8 +25,9 @@ route, along it; the scan's likelihood resamples them to N particles. A CNN pose
 particles does not make the filter lost: in another season the CNN can be tens of metres off
 while the scan fits. But a scan can also fit a look-alike place, so after the map's
 ``far_frames`` frames in a row whose CNN pose lies beyond the gate of every particle (``far``)
-the weakest ``reseed_fraction`` of the particles are drawn around the CNN pose, and that frame's
-scan alone (without the CNN) weighs them all: they stay only if they fit as well. The CNN's
+the scan is tried around the CNN pose: when some of ``init_candidates`` x N draws there fit it
+(coarse field) by more than ``far_margin`` better than the estimate, the particles are drawn
+again as when lost. The CNN's
 likelihood is applied (with its sigmas) truncated at the gate: a particle beyond the gate is
 weighed as one on it, so that a CNN far off does not drag the particles off the fit. A frame
 whose scan has no point inside the map's grid (``offmap``) is weighed by the CNN alone.
@@ -404,12 +405,6 @@ class ParticleFilter:
         events: list[str] = []
         loglik = np.zeros(self.config.particles)
         on_map = False
-        probation = measured is not None and self.far_run >= self.map_model.config.far_frames
-        if probation:
-            assert measured is not None
-            self._reseed(*measured)  # a look-alike place? candidates at the CNN's, which this scan alone weighs
-            self.far_run = 0
-            events.append("reseed")
         if points_cam is not None and len(points_cam):
             coarse = self.coarse_left > 0
             self.coarse_left -= int(coarse)
@@ -421,8 +416,7 @@ class ParticleFilter:
             events.append("offmap")
         if measured is not None:
             cnn_loglik, inside_gate = self._log_likelihood(*measured, truncated=on_map)
-            if not (probation and on_map):
-                loglik += cnn_loglik
+            loglik += cnn_loglik
             self.far_run = 0 if inside_gate else self.far_run + 1
             if not inside_gate:
                 events.append("far")
@@ -435,7 +429,11 @@ class ParticleFilter:
             lost = fit < self.map_model.config.lost_fraction
             self.inconsistent_run = self.inconsistent_run + 1 if lost else 0
             events.append("lost" if lost else "map")
-        if measured is not None and self.inconsistent_run >= self.config.recovery_after:
+        far_long = on_map and self.far_run >= self.map_model.config.far_frames
+        if far_long:
+            self.far_run = 0
+        if measured is not None and (self.inconsistent_run >= self.config.recovery_after
+                                     or (far_long and self._fits_better_near(*measured, points_cam))):
             self._map_seed(*measured, points_cam)
             self.inconsistent_run = self.far_run = 0
             events.append("reseed")
@@ -445,6 +443,19 @@ class ParticleFilter:
         elif events == ["offmap"]:
             events.append("predict" if measured is None else "update")
         return self._finish(tuple(events))
+
+    def _fits_better_near(self, position: Array, quat_xyzw: Array, points_cam: Array | None) -> bool:
+        """Whether the best of ``init_candidates`` x N draws around the CNN pose fits the scan (coarse
+        field) by more than the map's ``far_margin`` better than the estimate does: a look-alike place."""
+        assert self.map_model is not None and points_cam is not None
+        c = self.map_model.config
+        zero = np.zeros(3)
+        candidates = self._draw(c.init_candidates * self.config.particles, position, quat_xyzw, zero, zero)
+        near = self.map_model.log_likelihood(candidates[POS], candidates[QUAT], points_cam, coarse=True)[0].max()
+        T, _ = self._estimate()
+        here = self.map_model.log_likelihood(T[:3, 3, None], quat.from_matrix(T[:3, :3])[:, None], points_cam,
+                                             coarse=True)[0][0]
+        return bool(near > here + c.far_margin)
 
     def _reseed(self, position: Array, quat_xyzw: Array) -> None:
         """Replace the lowest-weight fraction of particles by draws around the measurement."""

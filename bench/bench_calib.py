@@ -50,7 +50,7 @@ def sim_sweep(poses: int, extrinsic_seed: int) -> tuple[Recording, np.ndarray]:
 
 
 @dataclass
-class _Case:
+class CalibCase:
     """One calibration run against its truth: per-axis error and 1-sigma (deg, cm), whether it
     was flagged (poorly observed axis, optimum on the search bound, or refused)."""
 
@@ -60,16 +60,16 @@ class _Case:
     refused: bool = False
 
 
-def _case(run: CalibrationRun | None, T_true: NDArray[np.float64]) -> _Case:
+def calib_case(run: CalibrationRun | None, T_true: NDArray[np.float64]) -> CalibCase:
     if run is None:
-        return _Case(np.full(6, np.nan), np.full(6, np.nan), True, True)
+        return CalibCase(np.full(6, np.nan), np.full(6, np.nan), True, True)
     rotvec, t = to_rotvec(T_true @ np.linalg.inv(run.T_cam_lidar))  # T_true = Exp(e) T_est
     sigma = np.array([run.fine.uncertainty[a] for a in AXES])
-    return _Case(np.concatenate([np.degrees(rotvec), t * 100]), sigma,
+    return CalibCase(np.concatenate([np.degrees(rotvec), t * 100]), sigma,
                  bool(run.poorly_observed or run.fine.at_bound))
 
 
-def _accuracy_rows(prefix: str, cases: list[_Case], rot_median: float | None, cm_median: float | None
+def accuracy_rows(prefix: str, cases: list[CalibCase], rot_median: float | None, cm_median: float | None
                    ) -> list[BenchRow]:
     """Median / 90th percentile / worst rotation and translation error, 3-sigma coverage and the
     unflagged large errors over ``cases`` (refused runs count only in the last row)."""
@@ -109,12 +109,12 @@ def _sim_rows(quick: bool) -> list[BenchRow]:
             run = calibrate(recording, progress=False, rng=seed)
         except FusionlocError as err:  # a refused sweep counts as flagged, reported below
             logging.getLogger(__name__).warning("sim sweep %d failed: %s", seed, err)
-            final.append(_case(None, truth))
+            final.append(calib_case(None, truth))
             continue
-        final.append(_case(run, truth))
+        final.append(calib_case(run, truth))
         if run.coarse is not None:
             coarse.append(transform_error(run.coarse.T_cam_lidar, truth))
-    rows = _accuracy_rows("calib-sim", final, 0.03, 0.3)
+    rows = accuracy_rows("calib-sim", final, 0.03, 0.3)
     c = np.array(coarse).reshape(-1, 2)
     rot, cm = float(np.median(c[:, 0])), float(np.median(c[:, 1]) * 100)
     rows.append(BenchRow("calib-sim-coarse-rot-deg-median", rot, None, "deg", None, "<= 1.0", check(rot, "<=", 1.0)))
@@ -122,7 +122,19 @@ def _sim_rows(quick: bool) -> list[BenchRow]:
     return rows
 
 
-def _kitti_cases(folder: Path, frames: tuple[int, int], starts: int) -> tuple[list[_Case], float]:
+def starts_around(T: NDArray[np.float64], starts: int, rng: np.random.Generator) -> list[NDArray[np.float64]]:
+    """``T`` itself, then ``starts`` starts perturbed by 1-2 deg and 5-10 cm in random directions (the
+    first draw, made for ``T`` too, keeps the documented KITTI starts)."""
+    out = []
+    for k in range(starts + 1):
+        axis, shift = rng.normal(size=3), rng.normal(size=3)
+        rot = axis / np.linalg.norm(axis) * np.radians(2.0) * rng.uniform(0.5, 1.0)
+        trans = shift / np.linalg.norm(shift) * 0.10 * rng.uniform(0.5, 1.0)
+        out.append(T if k == 0 else perturb(T, rot, trans))
+    return out
+
+
+def _kitti_cases(folder: Path, frames: tuple[int, int], starts: int) -> tuple[list[CalibCase], float]:
     """Targetless runs on ``folder``'s frames: from KITTI's calibration (returns how far it moved, cm)
     and from ``starts`` starts perturbed by 1-2 deg / 5-10 cm, against KITTI's calibration."""
     from fusionloc.calib.pipeline import calibrate
@@ -132,22 +144,17 @@ def _kitti_cases(folder: Path, frames: tuple[int, int], starts: int) -> tuple[li
     T_kitti = recording.T_cam_lidar_init
     if T_kitti is None:
         raise DatasetError(f"{folder}: no KITTI calibration")
-    rng = np.random.default_rng(7)
     cases, moved_cm = [], float("nan")
-    for k in range(starts + 1):
-        axis, shift = rng.normal(size=3), rng.normal(size=3)
-        rot = axis / np.linalg.norm(axis) * np.radians(2.0) * rng.uniform(0.5, 1.0)
-        trans = shift / np.linalg.norm(shift) * 0.10 * rng.uniform(0.5, 1.0)
-        start = T_kitti if k == 0 else perturb(T_kitti, rot, trans)
+    for k, start in enumerate(starts_around(T_kitti, starts, np.random.default_rng(7))):
         try:
             run = calibrate(recording, targetless=True, T_init=start, progress=False)
         except FusionlocError as err:
             logging.getLogger(__name__).warning("%s: refused: %s", folder, err)
-            cases.append(_case(None, T_kitti))
+            cases.append(calib_case(None, T_kitti))
             continue
         if k == 0:
             moved_cm = float(np.linalg.norm(run.T_cam_lidar[:3, 3] - T_kitti[:3, 3]) * 100)
-        cases.append(_case(run, T_kitti))
+        cases.append(calib_case(run, T_kitti))
     return cases, moved_cm
 
 
@@ -165,7 +172,7 @@ def _kitti_rows(quick: bool) -> list[BenchRow]:
                 c, m = _kitti_cases(folder, frames, starts)
                 cases += c
                 moved.append(m)
-        rows += _accuracy_rows(f"calib-kitti-{name}", cases, 0.2, 3.0)
+        rows += accuracy_rows(f"calib-kitti-{name}", cases, 0.2, 3.0)
         worst_move = float(np.nanmax(moved)) if np.isfinite(moved).any() else float("nan")
         rows.append(BenchRow(f"calib-kitti-{name}-from-kitti-moves-cm", worst_move, None, "cm", None, "<= 2",
                              check(worst_move, "<=", 2.0)))

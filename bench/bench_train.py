@@ -4,7 +4,11 @@
   loader (PNG decode, crop, normalise; 2 workers) against the same step on a batch already in
   memory, alternating the two on one model (medians). ``ratio`` = in-memory / real step time;
   the issue's target is overhead <= 1.10, i.e. ratio >= 0.909.
-* ``train-images-per-s-cpu``: the same real-loader training at the paper's crop 224, batch 32.
+* ``train-images-per-s-cpu-crop64`` / ``-crop224``: train-reloc's step (real loader, channels-last
+  weights and batches, the three heads' loss) at the demo's crop 64 and batch 16, and at the
+  paper's crop 224 and batch 32, against a plain PyTorch loop over the same PoseNet in the same run
+  (default layout, an in-memory batch, the final head's position and quaternion MSE, Adam);
+  ``ratio`` = ours / plain images per second, the issue's target >= 1.
 * ``infer-latency-cpu-ms``: one 4-channel 224x224 frame through the final head (eval, no grad);
   the paper (Jo et al. 2019) reports 5.9 ms per frame on a GTX 1070 GPU.
 
@@ -56,9 +60,11 @@ def _write_dataset(root: Path, n: int, rng: np.random.Generator) -> None:
     write_manifest(root, "train", names, np.stack(poses))
 
 
-def _trainer() -> tuple[TrainModule, torch.optim.Optimizer]:
+def _trainer(channels_last: bool = False) -> tuple[TrainModule, torch.optim.Optimizer]:
     torch.manual_seed(0)
     module = TrainModule(PoseNet(4), PoseLoss()).train()
+    if channels_last:
+        module = module.to(memory_format=torch.channels_last)
     return module, torch.optim.Adam(module.parameters(), lr=1e-4)
 
 
@@ -69,24 +75,54 @@ def _step(module: TrainModule, optimizer: torch.optim.Optimizer, batch: tuple[to
     optimizer.step()
 
 
-def _paired_step_seconds(root: Path, crop: int, steps: int, workers: int) -> tuple[float, float]:
+def _paired_step_seconds(root: Path, crop: int, steps: int, workers: int, batch: int = BATCH,
+                         channels_last: bool = False) -> tuple[float, float]:
     """Median seconds per step (real loader, in-memory batch), alternating the two on one model."""
     norm = compute_normalization(root, "train", "rgbd", SIZE_WH)
     data = PoseDataset(root, "train", "rgbd", SIZE_WH, crop, norm, train=True)
-    loader = make_loader(data, BATCH, workers, pin_memory=False, sampler=RandomSampler(data), drop_last=True)
-    module, optimizer = _trainer()
+    loader = make_loader(data, batch, workers, pin_memory=False, sampler=RandomSampler(data), drop_last=True)
+    module, optimizer = _trainer(channels_last)
     it = iter(loader)
     in_memory = next(it)
     _step(module, optimizer, in_memory)
     real_s, mem_s = [], []
     for _ in range(steps):
         start = time.perf_counter()
-        _step(module, optimizer, next(it))
+        images, xyz, q = next(it)
+        if channels_last:  # as train-reloc does
+            images = images.contiguous(memory_format=torch.channels_last)
+        _step(module, optimizer, (images, xyz, q))
         real_s.append(time.perf_counter() - start)
         start = time.perf_counter()
         _step(module, optimizer, in_memory)
         mem_s.append(time.perf_counter() - start)
     return float(np.median(real_s)), float(np.median(mem_s))
+
+
+def _plain_step_seconds(crop: int, batch: int, steps: int) -> float:
+    """Median seconds per step of a plain PyTorch loop over the same PoseNet (see the module notes)."""
+    torch.manual_seed(0)
+    net = PoseNet(4).train()
+    optimizer = torch.optim.Adam(net.parameters(), lr=1e-4)
+    images, xyz = torch.randn(batch, 4, crop, crop), torch.randn(batch, 3)
+    q = torch.nn.functional.normalize(torch.randn(batch, 4), dim=1)
+
+    def step() -> None:
+        xyz_pred, q_pred = net(images)[-1]
+        loss = torch.nn.functional.mse_loss(xyz_pred, xyz) + 500.0 * torch.nn.functional.mse_loss(q_pred, q)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+
+    return median_seconds(step, repeats=steps, warmup=1)
+
+
+def _speed_row(root: Path, crop: int, batch: int, steps: int, workers: int) -> BenchRow:
+    ours_s, _ = _paired_step_seconds(root, crop, steps, workers, batch, channels_last=True)
+    plain_s = _plain_step_seconds(crop, batch, steps)
+    ratio = plain_s / ours_s
+    return BenchRow(f"train-images-per-s-cpu-crop{crop}", batch / ours_s, batch / plain_s,
+                    f"img/s (b{batch} crop{crop}; ref: plain loop)", ratio, ">= 1.0", check(ratio, ">=", 1.0))
 
 
 def _infer_ms(device: str) -> float:
@@ -116,8 +152,8 @@ def rows(quick: bool) -> list[BenchRow]:
         ratio = mem_s / real_s
         out.append(BenchRow("train-loader-overhead", real_s, mem_s, f"s/step (b{BATCH} crop{crop} w{workers})",
                             ratio, f">= {1 / OVERHEAD_LIMIT:.3f}", check(ratio, ">=", 1 / OVERHEAD_LIMIT)))
-        full_s, _ = _paired_step_seconds(root, 224, 1 if quick else 2, workers)
-        out.append(BenchRow("train-images-per-s-cpu", BATCH / full_s, None, "img/s (b32 crop224)", None))
+        out.append(_speed_row(root, 64, 16, steps, workers))
+        out.append(_speed_row(root, 224, BATCH, 2 if quick else 3, workers))
     cpu_ms = _infer_ms("cpu")
     # reference: the paper's GPU figure, for scale only (no CPU figure is published)
     out.append(BenchRow("infer-latency-cpu-ms", cpu_ms, PAPER_GPU_MS, "ms (b1 224 rgbd)", None, "paper: GTX 1070"))

@@ -47,6 +47,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     amp: bool = False
+    channels_last: bool = True  # NHWC weights and batches: faster convolutions on CPUs (make bench)
     workers: int = 2
     threads: int = 0  # torch intra-op threads per process; 0 = the process's share of the cores
     freeze_bn: bool = False  # batch norm uses running statistics (small batches, fine-tuning)

@@ -235,6 +235,8 @@ def _start(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
         dist.barrier()
     criterion = PoseLoss(cfg.beta, cfg.learn_weights)
     module: nn.Module = TrainModule(net, criterion).to(device)
+    if cfg.channels_last:
+        module = module.to(memory_format=torch.channels_last)
     if ctx.world_size > 1 and device.type == "cuda":
         module = nn.SyncBatchNorm.convert_sync_batchnorm(module)
     optimizer = torch.optim.Adam(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -289,6 +291,8 @@ def _train_epoch(s: _Session, epoch: int) -> dict[str, Any]:
                disable=not (cfg.progress and ctx.is_main), leave=False, dynamic_ncols=True)
     for step, (images, xyz, q) in enumerate(s.loader):
         images, xyz, q = (t.to(device, non_blocking=pin) for t in (images, xyz, q))
+        if cfg.channels_last:
+            images = images.contiguous(memory_format=torch.channels_last)
         with torch.autocast(device_type=device.type, dtype=autocast_dtype, enabled=cfg.amp):
             total, per_head = s.trained(images, xyz, q)
         values = torch.stack([total.detach(), *(h.detach() for h in per_head)]).double().cpu()

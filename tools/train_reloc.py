@@ -22,7 +22,7 @@ FIELD_OF = {"dataset": "dataset", "output": "run_dir", "channels": "channels", "
             "amp": "amp", "workers": "workers", "val_split": "val_split", "train_split": "train_split",
             "freeze_bn": "freeze_bn", "threads": "threads", "progress": "progress", "weight_decay": "weight_decay",
             "lr_schedule": "lr_schedule", "color_jitter": "color_jitter", "rgb_dropout": "rgb_dropout",
-            "shadows": "shadows", "swa_epochs": "swa_epochs"}
+            "shadows": "shadows", "swa_epochs": "swa_epochs", "channels_last": "channels_last"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -45,6 +45,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, help="random seed (default 0)")
     parser.add_argument("--device", choices=("cpu", "cuda"), help="default cpu")
     parser.add_argument("--amp", action="store_true", help="mixed precision (fp16 on CUDA, bf16 on CPU)")
+    parser.add_argument("--no-channels-last", dest="channels_last", action="store_false",
+                        help="keep tensors in PyTorch's default layout (channels-last trains faster on CPUs)")
     parser.add_argument("--workers", type=non_negative_int, help="data loader processes (default 2)")
     parser.add_argument("--threads", type=non_negative_int, help="torch threads per process (0 = auto)")
     parser.add_argument("--train-split", metavar="NAME", help="training split (default train)")

@@ -126,6 +126,28 @@ def test_resume_is_bit_identical(dataset: Path, tmp_path: Path) -> None:
     assert [r["loss"] for r in straight.metrics] == [r["loss"] for r in resumed.metrics]
 
 
+def test_channels_last_trains_the_same_network(dataset: Path, tmp_path: Path) -> None:
+    """Channels-last is a memory layout: the same network computes the same poses in it, and training
+    in it follows the same loss curve (Adam's steps on near-zero gradients make single weights differ)."""
+    from fusionloc.reloc.posenet import PoseNet
+
+    torch.manual_seed(0)
+    net = PoseNet(4).eval()
+    x = torch.randn(2, 4, 64, 64)
+    with torch.no_grad():
+        nchw = net(x)  # eval: the final head's (xyz, q)
+        nhwc = net.to(memory_format=torch.channels_last)(x.contiguous(memory_format=torch.channels_last))
+    for a, b in zip(nchw, nhwc, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    cfg = tiny_config(dataset, tmp_path / "nhwc", train_split="val", epochs=2, lr=1e-3, dropout=0.0,
+                      dropout_aux=0.0)
+    assert cfg.channels_last
+    last = train(cfg)
+    default = train(replace(cfg, run_dir=str(tmp_path / "nchw"), channels_last=False))
+    assert read_config(tmp_path / "nhwc" / "config.yaml")["channels_last"] is True
+    np.testing.assert_allclose([r["loss"] for r in last.metrics], [r["loss"] for r in default.metrics], rtol=1e-3)
+
+
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(dataset: Path, tmp_path: Path,
                                                        monkeypatch: pytest.MonkeyPatch) -> None:
     cfg = tiny_config(dataset, tmp_path / "run", channels="rgb")

@@ -6,6 +6,7 @@ one summer pass of the avenue, scans of an autumn pass)."""
 from __future__ import annotations
 
 import time
+from functools import partial
 
 import numpy as np
 
@@ -116,9 +117,8 @@ def campus_icp_row(quick: bool) -> BenchRow:
     for start, points in cases:
         near = np.linalg.norm(icp.points[:, :2] - start[:2, 3], axis=1) < 30.0
         target = icp.points[near], icp.normals[near]
-        ours.append(median_seconds(lambda s=start, p=points: icp.refine(s, p), 3))
-        reference.append(median_seconds(lambda s=start, p=points, m=target: open3d_refine(*m, s, p, icp.config),
-                                        1 if quick else 3))
+        ours.append(median_seconds(partial(icp.refine, start, points), 3))
+        reference.append(median_seconds(partial(open3d_refine, *target, start, points, icp.config), 1 if quick else 3))
     ms, ref_ms = float(np.median(ours) * 1e3), float(np.median(reference) * 1e3)
     return BenchRow("icp-refine-campus-ms", ms, ref_ms, "ms/frame", ref_ms / ms, "<= 30 ms", check(ms, "<=", 30.0))
 

@@ -33,7 +33,7 @@ from fusionloc.dataset.layout import rgb_relpath, write_manifest
 from fusionloc.reloc.data import PoseDataset, compute_normalization, make_loader
 from fusionloc.reloc.loss import PoseLoss
 from fusionloc.reloc.posenet import PoseNet
-from fusionloc.reloc.train import TrainModule
+from fusionloc.reloc.train import TrainModule, to_channels_last
 
 SIZE_WH = (455, 256)
 BATCH = 32
@@ -64,7 +64,7 @@ def _trainer(channels_last: bool = False) -> tuple[TrainModule, torch.optim.Opti
     torch.manual_seed(0)
     module = TrainModule(PoseNet(4), PoseLoss()).train()
     if channels_last:
-        module = module.to(memory_format=torch.channels_last)
+        to_channels_last(module)
     return module, torch.optim.Adam(module.parameters(), lr=1e-4)
 
 

@@ -70,6 +70,11 @@ MIN_POSITION_SCALE_M = 1.0
 COSINE_FLOOR = 0.01
 
 
+def to_channels_last(module: nn.Module) -> nn.Module:
+    """``module`` with its 4-D weights in channels-last (NHWC) memory, in place."""
+    return module.to(memory_format=torch.channels_last)  # type: ignore[call-overload]  # the stubs lack the keyword
+
+
 class TrainModule(nn.Module):
     """PoseNet and its loss in one module, so DDP also averages the learned loss weights."""
 
@@ -236,7 +241,7 @@ def _start(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
     criterion = PoseLoss(cfg.beta, cfg.learn_weights)
     module: nn.Module = TrainModule(net, criterion).to(device)
     if cfg.channels_last:
-        module = module.to(memory_format=torch.channels_last)
+        to_channels_last(module)
     if ctx.world_size > 1 and device.type == "cuda":
         module = nn.SyncBatchNorm.convert_sync_batchnorm(module)
     optimizer = torch.optim.Adam(module.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)

@@ -19,7 +19,7 @@ from fusionloc.reloc.data import labels_from_poses, poses_from_labels
 from fusionloc.reloc.inference import load_run
 from fusionloc.reloc.run_config import TrainConfig, read_config
 from fusionloc.reloc.split_eval import run_dataset
-from fusionloc.reloc.train import train
+from fusionloc.reloc.train import to_channels_last, train
 from fusionloc.tools.train_reloc import build_parser, main, resolve_config
 
 TINY = ["--resize", "80x64", "--crop", "64", "--batch-size", "4", "--workers", "0", "--threads", "1",
@@ -136,7 +136,7 @@ def test_channels_last_trains_the_same_network(dataset: Path, tmp_path: Path) ->
     x = torch.randn(2, 4, 64, 64)
     with torch.no_grad():
         nchw = net(x)  # eval: the final head's (xyz, q)
-        nhwc = net.to(memory_format=torch.channels_last)(x.contiguous(memory_format=torch.channels_last))
+        nhwc = to_channels_last(net)(x.contiguous(memory_format=torch.channels_last))
     for a, b in zip(nchw, nhwc, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     cfg = tiny_config(dataset, tmp_path / "nhwc", train_split="val", epochs=2, lr=1e-3, dropout=0.0,

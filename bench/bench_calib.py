@@ -134,28 +134,48 @@ def starts_around(T: NDArray[np.float64], starts: int, rng: np.random.Generator)
     return out
 
 
+def targetless_cases(recording: Recording, truth: NDArray[np.float64], starts: list[NDArray[np.float64]],
+                     name: str) -> tuple[list[CalibCase], float]:
+    """Targetless runs on ``recording`` from each start against ``truth``, and how far the run from
+    the first start (the truth itself) moved, cm."""
+    from fusionloc.calib.pipeline import calibrate
+
+    cases, moved_cm = [], float("nan")
+    for k, start in enumerate(starts):
+        try:
+            run = calibrate(recording, targetless=True, T_init=start, progress=False)
+        except FusionlocError as err:
+            logging.getLogger(__name__).warning("%s: refused: %s", name, err)
+            cases.append(calib_case(None, truth))
+            continue
+        if k == 0:
+            moved_cm = float(np.linalg.norm(run.T_cam_lidar[:3, 3] - truth[:3, 3]) * 100)
+        cases.append(calib_case(run, truth))
+    return cases, moved_cm
+
+
+def targetless_rows(prefix: str, results: list[tuple[list[CalibCase], float]], medians: tuple[float, float],
+                    moved_name: str, moved_limit_cm: float) -> list[BenchRow]:
+    """:func:`accuracy_rows` over the cases of several :func:`targetless_cases` results (rotation
+    and translation median targets ``medians``), and the worst move from the truth."""
+    cases = [c for run_cases, _ in results for c in run_cases]
+    moved = [m for _, m in results]
+    worst = float(np.nanmax(moved)) if np.isfinite(moved).any() else float("nan")
+    return [*accuracy_rows(prefix, cases, *medians),
+            BenchRow(f"{prefix}-{moved_name}", worst, None, "cm", None, f"<= {moved_limit_cm:g}",
+                     check(worst, "<=", moved_limit_cm))]
+
+
 def _kitti_cases(folder: Path, frames: tuple[int, int], starts: int) -> tuple[list[CalibCase], float]:
     """Targetless runs on ``folder``'s frames: from KITTI's calibration (returns how far it moved, cm)
     and from ``starts`` starts perturbed by 1-2 deg / 5-10 cm, against KITTI's calibration."""
-    from fusionloc.calib.pipeline import calibrate
     from fusionloc.dataset.recording import InputOptions, load_recording
 
     recording = load_recording(folder, InputOptions(kitti_frames=frames), progress=False)
     T_kitti = recording.T_cam_lidar_init
     if T_kitti is None:
         raise DatasetError(f"{folder}: no KITTI calibration")
-    cases, moved_cm = [], float("nan")
-    for k, start in enumerate(starts_around(T_kitti, starts, np.random.default_rng(7))):
-        try:
-            run = calibrate(recording, targetless=True, T_init=start, progress=False)
-        except FusionlocError as err:
-            logging.getLogger(__name__).warning("%s: refused: %s", folder, err)
-            cases.append(calib_case(None, T_kitti))
-            continue
-        if k == 0:
-            moved_cm = float(np.linalg.norm(run.T_cam_lidar[:3, 3] - T_kitti[:3, 3]) * 100)
-        cases.append(calib_case(run, T_kitti))
-    return cases, moved_cm
+    return targetless_cases(recording, T_kitti, starts_around(T_kitti, starts, np.random.default_rng(7)), str(folder))
 
 
 def _kitti_rows(quick: bool) -> list[BenchRow]:
@@ -166,16 +186,8 @@ def _kitti_rows(quick: bool) -> list[BenchRow]:
     rows = []
     for name, parts in (("tune", [(root / "training", (1, 5))]),
                         ("report", [(root / "extra", (114, 2155)), (root / "raw-format", (0, 0))])):
-        cases, moved = [], []
-        for folder, frames in parts:
-            if folder.is_dir():
-                c, m = _kitti_cases(folder, frames, starts)
-                cases += c
-                moved.append(m)
-        rows += accuracy_rows(f"calib-kitti-{name}", cases, 0.2, 3.0)
-        worst_move = float(np.nanmax(moved)) if np.isfinite(moved).any() else float("nan")
-        rows.append(BenchRow(f"calib-kitti-{name}-from-kitti-moves-cm", worst_move, None, "cm", None, "<= 2",
-                             check(worst_move, "<=", 2.0)))
+        results = [_kitti_cases(folder, frames, starts) for folder, frames in parts if folder.is_dir()]
+        rows += targetless_rows(f"calib-kitti-{name}", results, (0.2, 3.0), "from-kitti-moves-cm", 2.0)
     return rows
 
 

@@ -9,15 +9,13 @@ seed + 100). Settings are chosen on the tuning seeds; the reporting seeds only r
 
 from __future__ import annotations
 
-import logging
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from fusionloc.bench.bench_calib import CalibCase, accuracy_rows, calib_case, starts_around
-from fusionloc.bench.common import BenchRow, check
-from fusionloc.errors import FusionlocError
+from fusionloc.bench.bench_calib import CalibCase, starts_around, targetless_cases, targetless_rows
+from fusionloc.bench.common import BenchRow
 
 TUNING_SEEDS = (0, 1, 2)
 REPORTING_SEEDS = (3, 4, 5, 6, 7, 8)
@@ -30,7 +28,6 @@ def drive_cases(world_seed: int, starts: int, *, deskew: bool = True, frames: in
     """Targetless runs on one simulated drive (10 Hz camera): from the truth (returns how far it moved,
     cm) and from ``starts`` perturbed starts."""
     from fusionloc.calib.formats import read_calibration
-    from fusionloc.calib.pipeline import calibrate
     from fusionloc.dataset.recording import InputOptions, load_recording
     from fusionloc.sim.record import DriveConfig, record_drive
 
@@ -40,31 +37,14 @@ def drive_cases(world_seed: int, starts: int, *, deskew: bool = True, frames: in
                                       resolution=resolution, camera_hz=10.0, extrinsic_seed=world_seed))
         recording = load_recording(out / "recording.bag", InputOptions(move_to_images=deskew), progress=False)
         truth = read_calibration(out / "truth.yaml").T_cam_lidar
-    cases, moved_cm = [], float("nan")
-    for k, start in enumerate(starts_around(truth, starts, np.random.default_rng(world_seed))):
-        try:
-            run = calibrate(recording, targetless=True, T_init=start, progress=False)
-        except FusionlocError as err:
-            logging.getLogger(__name__).warning("drive %d: refused: %s", world_seed, err)
-            cases.append(calib_case(None, truth))
-            continue
-        if k == 0:
-            moved_cm = float(np.linalg.norm(run.T_cam_lidar[:3, 3] - truth[:3, 3]) * 100)
-        cases.append(calib_case(run, truth))
-    return cases, moved_cm
+    return targetless_cases(recording, truth, starts_around(truth, starts, np.random.default_rng(world_seed)),
+                            f"drive {world_seed}")
 
 
 def rows(quick: bool) -> list[BenchRow]:
     starts = 1 if quick else 3
     out = []
     for name, seeds in (("tune", TUNING_SEEDS), ("report", REPORTING_SEEDS[:2] if quick else REPORTING_SEEDS)):
-        cases, moved = [], []
-        for seed in seeds:
-            c, m = drive_cases(seed, starts)
-            cases += c
-            moved.append(m)
-        out += accuracy_rows(f"calib-drive-{name}", cases, 0.05, 1.0)
-        worst = float(np.nanmax(moved)) if np.isfinite(moved).any() else float("nan")
-        out.append(BenchRow(f"calib-drive-{name}-from-truth-moves-cm", worst, None, "cm", None, "<= 0.5",
-                            check(worst, "<=", 0.5)))
+        results = [drive_cases(seed, starts) for seed in seeds]
+        out += targetless_rows(f"calib-drive-{name}", results, (0.05, 1.0), "from-truth-moves-cm", 0.5)
     return out

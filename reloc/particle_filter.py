@@ -27,10 +27,10 @@ while the scan fits. But a scan can also fit a look-alike place, so after the ma
 ``far_frames`` frames in a row whose CNN pose lies beyond the gate of every particle (``far``)
 the scan is tried around the CNN pose: when some of ``init_candidates`` x N draws there fit it
 (coarse field) by more than ``far_margin`` better than the estimate, the particles are drawn
-again as when lost. The CNN's
-likelihood is applied (with its sigmas) truncated at the gate: a particle beyond the gate is
-weighed as one on it, so that a CNN far off does not drag the particles off the fit. A frame
-whose scan has no point inside the map's grid (``offmap``) is weighed by the CNN alone.
+again as when lost. The CNN's likelihood is applied (with its sigmas) truncated at the gate: a
+particle beyond the gate is weighed as one on it, so that a CNN far off does not drag the
+particles off the fit. A frame whose scan has no point inside the map's grid (``offmap``) is
+weighed by the CNN alone.
 """
 
 from __future__ import annotations

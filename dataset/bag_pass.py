@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,7 +18,7 @@ from fusionloc.calib.formats import Calibration
 from fusionloc.calib.transforms import invert
 from fusionloc.dataset.associate import Pair, StreamAssociator
 from fusionloc.dataset.bagread import Bag, MessageRef, message_bytes
-from fusionloc.dataset.deskew import TIME_FIELDS, point_times_ns
+from fusionloc.dataset.deskew import TIME_FIELDS, point_times_ns, time_field
 from fusionloc.dataset.options import BuildOptions
 from fusionloc.dataset.pointcloud import decode_pointcloud2
 from fusionloc.dataset.poses import GrowingTrack, PoseSource, PoseTrack
@@ -78,10 +77,6 @@ def settle(results: list[tuple[Any, str | None]], written: Written, progress: An
             report.skipped[reason] += 1
             check_bad_messages(report, bad_limit)
         progress.update(1)
-
-
-def _time_field(names: Sequence[str]) -> str | None:
-    return next((n for n in TIME_FIELDS if n in names), None)
 
 
 @dataclass
@@ -172,7 +167,7 @@ class BagPass:
         raw, msgtype = pair.scan
         try:
             msg = self.bag.deserialize(message_bytes(raw), msgtype, self.report.lidar_topic)
-            tfield = _time_field([f.name for f in msg.fields]) if self.opts.deskew else None
+            tfield = time_field(f.name for f in msg.fields) if self.opts.deskew else None
             if self.opts.deskew and tfield is None:
                 raise DatasetError(f"{self.source}: --deskew needs a per-point time field ({', '.join(TIME_FIELDS)});"
                                    f" fields: {', '.join(f.name for f in msg.fields)}")

@@ -8,6 +8,8 @@ target time: ``p' = inv(T_world_lidar(t_target)) @ T_world_lidar(t_i) @ p`` with
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -17,6 +19,12 @@ from fusionloc.dataset.poses import PoseTrack
 DESKEW_BIN_NS = 100_000  # 0.1 ms: a VLP-16 firing sequence lasts 55 us
 TIME_FIELDS = ("time", "t", "timestamp", "time_offset", "offset_time")
 ABSOLUTE_SECONDS = 1e6  # float times above this are absolute (Unix) seconds, not offsets
+
+
+def time_field(names: Iterable[str]) -> str | None:
+    """The first of ``TIME_FIELDS`` among a cloud's field ``names``, or None."""
+    present = set(names)
+    return next((n for n in TIME_FIELDS if n in present), None)
 
 
 def point_times_ns(values: NDArray[np.generic], scan_stamp_ns: int) -> NDArray[np.int64]:

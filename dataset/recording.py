@@ -26,7 +26,7 @@ from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.formats import kitti_raw_pair, read_camera_yaml, read_kitti_object_calib, read_kitti_raw_calib
 from fusionloc.calib.frames import CameraImage, LidarScan, Recording
 from fusionloc.dataset.bagread import CAMERA_INFO, IMAGE_TYPES, POINTCLOUD2, Bag
-from fusionloc.dataset.deskew import TIME_FIELDS, point_times_ns
+from fusionloc.dataset.deskew import point_times_ns, time_field
 from fusionloc.dataset.images import camera_from_info, decode_image
 from fusionloc.dataset.pointcloud import decode_pointcloud2
 from fusionloc.dataset.probe import first_message
@@ -92,6 +92,7 @@ def load_bag(path: Path, opts: InputOptions, *, progress: bool = True) -> Record
         topics = [lidar, image] + ([info] if info else [])
         total = sum(bag.message_count(t) for t in topics)
         fields: tuple[str, ...] | None = None
+        times_field: str | None = None
         point_times: list[NDArray[np.int64] | None] = []
         for conn, _, raw in tqdm(bag.messages(topics), total=total, desc="reading bag", unit="msg",
                                  disable=not progress):
@@ -107,12 +108,11 @@ def load_bag(path: Path, opts: InputOptions, *, progress: bool = True) -> Record
             msg = bag.deserialize(raw, conn.msgtype, conn.topic)
             if conn.topic == lidar:
                 if fields is None:
-                    fields = _cloud_fields(msg, opts.move_to_images)
+                    fields, times_field = _cloud_fields(msg, opts.move_to_images)
                 cloud = decode_pointcloud2(msg, fields, source=f"{bag.path}: {lidar}")
                 scans.append(LidarScan.build(stamp, cloud["xyz"], cloud.get("ring"),
                                              source=f"{bag.path}: {lidar} scan at {stamp} ns"))
-                time_field = next((f for f in fields if f != "ring"), None)
-                point_times.append(None if time_field is None else point_times_ns(cloud[time_field], stamp))
+                point_times.append(None if times_field is None else point_times_ns(cloud[times_field], stamp))
             else:
                 images.append(CameraImage(stamp, decode_image(msg, f"{bag.path}: {image}")))
         if not scans:
@@ -130,11 +130,12 @@ def load_bag(path: Path, opts: InputOptions, *, progress: bool = True) -> Record
     return Recording([scans[i] for i in order], images, camera, None, str(path), notes)
 
 
-def _cloud_fields(msg: Any, with_times: bool) -> tuple[str, ...]:
-    """The optional fields to decode: ``ring`` and, for moving scans, the first per-point time field."""
+def _cloud_fields(msg: Any, with_times: bool) -> tuple[tuple[str, ...], str | None]:
+    """The optional fields to decode (``ring`` when present, and the time field) and, for moving
+    scans, the cloud's per-point time field."""
     names = [f.name for f in msg.fields]
-    times = next((n for n in TIME_FIELDS if n in names), None) if with_times else None
-    return tuple(n for n in ("ring" if "ring" in names else None, times) if n is not None)
+    times = time_field(names) if with_times else None
+    return tuple(n for n in ("ring" if "ring" in names else None, times) if n is not None), times
 
 
 def _moved_scans(bag: Bag, lidar: str, scans: list[LidarScan], point_times: list[NDArray[np.int64] | None],

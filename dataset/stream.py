@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 
 from fusionloc.dataset.associate import associate, scan_period_ns
 from fusionloc.dataset.bagread import Bag
-from fusionloc.dataset.deskew import TIME_FIELDS, point_times_ns
+from fusionloc.dataset.deskew import point_times_ns, time_field
 from fusionloc.dataset.images import decode_image
 from fusionloc.dataset.pointcloud import decode_pointcloud2
 from fusionloc.errors import BagError
@@ -80,5 +80,5 @@ def scan_point_times(bag_path: str | os.PathLike[str], lidar: str, scan_index: N
                 continue
             msg = bag.deserialize(raw, conn.msgtype, conn.topic)
             if field is None:
-                field = next((n for n in TIME_FIELDS if n in [f.name for f in msg.fields]), "")
+                field = time_field(f.name for f in msg.fields) or ""
             yield point_times_ns(decode_pointcloud2(msg, (field,))[field], bag.stamp_ns(raw, lidar)) if field else None

@@ -130,7 +130,8 @@ def split_scans(dataset: str | os.PathLike[str], split: str, *, with_times: bool
     Raises :class:`DatasetError` when a bag is missing or a sample's scan cannot be found.
     """
     from fusionloc.dataset.bagread import Bag
-    from fusionloc.dataset.deskew import TIME_FIELDS, point_times_ns
+    from fusionloc.dataset.deskew import point_times_ns
+    from fusionloc.dataset.deskew import time_field as find_time_field  # the local name time_field is taken
     from fusionloc.dataset.pointcloud import decode_pointcloud2
     from fusionloc.dataset.stream import pair_frames
     from fusionloc.dataset.tum import read_tum
@@ -157,8 +158,7 @@ def split_scans(dataset: str | os.PathLike[str], split: str, *, with_times: bool
                     continue
                 msg = bag.deserialize(raw, conn.msgtype, conn.topic)
                 if with_times and time_field is None:
-                    names = [f.name for f in msg.fields]
-                    time_field = next((n for n in TIME_FIELDS if n in names), "")
+                    time_field = find_time_field(f.name for f in msg.fields) or ""
                 cloud = decode_pointcloud2(msg, (time_field,) if time_field else (), source=f"{path}: {lidar}")
                 times = point_times_ns(cloud[time_field], bag.stamp_ns(raw, lidar)) if time_field else None
                 frame = wanted[k]

@@ -26,8 +26,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e ".[dev]"
 	touch $(STAMP)
 
+# make demo WORLD_SEED=N tries the same recipe on another simulated campus
 demo: $(STAMP)
-	$(BIN)/python -m fusionloc.tools.demo --out $(DEMO_OUT)
+	$(BIN)/python -m fusionloc.tools.demo --out $(DEMO_OUT) $(if $(WORLD_SEED),--world-seed $(WORLD_SEED))
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

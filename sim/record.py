@@ -127,10 +127,15 @@ def _check_common(fmt: str, resolution: tuple[int, int], camera_hz: float, seeds
 
 @dataclass(frozen=True)
 class DriveConfig:
-    """``sim-rig drive``: ``frames`` LiDAR scans at 10 Hz along a loop drive under ``condition``."""
+    """``sim-rig drive``: ``frames`` LiDAR scans at 10 Hz along a loop drive under ``condition``, or, with
+    ``loops`` > 0, as many scans as it takes to drive that many loops (both lanes and U-turns); with
+    ``images`` > 0 the camera rate is set so that that many images spread over the drive (instead of
+    ``camera_hz``)."""
 
     condition: str = "train"
     frames: int = 100
+    loops: float = 0.0
+    images: int = 0
     seed: int = 0
     world_seed: int = 0
     format: str = "ros1"
@@ -144,6 +149,10 @@ class DriveConfig:
         get_condition(self.condition)
         if not (isinstance(self.frames, int) and self.frames >= 1):
             raise SimulationError(f"frames: expected a positive number of scans, got {self.frames!r}")
+        if not (0.0 <= self.loops <= 100.0):
+            raise SimulationError(f"loops: expected 0 (use frames) .. 100 loops, got {self.loops!r}")
+        if not (isinstance(self.images, int) and self.images >= 0):
+            raise SimulationError(f"images: expected 0 (use camera_hz) or a number of images, got {self.images!r}")
         if self.pedestrians is not None and self.pedestrians < 0:
             raise SimulationError(f"pedestrians: expected a count >= 0, got {self.pedestrians}")
         _check_common(self.format, self.resolution, self.camera_hz,
@@ -269,7 +278,7 @@ def _write_recording(tmp: Path, fmt: str, rig: Rig, plan: _Plan, seed: int, comp
         bag.add_tf_static(START_STAMP_NS, [(FRAME_BASE, FRAME_LIDAR, rig.T_base_lidar),
                                            (FRAME_BASE, FRAME_CAMERA, rig.T_base_cam)])
         counts["/tf_static"] = 1
-        for stamp, kind in tqdm(events, desc=desc, unit="msg", smoothing=0.05, leave=False):
+        for stamp, kind in tqdm(events, desc=desc, unit="msg", smoothing=0.05, leave=False, disable=None):
             t = _seconds(stamp)
             if kind == 0:
                 bag.add_odometry(TOPIC_ODOM, stamp, FRAME_MAP, FRAME_BASE, plan.T_map_base(np.array([t]))[0])
@@ -335,11 +344,16 @@ def record_drive(out: str | Path, config: DriveConfig, *, overwrite: bool = Fals
     world = build_world(config.world_seed, config.condition, pedestrians=config.pedestrians)
     rig = rig_from_seed(config.extrinsic_seed, config.resolution)
     drive = loop_drive(world.length_m, as_generator([config.seed, 100]))
-    scans, cams, odom = _stamps(config.frames, config.camera_hz)
+    n_scans = config.frames if config.loops == 0 else \
+        int(np.ceil(drive.seconds_to_cover(config.loops * drive.perimeter_m) * VLP16.rate_hz))
+    camera_hz = config.camera_hz if config.images == 0 else config.images * VLP16.rate_hz / n_scans
+    _check_common(config.format, config.resolution, camera_hz, {})
+    scans, cams, odom = _stamps(n_scans, camera_hz)
     plan = _Plan(lambda t: world, drive.poses, scans, cams, odom)
     extra = {"pedestrians": len(world.walkers),
              "drive": {"lateral_offset_m": drive.lateral_offset_m, "base_speed_mps": drive.base_speed_mps,
-                       "start_arclength_m": drive.start_arclength_m},
+                       "start_arclength_m": drive.start_arclength_m, "perimeter_m": drive.perimeter_m,
+                       "scans": n_scans, "camera_hz": camera_hz},
              "target": DEFAULT_TARGET.to_dict()}
     return _record(out, config, rig, plan, "drive", extra, overwrite)
 

@@ -6,7 +6,8 @@ API:
   lane (y = -1.75 m, heading +x), a U-turn, back along the other lane, a U-turn, with a per-run
   lateral offset (``lateral_offset_m``, + = left of the driving direction) and a speed profile
   (base speed with a slow sinusoidal variation, braking to a lateral-acceleration limit before
-  each U-turn). ``LoopDrive.poses(times_s) -> (K,4,4) T_map_base``; base_link sits on the road.
+  each U-turn). ``LoopDrive.poses(times_s) -> (K,4,4) T_map_base``; base_link sits on the road;
+  ``LoopDrive.seconds_to_cover(distance_m)`` (a whole loop is ``perimeter_m``).
 - ``SweepPose`` / ``sweep_poses(n, rng)``: board placements for a calibration sweep, each a
   distance (1.5 .. 4 m), tilt, yaw and offset in front of the LiDAR, ``SweepPose.T_lidar_board``
   (facing the rig, so the camera, looking the same way, sees it too).
@@ -98,6 +99,14 @@ class LoopDrive:
                 s[i] = s[i - 1] + v * SPEED_GRID_S
             grid["t"], grid["s"] = times, s
         return np.interp(t, grid["t"], grid["s"])
+
+    def seconds_to_cover(self, distance_m: float) -> float:
+        """Seconds from the start until ``distance_m`` has been driven."""
+        # the slowest speed is the lower of the U-turn speed and the speed profile's minimum
+        v_min = min(float(np.sqrt(self.lateral_accel_mps2 * self.radius_m)),
+                    self.base_speed_mps * (1 - self.speed_variation))
+        times = np.arange(0.0, distance_m / v_min + 1.0, SPEED_GRID_S)
+        return float(np.interp(distance_m, self.arclength(times), times))
 
     def poses(self, times_s: ArrayLike) -> Array:
         """``T_map_base`` (K,4,4) at ``times_s`` (K,) seconds from the start of the drive."""

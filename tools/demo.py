@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from fusionloc.errors import FusionlocError
-from fusionloc.tools.cli import add_verbose, run_main
+from fusionloc.tools.cli import add_verbose, non_negative_int, run_main
 
 
 @dataclass(frozen=True)
@@ -36,10 +36,12 @@ class DemoConfig:
     sweep_poses: int = 12
     sweep_resolution: str = "1280x720"
     sweep_camera_hz: float = 3.0
-    drive_frames: dict[str, int] = field(default_factory=lambda: {"train": 400, "val": 150, "test1": 150,
+    # every split drives the same route, `drive_loops` loops of the avenue (both lanes, the U-turns), with
+    # its number of camera images spread over the drive
+    drive_images: dict[str, int] = field(default_factory=lambda: {"train": 400, "val": 150, "test1": 150,
                                                                   "test2": 150})
+    drive_loops: float = 1.0
     drive_resolution: str = "480x270"
-    camera_hz: float = 10.0
     dataset_size: str = "114x64"
     crop: int = 64
     epochs: int = 32
@@ -57,7 +59,8 @@ class DemoConfig:
 PRESETS = {
     "demo": DemoConfig(),
     "tiny": DemoConfig(sweep_poses=4, sweep_resolution="640x360",
-                       drive_frames={"train": 24, "val": 12, "test1": 12, "test2": 12}, drive_resolution="320x180",
+                       drive_images={"train": 24, "val": 12, "test1": 12, "test2": 12}, drive_loops=0.1,
+                       drive_resolution="320x180",
                        dataset_size="114x64", crop=64, epochs=1, batch_size=8, particles=200),
 }
 DRIVE_SEEDS = {"train": 1, "test1": 2, "test2": 3, "val": 4}
@@ -163,14 +166,13 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     if (out / "dataset" / "dataset.yaml").is_file():
         print(f"replacing the earlier demo dataset in {out / 'dataset'}", flush=True)
         shutil.rmtree(out / "dataset")
-    for split, frames in c.drive_frames.items():
+    for split, images in c.drive_images.items():
         demo.run(f"simulate the {split} drive", [
             "sim-rig", "drive", demo.path("drives", split), "--condition", DRIVE_CONDITIONS[split],
-            "--frames", str(frames),
+            "--loops", f"{c.drive_loops:g}", "--images", str(images),
             "--seed", str(DRIVE_SEEDS[split]), "--world-seed", str(c.world_seed),
-            "--extrinsic-seed", str(c.extrinsic_seed), "--resolution", c.drive_resolution,
-            "--camera-hz", str(c.camera_hz), "--overwrite"])
-    for split in c.drive_frames:
+            "--extrinsic-seed", str(c.extrinsic_seed), "--resolution", c.drive_resolution, "--overwrite"])
+    for split in c.drive_images:
         demo.run(f"build the {split} split", [
             "build-dataset", demo.path("drives", split, "recording.bag"), "-o", demo.path("dataset"),
             "--split", split, "--calib", demo.path("calib.yaml"), "--pose-topic", "/odom",
@@ -191,7 +193,7 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
             "--crop", str(c.crop), "--val-split", "val", "--workers", "0", "--threads", str(c.threads),
             "--overwrite"])
     # val (a second drive in the training season) shows the networks within the season they saw
-    splits = ["val", *(s for s in c.drive_frames if s.startswith("test"))]
+    splits = ["val", *(s for s in c.drive_images if s.startswith("test"))]
     table2 = demo.run("Table 2", [
         "eval-reloc", "--table", demo.path("run_rgb"), demo.path("run_rgbd"), "--splits", *splits,
         "--sigma-from", "val", "--particles", str(c.particles), "--map", demo.path("map"), "-o", demo.path("table2"),
@@ -233,8 +235,9 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         f"Preset `{preset}` on {platform.machine()} with {os.cpu_count()} CPU cores, "
         f"{total_s / 60:.1f} minutes after set-up.",
         "",
-        "This is a demo scale, not the paper's setting: drives of "
-        + ", ".join(f"{k} {v} scans" for k, v in c.drive_frames.items())
+        f"This is a demo scale, not the paper's setting (world seed {c.world_seed}): every split drives "
+        f"{c.drive_loops:g} loop(s) of the avenue with "
+        + ", ".join(f"{k} {v} images" for k, v in c.drive_images.items())
         + f" at {c.drive_resolution}, datasets stored at {c.dataset_size}, networks trained from scratch for "
         f"{c.epochs} epochs on {c.crop}-px crops ({c.lr_schedule} learning rate from {c.lr:g}; colour jitter "
         f"{c.color_jitter:g} for both networks and RGB dropout {c.rgb_dropout:g} for rgbd, which the paper does "
@@ -295,12 +298,33 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fusionloc-demo", description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("demo-out"), help="output folder (default demo-out)")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="demo", help="sizes (default demo)")
+    parser.add_argument("--world-seed", type=non_negative_int, default=None,
+                        help="the simulated campus (default: the preset's, 7)")
+    parser.add_argument("--images", type=split_counts, default=None, metavar="SPLIT=N,...",
+                        help="camera images per split, e.g. train=800,val=150 (default: the preset's)")
     add_verbose(parser)
     return parser
 
 
+def split_counts(text: str) -> dict[str, int]:
+    """``train=800,val=150`` -> {"train": 800, "val": 150}; splits are those of DRIVE_SEEDS."""
+    counts = {}
+    for item in text.split(","):
+        split, _, n = item.partition("=")
+        if split not in DRIVE_SEEDS or not n.isdigit() or int(n) < 1:
+            raise argparse.ArgumentTypeError(
+                f"expected SPLIT=N,... with SPLIT one of {', '.join(DRIVE_SEEDS)} and N >= 1, got {item!r}")
+        counts[split] = int(n)
+    return counts
+
+
 def run(args: argparse.Namespace) -> int:
-    return run_demo(args.out, PRESETS[args.preset], args.preset)
+    config = PRESETS[args.preset]
+    if args.world_seed is not None:
+        config = dataclasses.replace(config, world_seed=args.world_seed)
+    if args.images is not None:
+        config = dataclasses.replace(config, drive_images={**config.drive_images, **args.images})
+    return run_demo(args.out, config, args.preset)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -5,8 +5,9 @@ TORCH ?= torch==2.13.0
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEMO_OUT ?= demo-out
+REPRODUCE_OUT ?= reproduce-out
 
-.PHONY: setup demo test bench lint fuzz clean
+.PHONY: setup demo reproduce test bench lint fuzz clean
 
 setup: $(STAMP)
 
@@ -30,6 +31,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python -m fusionloc.tools.demo --out $(DEMO_OUT) $(if $(WORLD_SEED),--world-seed $(WORLD_SEED))
 
+# the demo's recipe at a larger scale and one learning-curve point (docs/benchmarks.md); not run in CI
+reproduce: $(STAMP)
+	$(BIN)/python -m fusionloc.tools.demo --preset reproduce --out $(REPRODUCE_OUT) $(if $(WORLD_SEED),--world-seed $(WORLD_SEED))
+
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
@@ -47,4 +52,4 @@ lint: $(STAMP)
 	MYPYPATH=build/typecheck $(BIN)/mypy -p fusionloc
 
 clean:
-	rm -rf $(VENV) $(DEMO_OUT) bench-results.json .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(DEMO_OUT) $(REPRODUCE_OUT) bench-results.json .pytest_cache .mypy_cache .ruff_cache

@@ -63,6 +63,14 @@ class Manifest:
     def range_paths(self) -> list[str]:
         return [range_relpath_for(p) for p in self.rgb_paths]
 
+    def evenly_spaced(self, n: int) -> Manifest:
+        """``n`` frames spread evenly over the split, in order (all of them when ``n`` is 0 or more
+        than there are)."""
+        if n <= 0 or n >= len(self):
+            return self
+        picks = np.linspace(0, len(self) - 1, n).round().astype(int)
+        return Manifest([self.rgb_paths[i] for i in picks], self.T_world_cam[picks])
+
 
 def format_manifest(rgb_paths: list[str], T_world_cam: NDArray[np.float64]) -> str:
     t, q_xyzw = tq_from_poses(T_world_cam)

@@ -158,9 +158,9 @@ class PoseDataset(Dataset):
 
     def __init__(self, root: str | os.PathLike[str], split: str, channels: str, resize_wh: tuple[int, int],
                  crop: int, norm: Normalization, train: bool, seed: int = 0,
-                 augment: Augmentation | None = None) -> None:
+                 augment: Augmentation | None = None, frames: int = 0) -> None:
         crop_offsets((resize_wh[1], resize_wh[0]), crop, None)
-        self.reader = FrameReader(root, read_manifest(root, split), channels, resize_wh)
+        self.reader = FrameReader(root, read_manifest(root, split).evenly_spaced(frames), channels, resize_wh)
         self.crop = crop
         self.norm = norm
         self.train = train
@@ -186,9 +186,10 @@ class PoseDataset(Dataset):
 
 
 def compute_normalization(root: str | os.PathLike[str], split: str, channels: str,
-                          resize_wh: tuple[int, int]) -> Normalization:
-    """Per-channel mean/std over up to ``STATS_MAX_FRAMES`` evenly spaced training frames."""
-    reader = FrameReader(root, read_manifest(root, split), channels, resize_wh)
+                          resize_wh: tuple[int, int], frames: int = 0) -> Normalization:
+    """Per-channel mean/std over up to ``STATS_MAX_FRAMES`` evenly spaced training frames (of the
+    ``frames`` evenly spaced ones trained on; 0 = the whole split)."""
+    reader = FrameReader(root, read_manifest(root, split).evenly_spaced(frames), channels, resize_wh)
     n = len(reader)
     picks = np.unique(np.linspace(0, n - 1, min(n, STATS_MAX_FRAMES)).round().astype(int))
     total = np.zeros(channel_count(channels))

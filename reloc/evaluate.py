@@ -13,7 +13,14 @@ from fusionloc.errors import FilterError
 from fusionloc.reloc.icp import IcpConfig, IcpRefiner
 from fusionloc.reloc.map_likelihood import MapConfig, MapModel, deskew_camera_points
 from fusionloc.reloc.metrics import check_poses, check_stamps, pose_errors, summarize
-from fusionloc.reloc.particle_filter import FilterConfig, FilteredSequence, ParticleFilter, Scan, filter_sequence
+from fusionloc.reloc.particle_filter import (
+    FilterConfig,
+    FilteredSequence,
+    ParticleFilter,
+    Scan,
+    StepResult,
+    filter_sequence,
+)
 from fusionloc.rng import RngLike
 
 Array = NDArray[np.float64]
@@ -100,6 +107,23 @@ def evaluation_of(stamps_ns: NDArray[np.int64], T_world_cam_pred: Array, T_world
     return Evaluation(stamps_ns, T_world_cam_gt, T_world_cam_pred, raw_t, raw_r, filtered, pf_t, pf_r, pf_config)
 
 
+def map_step(pf: ParticleFilter, icp: IcpRefiner, T_world_cam_meas: Array | None, stamp_ns: int,
+             scan: Scan | None) -> tuple[StepResult, Array, bool]:
+    """One frame of the map stage: the filter's step with the scan, then ICP from its estimate with the
+    scan motion-compensated by the filter's velocity. Returns the step, the refined pose (the estimate
+    where ICP did not run or its gates failed) and whether ICP was accepted; an accepted refinement
+    also corrects the particles (:meth:`ParticleFilter.correct`)."""
+    result = pf.step(T_world_cam_meas, stamp_ns, scan)
+    T = result.T_world_cam
+    if scan is None or not np.all(np.isfinite(T)) or "offmap" in result.events:
+        return result, T, False
+    v, w = pf.mean_velocity()
+    refined = icp.refine(T, deskew_camera_points(scan[0], scan[1], v, w, T[:3, :3]))
+    if refined.accepted:
+        pf.correct(T, refined.T_world_cam)
+    return result, refined.T_world_cam, refined.accepted
+
+
 def map_filter_sequence(stamps_ns: ArrayLike, T_world_cam_meas: ArrayLike, scans: Iterable[Scan | None],
                         config: FilterConfig, map_model: MapModel, icp: IcpRefiner, rng: RngLike = 0) -> MapRun:
     """The filter with the map over measured poses (N,4,4) and each frame's scan (camera frame), then
@@ -116,15 +140,9 @@ def map_filter_sequence(stamps_ns: ArrayLike, T_world_cam_meas: ArrayLike, scans
     for i, scan in enumerate(scans):
         if i >= n:
             raise FilterError(f"scans: more scans than the {n} measured poses")
-        result = pf.step(T_meas[i], int(stamps[i]), scan)
+        result, out_icp[i], accepted[i] = map_step(pf, icp, T_meas[i], int(stamps[i]), scan)
         out_T[i], out_cov[i], ess[i] = result.T_world_cam, result.covariance, result.ess
         events.append("+".join(result.events))
-        out_icp[i] = result.T_world_cam
-        if scan is not None and np.all(np.isfinite(result.T_world_cam)) and "offmap" not in result.events:
-            v, w = pf.mean_velocity()
-            points = deskew_camera_points(scan[0], scan[1], v, w, result.T_world_cam[:3, :3])
-            refined = icp.refine(result.T_world_cam, points)
-            out_icp[i], accepted[i] = refined.T_world_cam, refined.accepted
         frames += 1
     if frames != n:
         raise FilterError(f"scans: {frames} scans for {n} measured poses")

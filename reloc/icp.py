@@ -45,8 +45,8 @@ class IcpConfig:
     iterations: int = 10
     min_fitness: float = 0.6
     max_rmse_m: float = 0.12
-    max_correction_m: float = 0.5
-    max_correction_deg: float = 2.0
+    max_correction_m: float = 1.5
+    max_correction_deg: float = 5.0
 
     def __post_init__(self) -> None:
         for name in ("voxel_m", "map_voxel_m", "max_correspondence_m", "max_rmse_m", "max_correction_m",

@@ -16,9 +16,13 @@ def position_error(xyz_pred: Tensor, xyz_true: Tensor) -> Tensor:
 
 
 def quaternion_error(q_pred: Tensor, q_true: Tensor) -> Tensor:
-    """Mean over the batch of ||q^/||q^|| - q||_2 with ``q_true`` unit (inputs (B,4))."""
+    """Mean over the batch of min(||q^/||q^|| - q||_2, ||q^/||q^|| + q||_2) with ``q_true`` unit (inputs
+    (B,4)): q and -q are the same rotation, and a label kept on the w >= 0 hemisphere flips sign where
+    the camera's rotation angle passes 180° (a heading of -90° for a level camera), so the plain
+    distance would ask the network for a jump there."""
     q_unit = q_pred / torch.linalg.vector_norm(q_pred, dim=1, keepdim=True).clamp_min(1e-8)
-    return torch.linalg.vector_norm(q_unit - q_true, dim=1).mean()
+    return torch.minimum(torch.linalg.vector_norm(q_unit - q_true, dim=1),
+                         torch.linalg.vector_norm(q_unit + q_true, dim=1)).mean()
 
 
 class PoseLoss(nn.Module):

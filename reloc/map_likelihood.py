@@ -46,15 +46,20 @@ class MapConfig:
     (per axis; 2 m/s chosen on the val drive: 5 m/s let one of two filter seeds settle on a wrong mode).
     ``lost_fraction``: a frame is lost when
     fewer of the scan's points than this lie within ``inlier_m`` of the map at the estimate; after
-    the filter's ``recovery_after`` lost frames in a row the particles are drawn again around the CNN.
+    ``lost_frames`` lost frames in a row the particles are drawn again around the CNN (and the route).
     For ``coarse_frames`` frames after such a draw the particles are weighed with the coarse field, whose
     wider truncation holds them while their velocities (unknown at a draw) settle.
     ``route_fraction`` of the candidates of a draw lie along the map's route instead (a route pose,
-    ``route_spread_m`` per horizontal axis and a tenth of it vertically, with the route's heading and
-    velocity), when the map has one: however far off the CNN is, some candidates lie where the robot is.
+    ``route_spread_m`` per horizontal axis and a tenth of it vertically, with the route's orientation
+    turned by ``route_spread_deg`` per axis and its velocity), when the map has one: however far off
+    the CNN is, some candidates lie where the robot is.
     ``far_frames``: after this many frames in a row whose CNN pose lies beyond the gate of every
     particle the scan is tried around the CNN pose, and the particles are drawn again when it fits
     there by more than ``far_margin`` (log-likelihood, coarse field) better (a look-alike place).
+    An accepted ICP refinement of the estimate moves the particles onto it, and ``icp_velocity_gain``
+    of its correction per second of the frame's step is added to their velocities
+    (``ParticleFilter.correct``): at a few frames per second a velocity error of 1 m/s is decimetres
+    per frame, more than the scan's likelihood field alone holds along a street of long facades.
     """
 
     cell_m: float = 0.1
@@ -72,10 +77,13 @@ class MapConfig:
     inlier_m: float = 0.3
     coarse_frames: int = 3
     lost_fraction: float = 0.7
+    lost_frames: int = 2
     route_fraction: float = 0.5
     route_spread_m: float = 1.0
+    route_spread_deg: float = 2.0
     far_frames: int = 10
     far_margin: float = 20.0
+    icp_velocity_gain: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("cell_m", "init_cell_m", "scan_voxel_m", "sigma_m", "truncation_m", "effective_points",
@@ -101,12 +109,15 @@ class MapConfig:
                                   f"got {self.seed_position_std_m}")
         if self.inlier_m > self.truncation_m:
             raise FilterError(f"map inlier_m: at most truncation_m ({self.truncation_m} m), got {self.inlier_m}")
+        if self.lost_frames < 1:
+            raise FilterError(f"map lost_frames: expected >= 1, got {self.lost_frames}")
         if not 0 < self.lost_fraction < 1:
             raise FilterError(f"map lost_fraction: expected in (0, 1), got {self.lost_fraction}")
         if not 0 <= self.route_fraction < 1:
             raise FilterError(f"map route_fraction: expected in [0, 1), got {self.route_fraction}")
-        if not (math.isfinite(self.route_spread_m) and self.route_spread_m >= 0):
-            raise FilterError(f"map route_spread_m: expected a finite value >= 0, got {self.route_spread_m}")
+        for name in ("route_spread_m", "route_spread_deg", "icp_velocity_gain"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise FilterError(f"map {name}: expected a finite value >= 0, got {getattr(self, name)}")
 
     def to_dict(self) -> dict[str, object]:
         data = asdict(self)

@@ -19,7 +19,7 @@ A missing or NaN measurement predicts only.
 
 With a map (:class:`~fusionloc.reloc.map_likelihood.MapModel`) each step also weighs the particles by
 how the frame's scan fits the map, and the CNN only seeds: at the first CNN pose and after
-``recovery_after`` frames in a row whose scan fits the map poorly at the estimate (``lost``),
+the map's ``lost_frames`` frames in a row whose scan fits the map poorly at the estimate (``lost``),
 ``init_candidates`` x N candidates are drawn around the latest CNN pose and, when the map has a
 route, along it; the scan's likelihood resamples them to N particles. A CNN pose far from the
 particles does not make the filter lost: in another season the CNN can be tens of metres off
@@ -178,6 +178,7 @@ class ParticleFilter:
         self.weights = np.full(n, 1.0 / n)
         self.initialised = False
         self.last_stamp_ns: int | None = None
+        self.last_dt_s = 0.0
         self.inconsistent_run = 0
         self.coarse_left = 0  # frames still weighed with the map's coarse field after a draw
         self.far_run = 0  # frames in a row whose CNN pose lay beyond the gate of every particle (with a map)
@@ -232,7 +233,8 @@ class ParticleFilter:
             along = self._draw(on_route, np.zeros(3), np.array([0.0, 0.0, 0.0, 1.0]), velocity, angular)
             spread = c.route_spread_m * np.array([1.0, 1.0, 0.1])
             along[POS] = route[0][picked].T + self.rng.standard_normal((3, on_route)) * spread[:, None]
-            along[QUAT] = quat.multiply(along[QUAT].T, route[1][picked]).T  # the drawn rotation noise, then the route's
+            turn = self.rng.standard_normal((on_route, 3)) * math.radians(c.route_spread_deg)
+            along[QUAT] = quat.multiply(quat.exp_rotvec(turn), route[1][picked]).T  # the route's, turned a little
             along[VEL] += route[2][picked].T - velocity[:, None]
             candidates = np.concatenate([candidates, along], axis=1)
         loglik, _ = self._log_likelihood(position, quat_xyzw, candidates, truncated=scanned)
@@ -352,7 +354,8 @@ class ParticleFilter:
         assert self.last_stamp_ns is not None
         if stamp_ns <= self.last_stamp_ns:
             raise FilterError(f"stamp_ns: stamps must increase, got {stamp_ns} after {self.last_stamp_ns}")
-        self._predict((stamp_ns - self.last_stamp_ns) * 1e-9)
+        self.last_dt_s = (stamp_ns - self.last_stamp_ns) * 1e-9
+        self._predict(self.last_dt_s)
         self.last_stamp_ns = stamp_ns
         if self.map_model is not None:
             return self._update_map(measured, self._scan_points(scan))
@@ -432,7 +435,7 @@ class ParticleFilter:
         far_long = on_map and self.far_run >= self.map_model.config.far_frames
         if far_long:
             self.far_run = 0
-        if measured is not None and (self.inconsistent_run >= self.config.recovery_after
+        if measured is not None and (self.inconsistent_run >= self.map_model.config.lost_frames
                                      or (far_long and self._fits_better_near(*measured, points_cam))):
             self._map_seed(*measured, points_cam)
             self.inconsistent_run = self.far_run = 0
@@ -456,6 +459,23 @@ class ParticleFilter:
         here = self.map_model.log_likelihood(T[:3, 3, None], quat.from_matrix(T[:3, :3])[:, None], points_cam,
                                              coarse=True)[0][0]
         return bool(near > here + c.far_margin)
+
+    def correct(self, T_estimate: Array, T_refined: Array) -> None:
+        """Move every particle by the rigid correction C = T_refined · T_estimate⁻¹ (world frame; an
+        accepted scan-to-map refinement of the estimate) and add the map's ``icp_velocity_gain`` times
+        that correction per second of the last step to their velocities: a velocity off by δv left
+        the prediction δv·dt off (an alpha-beta tracker's update with alpha = 1)."""
+        assert self.map_model is not None
+        R_c = T_refined[:3, :3] @ T_estimate[:3, :3].T
+        t_c = T_refined[:3, 3] - R_c @ T_estimate[:3, 3]
+        s = self.state
+        s[POS] = R_c @ s[POS] + t_c[:, None]
+        q_c = quat.from_matrix(R_c)
+        s[QUAT] = quat.multiply(q_c[None, :], s[QUAT].T).T
+        if self.last_dt_s > 0:
+            gain = self.map_model.config.icp_velocity_gain / self.last_dt_s
+            s[VEL] += gain * (T_refined[:3, 3] - T_estimate[:3, 3])[:, None]
+            s[ANG] += gain * quat.log_rotvec(q_c[None, :])[0][:, None]
 
     def _reseed(self, position: Array, quat_xyzw: Array) -> None:
         """Replace the lowest-weight fraction of particles by draws around the measurement."""

@@ -99,3 +99,21 @@ def plot_error_time(path: str | os.PathLike[str], time_s: Array, translation_m: 
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(loc="upper right", fontsize="small")
     _save(plt, fig, path)
+
+
+def plot_learning_curve(path: str | os.PathLike[str], frames: Array, median_m: Mapping[str, Array],
+                        title: str) -> None:
+    """Median translation error (m, log scale) against training frames (log 2 scale), one line per
+    label (e.g. ``rgbd test1``); NaN points are left out."""
+    plt, fig, (ax,) = _figure(size=(6.4, 4.6))
+    for label, values in median_m.items():
+        ok = np.isfinite(values)
+        ax.plot(frames[ok], values[ok], marker="o", label=label)
+    ax.set_xscale("log", base=2)
+    ax.set_yscale("log")
+    ax.set_xlabel("training frames")
+    ax.set_ylabel("median translation error (m)")
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    _save(plt, fig, path)

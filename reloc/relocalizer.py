@@ -30,8 +30,9 @@ from fusionloc.calib.transforms import check_shape
 from fusionloc.dataset.images import resize_rgb
 from fusionloc.dataset.rangechannel import range_channel_mm
 from fusionloc.errors import FilterError, InputError
+from fusionloc.reloc.evaluate import map_step
 from fusionloc.reloc.icp import IcpRefiner
-from fusionloc.reloc.map_likelihood import MapModel, deskew_camera_points
+from fusionloc.reloc.map_likelihood import MapModel
 from fusionloc.reloc.particle_filter import FilterConfig, ParticleFilter
 from fusionloc.rng import RngLike
 
@@ -157,12 +158,7 @@ class Relocalizer:
         T = self.calib.T_cam_lidar
         points = check_shape(scan_points_lidar, (None, 3), "scan_points_lidar") @ T[:3, :3].T + T[:3, 3]
         times = None if point_times_s is None else np.asarray(point_times_s, dtype=np.float64)
-        result = self.filter.step(T_raw, int(stamp_ns), (points, times))
-        T_out, accepted = result.T_world_cam, False
-        if np.all(np.isfinite(T_out)) and "offmap" not in result.events:
-            v, w = self.filter.mean_velocity()
-            refined = self.icp.refine(T_out, deskew_camera_points(points, times, v, w, T_out[:3, :3]))
-            T_out, accepted = refined.T_world_cam, refined.accepted
+        result, T_out, accepted = map_step(self.filter, self.icp, T_raw, int(stamp_ns), (points, times))
         self.last = FrameResult(int(stamp_ns), T_out, result.covariance, T_raw, result.events, result.ess,
                                 result.T_world_cam, accepted)
         return T_out, result.covariance

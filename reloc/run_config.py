@@ -33,6 +33,7 @@ class TrainConfig:
     run_dir: str = ""
     channels: str = "rgbd"
     train_split: str = "train"
+    train_frames: int = 0  # train on this many evenly spaced frames of train_split; 0 = all of them
     val_split: str | None = None
     epochs: int = 30
     batch_size: int = 32
@@ -70,6 +71,8 @@ class TrainConfig:
         if not MIN_CROP_PX <= self.crop <= min(self.resize):
             raise TrainingError(f"crop: expected {MIN_CROP_PX} <= crop <= {min(self.resize)} (resize "
                                 f"{self.resize[0]}x{self.resize[1]}), got {self.crop}")
+        if self.train_frames < 0:
+            raise TrainingError(f"train_frames: expected 0 (all) or a number of frames, got {self.train_frames}")
         for name in ("epochs", "batch_size"):
             if getattr(self, name) <= 0:
                 raise TrainingError(f"{name}: expected a positive integer, got {getattr(self, name)}")

@@ -219,10 +219,11 @@ def _start(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
         check_resume(cfg, checkpoint["config"], run_dir / LAST)
         norm = Normalization.from_state(checkpoint["normalization"])
     else:
-        norm = compute_normalization(cfg.dataset, cfg.train_split, cfg.channels, (cfg.resize[0], cfg.resize[1]))
+        norm = compute_normalization(cfg.dataset, cfg.train_split, cfg.channels, (cfg.resize[0], cfg.resize[1]),
+                                     cfg.train_frames)
     resize_wh = (cfg.resize[0], cfg.resize[1])
     train_set = PoseDataset(cfg.dataset, cfg.train_split, cfg.channels, resize_wh, cfg.crop, norm, True, cfg.seed,
-                            Augmentation(cfg.color_jitter, cfg.rgb_dropout, cfg.shadows))
+                            Augmentation(cfg.color_jitter, cfg.rgb_dropout, cfg.shadows), cfg.train_frames)
     val_set = (PoseDataset(cfg.dataset, cfg.val_split, cfg.channels, resize_wh, cfg.crop, norm, False)
                if cfg.val_split else None)
     positions_m = torch.from_numpy(train_set.reader.manifest.T_world_cam[:, :3, 3].copy())

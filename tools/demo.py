@@ -16,6 +16,7 @@ import argparse
 import dataclasses
 import os
 import platform
+import resource
 import shlex
 import shutil
 import subprocess
@@ -28,6 +29,10 @@ from pathlib import Path
 from fusionloc.errors import FusionlocError
 from fusionloc.tools.cli import add_verbose, non_negative_int, run_main
 
+DRIVE_SEEDS = {"train": 1, "test1": 2, "test2": 3, "val": 4}
+# the simulator's condition of each split: val is a second drive in the training season
+DRIVE_CONDITIONS = {"train": "train", "val": "train", "test1": "test1", "test2": "test2"}
+
 
 @dataclass(frozen=True)
 class DemoConfig:
@@ -36,17 +41,18 @@ class DemoConfig:
     sweep_poses: int = 12
     sweep_resolution: str = "1280x720"
     sweep_camera_hz: float = 3.0
-    # every split drives the same route, `drive_loops` loops of the avenue (both lanes, the U-turns), with
+    # every split drives the same route, its number of loops of the avenue (both lanes, the U-turns), with
     # its number of camera images spread over the drive
     drive_images: dict[str, int] = field(default_factory=lambda: {"train": 400, "val": 150, "test1": 150,
                                                                   "test2": 150})
-    drive_loops: float = 1.0
+    drive_loops: dict[str, float] = field(default_factory=lambda: dict.fromkeys(DRIVE_SEEDS, 1.0))
     drive_resolution: str = "480x270"
     dataset_size: str = "114x64"
     crop: int = 64
-    epochs: int = 32
+    epochs: int = 64
     lr: float = 1e-3
     lr_schedule: str = "cosine"
+    beta: float = 20.0          # PoseNet's quaternion weight; 500 (the paper's) starves the positions on loops
     color_jitter: float = 0.8   # both networks: random colour maps against the seasons' light
     rgb_dropout: float = 0.5    # rgbd only: samples seen with range alone
     batch_size: int = 16
@@ -54,18 +60,20 @@ class DemoConfig:
     particles: int = 1000
     world_seed: int = 7
     extrinsic_seed: int = 3
+    curve_frames: int = 0       # > 0: also one learning-curve point, the recipe on this many training frames
 
 
 PRESETS = {
     "demo": DemoConfig(),
+    # make reproduce: the same recipe at a larger scale, with one learning-curve point (docs/benchmarks.md)
+    "reproduce": DemoConfig(drive_images={"train": 1600, "val": 300, "test1": 300, "test2": 300},
+                            drive_loops={"train": 2.0, "val": 1.0, "test1": 1.0, "test2": 1.0}, curve_frames=400),
     "tiny": DemoConfig(sweep_poses=4, sweep_resolution="640x360",
-                       drive_images={"train": 24, "val": 12, "test1": 12, "test2": 12}, drive_loops=0.1,
+                       drive_images={"train": 24, "val": 12, "test1": 12, "test2": 12},
+                       drive_loops=dict.fromkeys(DRIVE_SEEDS, 0.1),
                        drive_resolution="320x180",
                        dataset_size="114x64", crop=64, epochs=1, batch_size=8, particles=200),
 }
-DRIVE_SEEDS = {"train": 1, "test1": 2, "test2": 3, "val": 4}
-# the simulator's condition of each split: val is a second drive in the training season
-DRIVE_CONDITIONS = {"train": "train", "val": "train", "test1": "test1", "test2": "test2"}
 
 
 @dataclass
@@ -73,6 +81,13 @@ class StepLog:
     title: str
     command: str
     seconds: float
+    cpu_seconds: float   # user + system time of the step's processes
+
+
+def children_cpu_seconds() -> float:
+    """User + system CPU time of this process's finished child processes."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 class Demo:
@@ -89,7 +104,7 @@ class Demo:
         cmd = [str(exe) if exe.exists() else argv[0], *argv[1:]]
         shown = shlex.join(argv)
         print(f"\n== {title}\n$ {shown}", flush=True)
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), children_cpu_seconds()
         stdout = ""
         if capture:
             proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, check=False)
@@ -101,7 +116,7 @@ class Demo:
         seconds = time.perf_counter() - start
         if returncode != 0:
             raise FusionlocError(f"demo step '{title}' failed (exit {returncode}): {shown}")
-        self.steps.append(StepLog(title, shown, seconds))
+        self.steps.append(StepLog(title, shown, seconds, children_cpu_seconds() - cpu_start))
         print(f"   ({seconds:.1f} s)", flush=True)
         return stdout
 
@@ -144,6 +159,19 @@ def ordering_findings(table_dir: Path, splits: list[str]) -> list[str]:
     return lines
 
 
+def train_argv(c: DemoConfig, channels: str, dataset: str, run_dir: str, *, resize: str | None = None,
+               crop: int | None = None, frames: int = 0, seed: int = 0) -> list[str]:
+    """The ``train-reloc`` command of the demo's recipe (``resize``/``crop`` default to the preset's;
+    ``frames`` > 0 trains on that many evenly spaced frames of the train split)."""
+    modality = ["--rgb-dropout", str(c.rgb_dropout)] if channels == "rgbd" else []
+    return ["train-reloc", dataset, "-o", run_dir, "--channels", channels, "--epochs", str(c.epochs),
+            "--batch-size", str(c.batch_size), "--lr", str(c.lr), "--lr-schedule", c.lr_schedule,
+            "--beta", f"{c.beta:g}",
+            "--color-jitter", str(c.color_jitter), *modality, "--resize", resize or c.dataset_size,
+            "--crop", str(crop or c.crop), "--train-frames", str(frames), "--seed", str(seed), "--val-split", "val",
+            "--workers", "0", "--threads", str(c.threads), "--overwrite"]
+
+
 def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     out.mkdir(parents=True, exist_ok=True)
     demo = Demo(out, config)
@@ -169,7 +197,7 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     for split, images in c.drive_images.items():
         demo.run(f"simulate the {split} drive", [
             "sim-rig", "drive", demo.path("drives", split), "--condition", DRIVE_CONDITIONS[split],
-            "--loops", f"{c.drive_loops:g}", "--images", str(images),
+            "--loops", f"{c.drive_loops[split]:g}", "--images", str(images),
             "--seed", str(DRIVE_SEEDS[split]), "--world-seed", str(c.world_seed),
             "--extrinsic-seed", str(c.extrinsic_seed), "--resolution", c.drive_resolution, "--overwrite"])
     for split in c.drive_images:
@@ -183,15 +211,9 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
         "--overwrite"])
 
     # 3. train rgb and rgbd, Table 2
-    resize = c.dataset_size
     for channels in ("rgb", "rgbd"):
-        modality = ["--rgb-dropout", str(c.rgb_dropout)] if channels == "rgbd" else []
-        demo.run(f"train PoseNet ({channels})", [
-            "train-reloc", demo.path("dataset"), "-o", demo.path(f"run_{channels}"), "--channels", channels,
-            "--epochs", str(c.epochs), "--batch-size", str(c.batch_size), "--lr", str(c.lr),
-            "--lr-schedule", c.lr_schedule, "--color-jitter", str(c.color_jitter), *modality, "--resize", resize,
-            "--crop", str(c.crop), "--val-split", "val", "--workers", "0", "--threads", str(c.threads),
-            "--overwrite"])
+        demo.run(f"train PoseNet ({channels})",
+                 train_argv(c, channels, demo.path("dataset"), demo.path(f"run_{channels}")))
     # val (a second drive in the training season) shows the networks within the season they saw
     splits = ["val", *(s for s in c.drive_images if s.startswith("test"))]
     table2 = demo.run("Table 2", [
@@ -213,8 +235,14 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
         "--calib", demo.path("calib.yaml"), "--map", demo.path("map"), "-o", demo.path("relocalize_map", "test1.tum"),
         "--gt", "/odom", "--filter-from", demo.path("table2", "test1_rgbd", "metrics.yaml"), "--overwrite"])
 
+    curve = ""
+    if c.curve_frames:
+        curve = demo.run("a learning-curve point", [
+            "learning-curve", demo.path("dataset"), "-o", demo.path("curve"), "--frames", str(c.curve_frames),
+            "--preset", preset], capture=True)
+
     total = time.perf_counter() - total_start
-    write_report(demo, preset, calib_line, table1, table2, findings, total)
+    write_report(demo, preset, calib_line, table1, table2, findings, total, curve)
     print(f"\ndemo finished in {total / 60:.1f} min; report: {out / 'report.md'}", flush=True)
     return 0
 
@@ -225,7 +253,7 @@ def _images(folder: Path, root: Path) -> list[str]:
 
 
 def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: str, findings: list[str],
-                 total_s: float) -> None:
+                 total_s: float, curve: str = "") -> None:
     from fusionloc.atomic import write_text_atomic
 
     out, c = demo.out, demo.config
@@ -235,11 +263,12 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         f"Preset `{preset}` on {platform.machine()} with {os.cpu_count()} CPU cores, "
         f"{total_s / 60:.1f} minutes after set-up.",
         "",
-        f"This is a demo scale, not the paper's setting (world seed {c.world_seed}): every split drives "
-        f"{c.drive_loops:g} loop(s) of the avenue with "
-        + ", ".join(f"{k} {v} images" for k, v in c.drive_images.items())
+        f"This is a demo scale, not the paper's setting (world seed {c.world_seed}): the splits drive loops "
+        "of the avenue (both lanes and the U-turns): "
+        + ", ".join(f"{k} {c.drive_loops[k]:g} loop(s) in {v} images" for k, v in c.drive_images.items())
         + f" at {c.drive_resolution}, datasets stored at {c.dataset_size}, networks trained from scratch for "
-        f"{c.epochs} epochs on {c.crop}-px crops ({c.lr_schedule} learning rate from {c.lr:g}; colour jitter "
+        f"{c.epochs} epochs on {c.crop}-px crops ({c.lr_schedule} learning rate from {c.lr:g}; quaternion weight "
+        f"beta {c.beta:g} against the paper's 500; colour jitter "
         f"{c.color_jitter:g} for both networks and RGB dropout {c.rgb_dropout:g} for rgbd, which the paper does "
         "not use: see docs/method.md). The paper's scale (5 000-frame splits, 455x256 → 224 crops, "
         "ImageNet-initialised GoogLeNet, GPU) is in docs/paper-scale.md.",
@@ -282,11 +311,13 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         "",
         *_images(out / "relocalize_map", out),
         "",
+        *([f"## 5. A learning-curve point ({c.curve_frames} training frames)", "", "```", curve.rstrip(), "```",
+           "", *_images(out / "curve", out), ""] if curve else []),
         "## Commands",
         "",
-        "| step | seconds | command |",
-        "|---|---:|---|",
-        *[f"| {s.title} | {s.seconds:.1f} | `{s.command}` |" for s in demo.steps],
+        "| step | seconds | CPU seconds | command |",
+        "|---|---:|---:|---|",
+        *[f"| {s.title} | {s.seconds:.1f} | {s.cpu_seconds:.1f} | `{s.command}` |" for s in demo.steps],
         "",
         "Configuration: `" + repr(dataclasses.asdict(c)) + "`",
         "",

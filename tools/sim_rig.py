@@ -46,7 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
     length.add_argument("--loops", type=positive_float, default=0.0,
                         help="drive this many loops of the avenue instead (both lanes, the U-turns)")
     drive.add_argument("--images", type=positive_int, default=0,
-                       help="spread this many camera images over the drive (sets the camera rate; default: --camera-hz)")
+                       help="spread this many camera images over the drive (sets the camera rate instead of "
+                            "--camera-hz)")
     drive.add_argument("--pedestrians", type=non_negative_int, default=None,
                        help="pedestrians on the sidewalks (default: the condition's)")
     sweep = sub.add_parser("calib-sweep", help="record a static rig facing the calibration board")
@@ -65,8 +66,9 @@ def run(args: argparse.Namespace) -> int:
               "resolution": tuple(args.resolution), "camera_hz": args.camera_hz,
               "extrinsic_seed": args.extrinsic_seed, "compressed": args.compressed, "condition": args.condition}
     if args.command == "drive":
-        summary = record_drive(args.out, DriveConfig(frames=args.frames, loops=args.loops, images=args.images, pedestrians=args.pedestrians, **common),
-                               overwrite=args.overwrite)
+        config = DriveConfig(frames=args.frames, loops=args.loops, images=args.images, pedestrians=args.pedestrians,
+                             **common)
+        summary = record_drive(args.out, config, overwrite=args.overwrite)
     else:
         target: dict[str, Any] = {} if args.target is None else {"target": read_target(args.target).to_dict()}
         summary = record_calib_sweep(args.out, SweepConfig(poses=args.poses, **target, **common),

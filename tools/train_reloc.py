@@ -20,6 +20,7 @@ FIELD_OF = {"dataset": "dataset", "output": "run_dir", "channels": "channels", "
             "batch_size": "batch_size", "lr": "lr", "beta": "beta", "learn_weights": "learn_weights",
             "resize": "resize", "crop": "crop", "pretrained": "pretrained", "seed": "seed", "device": "device",
             "amp": "amp", "workers": "workers", "val_split": "val_split", "train_split": "train_split",
+            "train_frames": "train_frames",
             "freeze_bn": "freeze_bn", "threads": "threads", "progress": "progress", "weight_decay": "weight_decay",
             "lr_schedule": "lr_schedule", "color_jitter": "color_jitter", "rgb_dropout": "rgb_dropout",
             "shadows": "shadows", "swa_epochs": "swa_epochs", "channels_last": "channels_last"}
@@ -50,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=non_negative_int, help="data loader processes (default 2)")
     parser.add_argument("--threads", type=non_negative_int, help="torch threads per process (0 = auto)")
     parser.add_argument("--train-split", metavar="NAME", help="training split (default train)")
+    parser.add_argument("--train-frames", type=non_negative_int, metavar="N",
+                        help="train on N frames spread evenly over the training split (default 0 = all)")
     parser.add_argument("--val-split", metavar="NAME", help="validation split for checkpoint_best.pt")
     parser.add_argument("--color-jitter", type=float, metavar="S",
                         help="random colour map of strength S in [0, 1] (light, season; default 0)")

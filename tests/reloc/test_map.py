@@ -118,6 +118,35 @@ def test_kidnapped_robot_recovers_through_the_cnn(world: dict[str, object]) -> N
     assert len(back) and back[0] < 30 and np.all(trans[40 + back[0] + 5:] < 0.3), trans[40:]
 
 
+def test_map_filter_holds_at_a_few_frames_per_second(world: dict[str, object]) -> None:
+    """Every 4th frame of the road (0.4 s, 2 m apart): an accepted ICP moves the particles and corrects
+    their velocities, so the filter tracks from its first frames on."""
+    rng = np.random.default_rng(3)
+    T_true = drive(120)[::4]
+    stamps = np.arange(len(T_true)) * 4 * STEP_NS
+    scans = scans_at(world["points"], world["tree"], T_true, rng)
+    run = map_filter_sequence(stamps, bad_cnn(T_true, rng), scans, CNN_CONFIG, world["model"], world["icp"], rng=1)
+    trans, rot = errors(run.T_world_cam_icp[5:], T_true[5:])
+    assert np.median(trans) < 0.1 and np.median(rot) < 0.2 and run.icp_accepted[5:].mean() > 0.8, trans
+
+
+def test_an_accepted_refinement_moves_the_particles_and_their_velocities(world: dict[str, object]) -> None:
+    pf = ParticleFilter(CNN_CONFIG, 0, world["model"])
+    T_true = drive(2)
+    scans = scans_at(world["points"], world["tree"], T_true, np.random.default_rng(0))
+    pf.step(T_true[0], 0, scans[0])
+    pf.step(T_true[1], STEP_NS, scans[1])
+    before, velocity = pf.state.copy(), pf.mean_velocity()[0]
+    T_est = pf._estimate()[0]
+    T_ref = from_rotvec([0.0, 0.0, 0.01], [0.2, -0.1, 0.0]) @ T_est
+    pf.correct(T_est, T_ref)
+    R_c = T_ref[:3, :3] @ T_est[:3, :3].T
+    assert np.allclose(pf.state[0:3], R_c @ before[0:3] + (T_ref[:3, 3] - R_c @ T_est[:3, 3])[:, None])
+    gain = world["model"].config.icp_velocity_gain / 0.1
+    assert np.allclose(pf.mean_velocity()[0], velocity + gain * (T_ref[:3, 3] - T_est[:3, 3]))
+    assert transform_error(pf._estimate()[0], T_ref)[1] < 1e-6
+
+
 def test_icp_refines_and_its_gates_fall_back(world: dict[str, object]) -> None:
     rng = np.random.default_rng(6)
     T_true = drive(1)[0]

@@ -31,6 +31,16 @@ def test_fixed_beta_loss_matches_hand_computation() -> None:
     assert total.item() == pytest.approx(1.6 * per_head)
 
 
+def test_quaternion_error_is_the_same_for_q_and_minus_q() -> None:
+    from fusionloc.reloc.loss import quaternion_error
+
+    q_true = torch.tensor([[0.6, 0.0, 0.0, 0.8], [0.0, 1.0, 0.0, 0.0]])
+    q_pred = torch.tensor([[-1.2, 0.0, 0.0, -1.6], [0.0, 0.6, 0.8, 0.0]])  # -2 q, and 0.8 rad away
+    expected = (0.0 + math.sqrt(0.4**2 + 0.8**2)) / 2
+    assert quaternion_error(q_pred, q_true).item() == pytest.approx(expected)
+    assert quaternion_error(-q_pred, q_true).item() == pytest.approx(expected)
+
+
 def test_learned_weights_start_at_kendall_values_and_train() -> None:
     outputs, xyz, q = _outputs()
     criterion = PoseLoss(learn_weights=True)
@@ -71,6 +81,24 @@ def test_normalization_from_training_split(tmp_path: Path) -> None:
     assert norm.std[3] > 0.1 and norm.position_mean_m[2] == pytest.approx(30.0)
     xyz = torch.stack([data[i][1] for i in range(len(data))])
     assert xyz.mean(dim=0).abs().max() < 1e-4  # centred in float64 before the float32 cast
+
+
+def test_training_on_evenly_spaced_frames_of_the_split(tmp_path: Path) -> None:
+    from fusionloc.dataset.layout import read_manifest
+    from fusionloc.reloc.run_config import TrainConfig
+
+    root = write_tiny_dataset(tmp_path / "d", {"train": 9}, size_wh=(80, 64))
+    whole = read_manifest(root, "train")
+    part = whole.evenly_spaced(3)
+    assert part.rgb_paths == [whole.rgb_paths[i] for i in (0, 4, 8)]
+    assert np.array_equal(part.T_world_cam, whole.T_world_cam[[0, 4, 8]])
+    assert whole.evenly_spaced(0) is whole and whole.evenly_spaced(20) is whole
+    norm = compute_normalization(root, "train", "rgbd", (80, 64), frames=3)
+    data = PoseDataset(root, "train", "rgbd", (80, 64), 64, norm, train=True, frames=3)
+    assert len(data) == 3
+    assert norm.position_mean_m == pytest.approx(part.T_world_cam[:, :3, 3].mean(axis=0))
+    with pytest.raises(TrainingError, match="train_frames"):
+        TrainConfig(dataset="d", run_dir="r", train_frames=-1).validate()
 
 
 def test_range_png_must_be_uint16(tmp_path: Path) -> None:

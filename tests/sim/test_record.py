@@ -234,3 +234,31 @@ def _rings_across_holes(points_board, rings, board):
             n += bool(left.any() and right.any())
         counts.append(n)
     return counts
+
+
+def test_loop_drive_covers_both_lanes_and_returns_to_its_start():
+    from fusionloc.sim.trajectory import loop_drive
+
+    drive = loop_drive(160.0, np.random.default_rng(3))
+    seconds = drive.seconds_to_cover(drive.perimeter_m)
+    assert np.isclose(drive.arclength([seconds])[0], drive.perimeter_m, atol=0.05)
+    T = drive.poses(np.linspace(0.0, seconds, 400))
+    assert np.linalg.norm(T[-1, :3, 3] - T[0, :3, 3]) < 0.1
+    assert T[:, 1, 3].min() < -1.0 and T[:, 1, 3].max() > 1.0       # out on one lane, back on the other
+    yaw = np.arctan2(T[:, 1, 0], T[:, 0, 0])
+    assert np.any(np.abs(yaw) < 0.1) and np.any(np.abs(np.abs(yaw) - np.pi) < 0.1)
+
+
+def test_drive_of_loops_with_a_set_number_of_images(tmp_path):
+    from fusionloc.sim.trajectory import loop_drive
+    from fusionloc.sim.world import build_world
+
+    config = DriveConfig(loops=0.03, images=4, seed=5, world_seed=1, format="ros2", resolution=RES, pedestrians=0)
+    record_drive(tmp_path / "d", config)
+    messages = read_messages(tmp_path / "d" / "recording", "ros2", {"/velodyne_points", "/camera/image_raw"})
+    drive = loop_drive(build_world(1, "train", pedestrians=0).length_m, np.random.default_rng([5, 100]))
+    scans = int(np.ceil(drive.seconds_to_cover(0.03 * drive.perimeter_m) * 10))
+    assert sum(m[0] == "/velodyne_points" for m in messages) == scans
+    assert sum(m[0] == "/camera/image_raw" for m in messages) == 4
+    with pytest.raises(Exception, match="images"):
+        DriveConfig(images=-1)

@@ -1,10 +1,13 @@
-"""The whole chain on tiny sizes: sweep -> calibration -> drives -> dataset -> training -> Table 2 -> relocalize."""
+"""The whole chain on tiny sizes: sweep -> calibration -> drives -> dataset -> training -> Table 2 -> relocalize,
+then one learning-curve point on its dataset."""
 
 import re
 import subprocess
 import sys
 
 import numpy as np
+import pytest
+import yaml
 
 from fusionloc.calib.formats import read_calibration
 from fusionloc.calib.transforms import transform_error
@@ -33,3 +36,28 @@ def test_tiny_demo_runs_the_whole_pipeline(tmp_path):
     report = (out / "report.md").read_text()
     assert "calibration error against the simulator's truth" in report
     assert "| Proposed |" in report and "calib-lidar-cam" in report and "relocalize" in report
+
+    # one learning-curve point on the demo's dataset: 12 of its training frames, then the same point is read back
+    curve = tmp_path / "curve"
+    argv = [sys.executable, "-m", "fusionloc.tools.learning_curve", str(out / "dataset"), "-o", str(curve),
+            "--frames", "12", "--preset", "tiny", "--splits", "val", "test1"]
+    proc = subprocess.run(argv, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    run_config = yaml.safe_load((curve / "f12_114x64-c64_s0" / "run_rgbd" / "config.yaml").read_text())
+    assert run_config["train_frames"] == 12
+    rows = (curve / "curve.csv").read_text().splitlines()
+    assert len(rows) == 1 + 4 * 2 and rows[1].startswith("12,114x64-c64,0,PoseNet,val,")
+    assert (curve / "curve_114x64-c64.png").stat().st_size > 1000
+    assert "| 114x64-c64 | 12 | Proposed |" in (curve / "curve.md").read_text()
+    again = subprocess.run(argv, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0 and "train-reloc" not in again.stdout
+    assert (curve / "curve.csv").read_text().splitlines() == rows
+
+
+def test_learning_curve_bad_input(tmp_path):
+    from fusionloc.tools.learning_curve import main
+
+    assert main([str(tmp_path), "-o", str(tmp_path / "c"), "--frames", "10"]) == 1
+    assert not (tmp_path / "c").exists()
+    with pytest.raises(SystemExit):
+        main([str(tmp_path), "-o", str(tmp_path / "c"), "--frames", "10", "--inputs", "114x64:200"])

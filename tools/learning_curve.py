@@ -1,0 +1,183 @@
+"""``learning-curve``: how the errors fall with the number of training frames and the input size.
+
+For every point (training frames, input size, seed) it trains the demo preset's recipe (rgb and
+rgbd, ``tools/demo.py``) on that many frames spread evenly over DATASET's train split, writes
+Table 2 on val and the test splits (``eval-reloc --table --sigma-from val``) and keeps the CPU
+minutes the two trainings took. A point already evaluated in OUT is read back, not retrained, so
+an interrupted curve continues where it stopped. Writes ``OUT/curve.csv`` (one row per point,
+channels and split), ``OUT/curve.md`` (medians over seeds) and ``OUT/curve_<input>.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fusionloc.tools.cli import add_verbose, run_main
+from fusionloc.tools.demo import PRESETS, Demo, train_argv
+
+# Table 2's rows: (channels, metrics section)
+ROWS = {"PoseNet": ("rgb", "raw"), "PoseNet+Depth": ("rgbd", "raw"), "PoseNet+PF": ("rgb", "pf"),
+        "Proposed": ("rgbd", "pf")}
+FIELDS = ["frames", "input", "seed", "method", "split", "translation_median_m", "rotation_median_deg",
+          "train_cpu_min", "train_wall_min"]
+
+
+@dataclass(frozen=True)
+class InputSize:
+    """Images resized to ``resize`` (W x H), then cropped to ``crop`` px squares."""
+
+    resize: str
+    crop: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.resize}-c{self.crop}"
+
+
+def input_sizes(text: str) -> list[InputSize]:
+    """``114x64:64,228x128:128`` -> input sizes (resize ``WxH``, crop)."""
+    sizes = []
+    for item in text.split(","):
+        resize, _, crop = item.partition(":")
+        w, _, h = resize.partition("x")
+        if not (w.isdigit() and h.isdigit() and crop.isdigit() and 64 <= int(crop) <= min(int(w), int(h))):
+            raise argparse.ArgumentTypeError(f"expected WxH:CROP with 64 <= CROP <= min(W, H), got {item!r}")
+        sizes.append(InputSize(resize, int(crop)))
+    return sizes
+
+
+def int_list(text: str) -> list[int]:
+    """``100,200,400`` -> [100, 200, 400] (each >= 0)."""
+    try:
+        values = [int(v) for v in text.split(",")]
+    except ValueError:
+        values = [-1]
+    if min(values) < 0:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers >= 0, got {text!r}")
+    return values
+
+
+def evaluate_point(demo: Demo, dataset: str, frames: int, size: InputSize, seed: int,
+                   splits: list[str]) -> list[dict[str, object]]:
+    """Train rgb and rgbd for one point (unless OUT holds its Table 2 already) and return its rows."""
+    from fusionloc.config import read_yaml_mapping
+
+    point = f"f{frames}_{size.name}_s{seed}"
+    table = demo.out / point / "table2"
+    timing_file = demo.out / point / "train_minutes.csv"
+    if not all((table / f"{split}_{ch}" / "metrics.yaml").is_file() for split in splits for ch in ("rgb", "rgbd")):
+        cpu_s = wall_s = 0.0
+        for channels in ("rgb", "rgbd"):
+            demo.run(f"{point}: train {channels}", train_argv(
+                demo.config, channels, dataset, demo.path(point, f"run_{channels}"), resize=size.resize,
+                crop=size.crop, frames=frames, seed=seed))
+            cpu_s, wall_s = cpu_s + demo.steps[-1].cpu_seconds, wall_s + demo.steps[-1].seconds
+        demo.run(f"{point}: Table 2", [
+            "eval-reloc", "--table", demo.path(point, "run_rgb"), demo.path(point, "run_rgbd"), "--splits", *splits,
+            "--sigma-from", "val", "--particles", str(demo.config.particles), "-o", str(table), "--overwrite"])
+        timing_file.write_text(f"cpu_min,wall_min\n{cpu_s / 60:.3f},{wall_s / 60:.3f}\n", encoding="utf-8")
+    cpu_min, wall_min = (float(v) for v in timing_file.read_text(encoding="utf-8").splitlines()[1].split(","))
+    rows = []
+    for method, (channels, section) in ROWS.items():
+        for split in splits:
+            m = read_yaml_mapping(table / f"{split}_{channels}" / "metrics.yaml")[section]
+            rows.append({"frames": frames, "input": size.name, "seed": seed, "method": method, "split": split,
+                         "translation_median_m": float(m["translation_median_m"]),
+                         "rotation_median_deg": float(m["rotation_median_deg"]),
+                         "train_cpu_min": cpu_min, "train_wall_min": wall_min})
+    return rows
+
+
+def summary_lines(rows: list[dict[str, object]], splits: list[str]) -> list[str]:
+    """Markdown table: per input size, frames and method, the median over seeds of each split's
+    median translation / rotation error and the mean CPU minutes of a point's two trainings."""
+    lines = ["| input | frames | method | " + " | ".join(f"{s} (m / °)" for s in splits)
+             + " | seeds | train CPU min |", "|---|---:|---|" + "---:|" * (len(splits) + 2)]
+    keys = sorted({(str(r["input"]), int(r["frames"]), str(r["method"])) for r in rows},  # type: ignore[call-overload]
+                  key=lambda k: (k[0], k[1], list(ROWS).index(k[2])))
+    for size, frames, method in keys:
+        mine = [r for r in rows if (r["input"], r["frames"], r["method"]) == (size, frames, method)]
+        cells = []
+        for split in splits:
+            t = [float(r["translation_median_m"]) for r in mine if r["split"] == split]  # type: ignore[arg-type]
+            q = [float(r["rotation_median_deg"]) for r in mine if r["split"] == split]  # type: ignore[arg-type]
+            cells.append(f"{np.median(t):.2f} / {np.median(q):.2f}")
+        seeds = sorted({int(r["seed"]) for r in mine})  # type: ignore[call-overload]
+        cpu = np.mean([float(r["train_cpu_min"]) for r in mine])  # type: ignore[arg-type]
+        lines.append(f"| {size} | {frames} | {method} | " + " | ".join(cells)
+                     + f" | {','.join(map(str, seeds))} | {cpu:.1f} |")
+    return lines
+
+
+def write_outputs(out: Path, rows: list[dict[str, object]], splits: list[str]) -> None:
+    from fusionloc.atomic import write_text_atomic
+    from fusionloc.reloc.plots import plot_learning_curve
+
+    with (out / "curve.csv").open("w", newline="", encoding="utf-8") as f:
+        writer = csv.DictWriter(f, fieldnames=FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    write_text_atomic(out / "curve.md", "\n".join(summary_lines(rows, splits)) + "\n")
+    for size in sorted({str(r["input"]) for r in rows}):
+        mine = [r for r in rows if r["input"] == size]
+        frames = np.array(sorted({int(r["frames"]) for r in mine}), dtype=np.float64)  # type: ignore[call-overload]
+        curves = {}
+        for method in ("PoseNet", "Proposed"):
+            for split in splits:
+                curves[f"{method} {split}"] = np.array([np.median([
+                    float(r["translation_median_m"]) for r in mine  # type: ignore[arg-type]
+                    if (r["method"], r["split"], r["frames"]) == (method, split, f)] or [np.nan]) for f in frames])
+        plot_learning_curve(out / f"curve_{size}.png", frames, curves, f"input {size}, median over seeds")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="learning-curve", description=__doc__.splitlines()[0])
+    parser.add_argument("dataset", type=Path, help="dataset folder with train, val and the test splits")
+    parser.add_argument("-o", "--out", type=Path, required=True, help="output folder (points, curve.csv/.md/.png)")
+    parser.add_argument("--frames", type=int_list, required=True,
+                        help="training frames of each point, e.g. 100,200,400,800 (0 = the whole split)")
+    parser.add_argument("--inputs", type=input_sizes, default=None, metavar="WxH:CROP,...",
+                        help="input sizes (default: the preset's resize and crop)")
+    parser.add_argument("--seeds", type=int_list, default=[0], help="training seeds (default 0)")
+    parser.add_argument("--splits", nargs="+", default=["val", "test1", "test2"],
+                        help="splits of Table 2; val sets the filter (default val test1 test2)")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="demo", help="recipe (default demo)")
+    add_verbose(parser)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    from fusionloc.errors import InputError
+
+    if "val" not in args.splits:
+        raise InputError("--splits: val must be one of them (it sets the filter's sigmas)")
+    if not (args.dataset / "dataset.yaml").is_file():
+        raise InputError(f"{args.dataset}: not a dataset folder (no dataset.yaml)")
+    config = PRESETS[args.preset]
+    sizes = args.inputs or [InputSize(config.dataset_size, config.crop)]
+    args.out.mkdir(parents=True, exist_ok=True)
+    demo = Demo(args.out, config)
+    rows: list[dict[str, object]] = []
+    points = [(f, s, seed) for s in sizes for f in args.frames for seed in args.seeds]
+    for k, (frames, size, seed) in enumerate(points, 1):
+        print(f"\n## point {k} of {len(points)}: {frames or 'all'} frames, input {size.name}, seed {seed}",
+              flush=True)
+        rows += evaluate_point(demo, str(args.dataset), frames, size, seed, args.splits)
+        write_outputs(args.out, rows, args.splits)
+    print("\n".join(summary_lines(rows, args.splits)))
+    print(f"wrote {args.out / 'curve.md'}, curve.csv and the curves (png)")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_main(build_parser(), run, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

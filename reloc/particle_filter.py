@@ -30,7 +30,8 @@ the scan is tried around the CNN pose: when some of ``init_candidates`` x N draw
 again as when lost. The CNN's likelihood is applied (with its sigmas) truncated at the gate: a
 particle beyond the gate is weighed as one on it, so that a CNN far off does not drag the
 particles off the fit. A frame whose scan has no point inside the map's grid (``offmap``) is
-weighed by the CNN alone.
+weighed by the CNN alone. An accepted ICP refinement of the estimate moves the particles onto it
+and corrects their velocities (:meth:`ParticleFilter.correct`).
 """
 
 from __future__ import annotations

@@ -67,7 +67,8 @@ PRESETS = {
     "demo": DemoConfig(),
     # make reproduce: the same recipe at a larger scale, with one learning-curve point (docs/benchmarks.md)
     "reproduce": DemoConfig(drive_images={"train": 1600, "val": 300, "test1": 300, "test2": 300},
-                            drive_loops={"train": 2.0, "val": 1.0, "test1": 1.0, "test2": 1.0}, curve_frames=400),
+                            drive_loops={"train": 2.0, "val": 1.0, "test1": 1.0, "test2": 1.0}, epochs=32,
+                            curve_frames=400),
     "tiny": DemoConfig(sweep_poses=4, sweep_resolution="640x360",
                        drive_images={"train": 24, "val": 12, "test1": 12, "test2": 12},
                        drive_loops=dict.fromkeys(DRIVE_SEEDS, 0.1),

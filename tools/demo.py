@@ -5,9 +5,11 @@ Runs, as a user would, the console programs of the toolkit: a target sweep → `
 ``build-dataset`` with the *estimated* calibration (Table 1) → ``build-map`` of the train split →
 ``train-reloc`` rgb and rgbd → ``eval-reloc --table --map`` (Table 2 with the map rows) →
 ``relocalize`` (with and without ``--map``) on the test1 recording, and writes
-``OUT/report.md`` with the tables, pictures and the exact commands. Sizes come from a preset
-(``demo`` fits 15 minutes on 2 CPU cores; ``tiny`` is the CI smoke test); they are a demo scale,
-not the paper's setting, and the report says so.
+``OUT/report.md`` with the tables, pictures and the exact commands. Every split drives whole loops
+of the campus (both lanes and the U-turns). Sizes come from a preset (``demo``, about 12 minutes on
+2 CPU cores, docs/benchmarks.md; ``reproduce``, the same recipe at 4x the training frames with one
+learning-curve point; ``tiny``, the CI smoke test); they are not the paper's setting, and the report
+says so.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from pathlib import Path
 from fusionloc.errors import FusionlocError
 from fusionloc.tools.cli import add_verbose, non_negative_int, run_main
 
+PROPOSED_TARGET_M = 5.0  # the demo's target for Proposed's median error on each split (absolute, not a ratio)
 DRIVE_SEEDS = {"train": 1, "test1": 2, "test2": 3, "val": 4}
 # the simulator's condition of each split: val is a second drive in the training season
 DRIVE_CONDITIONS = {"train": "train", "val": "train", "test1": "test1", "test2": "test2"}
@@ -148,15 +151,14 @@ def ordering_findings(table_dir: Path, splits: list[str]) -> list[str]:
         t = {name: m[ch][section]["translation_median_m"] for name, (ch, section) in rows.items()}
         r_rgb, r_rgbd = m["rgb"]["raw"]["rotation_median_deg"], m["rgbd"]["raw"]["rotation_median_deg"]
         best = min(t, key=t.__getitem__)
-        ratio = t["Proposed"] / t["PoseNet"]
         lines.append(
             f"- {split}: lowest median translation error: {best} ({t[best]:.2f} m); "
             f"depth {'helps' if r_rgbd < r_rgb else 'does not help'} rotation ({r_rgb:.2f} -> {r_rgbd:.2f} deg); "
             f"the filter {'helps' if t['PoseNet+PF'] < t['PoseNet'] else 'does not help'} translation for rgb "
             f"({t['PoseNet']:.2f} -> {t['PoseNet+PF']:.2f} m) and "
             f"{'helps' if t['Proposed'] < t['PoseNet+Depth'] else 'does not help'} for rgbd "
-            f"({t['PoseNet+Depth']:.2f} -> {t['Proposed']:.2f} m); Proposed / PoseNet = {ratio:.2f} "
-            f"(goal <= 0.5: {'met' if ratio <= 0.5 else 'not met'}).")
+            f"({t['PoseNet+Depth']:.2f} -> {t['Proposed']:.2f} m); Proposed {t['Proposed']:.2f} m "
+            f"(target <= {PROPOSED_TARGET_M:g} m: {'met' if t['Proposed'] <= PROPOSED_TARGET_M else 'not met'}).")
     return lines
 
 

@@ -89,7 +89,8 @@ class StreamAssociator:
         return [p for p in out if p is not None]
 
     def _set_tolerance(self) -> None:
-        period = int(np.median(np.diff(np.sort(np.asarray(self._scan_stamps, dtype=np.int64)))))
+        intervals_ns = np.diff(np.sort(np.asarray(self._scan_stamps, dtype=np.int64))).astype(np.float64)
+        period = int(np.median(intervals_ns))
         if period <= 0:
             raise InputError("scan stamps: the median interval between scans is 0 (repeated stamps)")
         self.tolerance_ns = period // 2

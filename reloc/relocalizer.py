@@ -10,7 +10,8 @@ and update the particle filter::
 
 With a map (``map_model`` and ``icp``) the filter also weighs each scan against the map (the CNN
 seeds it) and the output pose is the ICP refinement of its estimate when ICP's gates pass (which also
-corrects the particles, ``reloc.evaluate.map_step``), else the estimate; ``point_times_s`` (seconds after ``stamp_ns`` per point) lets the scan be motion-compensated.
+corrects the particles, ``reloc.evaluate.map_step``), else the estimate; ``point_times_s`` (seconds
+after ``stamp_ns`` per point) lets the scan be motion-compensated.
 """
 
 from __future__ import annotations

@@ -31,7 +31,6 @@ from pathlib import Path
 from fusionloc.errors import FusionlocError
 from fusionloc.tools.cli import add_verbose, non_negative_int, run_main
 
-PROPOSED_TARGET_M = 5.0  # the demo's target for Proposed's median error on each split (absolute, not a ratio)
 DRIVE_SEEDS = {"train": 1, "test1": 2, "test2": 3, "val": 4}
 # the simulator's condition of each split: val is a second drive in the training season
 DRIVE_CONDITIONS = {"train": "train", "val": "train", "test1": "test1", "test2": "test2"}
@@ -64,6 +63,7 @@ class DemoConfig:
     world_seed: int = 7
     extrinsic_seed: int = 3
     curve_frames: int = 0       # > 0: also one learning-curve point, the recipe on this many training frames
+    proposed_target_m: float = 5.0  # the target for Proposed's median error on each test split (absolute)
 
 
 PRESETS = {
@@ -71,7 +71,7 @@ PRESETS = {
     # make reproduce: the same recipe at a larger scale, with one learning-curve point (docs/benchmarks.md)
     "reproduce": DemoConfig(drive_images={"train": 1600, "val": 300, "test1": 300, "test2": 300},
                             drive_loops={"train": 2.0, "val": 1.0, "test1": 1.0, "test2": 1.0}, epochs=32,
-                            curve_frames=400),
+                            curve_frames=400, proposed_target_m=1.5),
     "tiny": DemoConfig(sweep_poses=4, sweep_resolution="640x360",
                        drive_images={"train": 24, "val": 12, "test1": 12, "test2": 12},
                        drive_loops=dict.fromkeys(DRIVE_SEEDS, 0.1),
@@ -138,7 +138,7 @@ def calibration_error_text(truth_yaml: Path, estimate_yaml: Path) -> str:
     return f"calibration error against the simulator's truth: {rot_deg:.3f} deg, {trans_m * 100:.2f} cm"
 
 
-def ordering_findings(table_dir: Path, splits: list[str]) -> list[str]:
+def ordering_findings(table_dir: Path, splits: list[str], target_m: float) -> list[str]:
     """Whether the paper's Table 2 ordering holds on each split, from the evaluations behind the table."""
     from fusionloc.config import read_yaml_mapping
 
@@ -158,7 +158,7 @@ def ordering_findings(table_dir: Path, splits: list[str]) -> list[str]:
             f"({t['PoseNet']:.2f} -> {t['PoseNet+PF']:.2f} m) and "
             f"{'helps' if t['Proposed'] < t['PoseNet+Depth'] else 'does not help'} for rgbd "
             f"({t['PoseNet+Depth']:.2f} -> {t['Proposed']:.2f} m); Proposed {t['Proposed']:.2f} m "
-            f"(target <= {PROPOSED_TARGET_M:g} m: {'met' if t['Proposed'] <= PROPOSED_TARGET_M else 'not met'}).")
+            f"(target <= {target_m:g} m: {'met' if t['Proposed'] <= target_m else 'not met'}).")
     return lines
 
 
@@ -225,7 +225,7 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
         "--overwrite"],
         capture=True)
 
-    findings = ordering_findings(out / "table2", splits)
+    findings = ordering_findings(out / "table2", splits, c.proposed_target_m)
     print("\n".join(findings), flush=True)
 
     # 4. relocalize the raw test1 recording, with the filter settings Table 2 matched on val

@@ -171,7 +171,8 @@ def train_argv(c: DemoConfig, channels: str, dataset: str, run_dir: str, *, resi
             "--batch-size", str(c.batch_size), "--lr", str(c.lr), "--lr-schedule", c.lr_schedule,
             "--beta", f"{c.beta:g}",
             "--color-jitter", str(c.color_jitter), *modality, "--resize", resize or c.dataset_size,
-            "--crop", str(crop or c.crop), "--train-frames", str(frames), "--seed", str(seed), "--val-split", "val",
+            "--crop", str(crop or c.crop), *(["--train-frames", str(frames)] if frames else []), "--seed", str(seed),
+            "--val-split", "val",
             "--workers", "0", "--threads", str(c.threads), "--overwrite"]
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -66,6 +67,7 @@ def int_list(text: str) -> list[int]:
 def evaluate_point(demo: Demo, dataset: str, frames: int, size: InputSize, seed: int,
                    splits: list[str]) -> list[dict[str, object]]:
     """Train rgb and rgbd for one point (unless OUT holds its Table 2 already) and return its rows."""
+    from fusionloc.atomic import write_text_atomic
     from fusionloc.config import read_yaml_mapping
 
     point = f"f{frames}_{size.name}_s{seed}"
@@ -81,7 +83,7 @@ def evaluate_point(demo: Demo, dataset: str, frames: int, size: InputSize, seed:
         demo.run(f"{point}: Table 2", [
             "eval-reloc", "--table", demo.path(point, "run_rgb"), demo.path(point, "run_rgbd"), "--splits", *splits,
             "--sigma-from", "val", "--particles", str(demo.config.particles), "-o", str(table), "--overwrite"])
-        timing_file.write_text(f"cpu_min,wall_min\n{cpu_s / 60:.3f},{wall_s / 60:.3f}\n", encoding="utf-8")
+        write_text_atomic(timing_file, f"cpu_min,wall_min\n{cpu_s / 60:.3f},{wall_s / 60:.3f}\n")
     cpu_min, wall_min = (float(v) for v in timing_file.read_text(encoding="utf-8").splitlines()[1].split(","))
     rows = []
     for method, (channels, section) in ROWS.items():
@@ -119,10 +121,11 @@ def write_outputs(out: Path, rows: list[dict[str, object]], splits: list[str]) -
     from fusionloc.atomic import write_text_atomic
     from fusionloc.reloc.plots import plot_learning_curve
 
-    with (out / "curve.csv").open("w", newline="", encoding="utf-8") as f:
-        writer = csv.DictWriter(f, fieldnames=FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
+    table = io.StringIO(newline="")
+    writer = csv.DictWriter(table, fieldnames=FIELDS)
+    writer.writeheader()
+    writer.writerows(rows)
+    write_text_atomic(out / "curve.csv", table.getvalue())
     write_text_atomic(out / "curve.md", "\n".join(summary_lines(rows, splits)) + "\n")
     for size in sorted({str(r["input"]) for r in rows}):
         mine = [r for r in rows if r["input"] == size]

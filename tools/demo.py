@@ -141,14 +141,13 @@ def calibration_error_text(truth_yaml: Path, estimate_yaml: Path) -> str:
 def ordering_findings(table_dir: Path, splits: list[str], target_m: float) -> list[str]:
     """Whether the paper's Table 2 ordering holds on each split, from the evaluations behind the table."""
     from fusionloc.config import read_yaml_mapping
+    from fusionloc.reloc.table2 import SYSTEMS
 
     lines = []
     for split in splits:
         m = {ch: read_yaml_mapping(table_dir / f"{split}_{ch}" / "metrics.yaml")
              for ch in ("rgb", "rgbd")}
-        rows = {"PoseNet": ("rgb", "raw"), "PoseNet+Depth": ("rgbd", "raw"), "PoseNet+PF": ("rgb", "pf"),
-                "Proposed": ("rgbd", "pf")}
-        t = {name: m[ch][section]["translation_median_m"] for name, (ch, section) in rows.items()}
+        t = {row.name: m[row.channels][row.source]["translation_median_m"] for row in SYSTEMS}
         r_rgb, r_rgbd = m["rgb"]["raw"]["rotation_median_deg"], m["rgbd"]["raw"]["rotation_median_deg"]
         best = min(t, key=t.__getitem__)
         lines.append(

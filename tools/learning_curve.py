@@ -19,12 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from fusionloc.tools.cli import add_verbose, run_main
+from fusionloc.reloc.table2 import SYSTEMS
+from fusionloc.tools.cli import add_verbose, non_negative_int, run_main, size_wxh
 from fusionloc.tools.demo import PRESETS, Demo, train_argv
 
-# Table 2's rows: (channels, metrics section)
-ROWS = {"PoseNet": ("rgb", "raw"), "PoseNet+Depth": ("rgbd", "raw"), "PoseNet+PF": ("rgb", "pf"),
-        "Proposed": ("rgbd", "pf")}
 FIELDS = ["frames", "input", "seed", "method", "split", "translation_median_m", "rotation_median_deg",
           "train_cpu_min", "train_wall_min"]
 
@@ -45,23 +43,18 @@ def input_sizes(text: str) -> list[InputSize]:
     """``114x64:64,228x128:128`` -> input sizes (resize ``WxH``, crop)."""
     sizes = []
     for item in text.split(","):
-        resize, _, crop = item.partition(":")
-        w, _, h = resize.partition("x")
-        if not (w.isdigit() and h.isdigit() and crop.isdigit() and 64 <= int(crop) <= min(int(w), int(h))):
+        resize, _, crop_text = item.partition(":")
+        width, height = size_wxh(resize)
+        crop = non_negative_int(crop_text)
+        if not 64 <= crop <= min(width, height):
             raise argparse.ArgumentTypeError(f"expected WxH:CROP with 64 <= CROP <= min(W, H), got {item!r}")
-        sizes.append(InputSize(resize, int(crop)))
+        sizes.append(InputSize(f"{width}x{height}", crop))
     return sizes
 
 
 def int_list(text: str) -> list[int]:
     """``100,200,400`` -> [100, 200, 400] (each >= 0)."""
-    try:
-        values = [int(v) for v in text.split(",")]
-    except ValueError:
-        values = [-1]
-    if min(values) < 0:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers >= 0, got {text!r}")
-    return values
+    return [non_negative_int(v) for v in text.split(",")]
 
 
 def evaluate_point(demo: Demo, dataset: str, frames: int, size: InputSize, seed: int,
@@ -86,10 +79,10 @@ def evaluate_point(demo: Demo, dataset: str, frames: int, size: InputSize, seed:
         write_text_atomic(timing_file, f"cpu_min,wall_min\n{cpu_s / 60:.3f},{wall_s / 60:.3f}\n")
     cpu_min, wall_min = (float(v) for v in timing_file.read_text(encoding="utf-8").splitlines()[1].split(","))
     rows = []
-    for method, (channels, section) in ROWS.items():
+    for system in SYSTEMS:
         for split in splits:
-            m = read_yaml_mapping(table / f"{split}_{channels}" / "metrics.yaml")[section]
-            rows.append({"frames": frames, "input": size.name, "seed": seed, "method": method, "split": split,
+            m = read_yaml_mapping(table / f"{split}_{system.channels}" / "metrics.yaml")[system.source]
+            rows.append({"frames": frames, "input": size.name, "seed": seed, "method": system.name, "split": split,
                          "translation_median_m": float(m["translation_median_m"]),
                          "rotation_median_deg": float(m["rotation_median_deg"]),
                          "train_cpu_min": cpu_min, "train_wall_min": wall_min})
@@ -102,7 +95,7 @@ def summary_lines(rows: list[dict[str, object]], splits: list[str]) -> list[str]
     lines = ["| input | frames | method | " + " | ".join(f"{s} (m / °)" for s in splits)
              + " | seeds | train CPU min |", "|---|---:|---|" + "---:|" * (len(splits) + 2)]
     keys = sorted({(str(r["input"]), int(r["frames"]), str(r["method"])) for r in rows},  # type: ignore[call-overload]
-                  key=lambda k: (k[0], k[1], list(ROWS).index(k[2])))
+                  key=lambda k: (k[0], k[1], [row.name for row in SYSTEMS].index(k[2])))
     for size, frames, method in keys:
         mine = [r for r in rows if (r["input"], r["frames"], r["method"]) == (size, frames, method)]
         cells = []

@@ -52,6 +52,12 @@ def colour_matrix(strength: float, rng: np.random.Generator) -> tuple[NDArray[np
     return brightness * hue @ saturation @ np.diag(gains), float(contrast)
 
 
+def blank_colour(image_hwc: NDArray[np.float32], mean_rgb: NDArray[np.float32]) -> None:
+    """Replace the colour channels of an RGB-D image (H,W,4) by ``mean_rgb`` (3,) in place: the image
+    as RGB dropout shows it in training, and as a range-only query (``--range-only``) sees it."""
+    image_hwc[..., :3] = mean_rgb[:3]
+
+
 SHADOW_LOG_GAIN = (-1.0, 0.4)   # range of log f for a shadow (f < 1) or sun patch (f > 1)
 SHADOW_MAX_POLYGONS = 3
 
@@ -101,5 +107,5 @@ class Augmentation:
         if self.shadows > 0 and rng.random() < self.shadows:
             np.clip(rgb * shadow_gain(rgb.shape[:2], rng), 0.0, 1.0, out=rgb)
         if self.rgb_dropout > 0 and out.shape[2] == 4 and rng.random() < self.rgb_dropout:
-            rgb[...] = mean_rgb[:3]
+            blank_colour(out, mean_rgb)
         return out

@@ -23,7 +23,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from fusionloc.calib.transforms import poses_from_tq, quat_wxyz_from_xyzw, quat_xyzw_from_wxyz, tq_from_poses
 from fusionloc.dataset.layout import Manifest, range_relpath_for, read_manifest
 from fusionloc.errors import DatasetError, TrainingError
-from fusionloc.reloc.augment import Augmentation
+from fusionloc.reloc.augment import Augmentation, blank_colour
 
 CHANNELS = {"rgb": 3, "rgbd": 4}
 MM_PER_M = 1000.0
@@ -154,12 +154,15 @@ class FrameReader:
 
 class PoseDataset(Dataset):
     """Samples of one split; ``train`` selects random crops and applies ``augment`` (seeded by seed,
-    epoch and index)."""
+    epoch and index); ``range_only`` replaces the colour of every RGB-D sample by the training mean."""
 
     def __init__(self, root: str | os.PathLike[str], split: str, channels: str, resize_wh: tuple[int, int],
                  crop: int, norm: Normalization, train: bool, seed: int = 0,
-                 augment: Augmentation | None = None, frames: int = 0) -> None:
+                 augment: Augmentation | None = None, frames: int = 0, range_only: bool = False) -> None:
         crop_offsets((resize_wh[1], resize_wh[0]), crop, None)
+        if range_only and channel_count(channels) != 4:
+            raise TrainingError(f"range only: needs rgbd samples, the channels are {channels!r}")
+        self.range_only = range_only
         self.reader = FrameReader(root, read_manifest(root, split).evenly_spaced(frames), channels, resize_wh)
         self.crop = crop
         self.norm = norm
@@ -182,6 +185,8 @@ class PoseDataset(Dataset):
         image = image[row:row + self.crop, col:col + self.crop]
         if self.augment is not None and rng is not None:
             image = self.augment.apply(image, rng, self.norm.mean)
+        if self.range_only:
+            blank_colour(image, self.norm.mean)
         return to_tensor(image, self.norm), torch.from_numpy(self.xyz[index]), torch.from_numpy(self.q_wxyz[index])
 
 

@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 from torch.utils.data import DataLoader
 
 from fusionloc.errors import TrainingError
+from fusionloc.reloc.augment import blank_colour
 from fusionloc.reloc.checkpoint import CHECKPOINTS, load_checkpoint
 from fusionloc.reloc.data import (
     Normalization,
@@ -51,12 +52,19 @@ def label_errors(xyz_pred: NDArray[np.float64], q_pred_wxyz: NDArray[np.float64]
 
 
 class Predictor:
-    """A trained PoseNet with the normalisation and label frame of its training split."""
+    """A trained PoseNet with the normalisation and label frame of its training split. ``range_only``
+    (rgbd models): every query's colour is replaced by the training mean colour, as RGB dropout did in
+    training, so the network localises from the range channel alone, which another season's light
+    and foliage change less than the colours."""
 
-    def __init__(self, checkpoint: dict, device: str = "cpu", source: str = "checkpoint") -> None:
+    def __init__(self, checkpoint: dict, device: str = "cpu", source: str = "checkpoint",
+                 range_only: bool = False) -> None:
         cfg = checkpoint["config"]
         self.source = source
         self.channels: str = cfg["channels"]
+        if range_only and self.channels != "rgbd":
+            raise TrainingError(f"{source}: range-only queries need an rgbd model, this one is {self.channels}")
+        self.range_only = range_only
         self.resize_wh: tuple[int, int] = (int(cfg["resize"][0]), int(cfg["resize"][1]))
         self.crop: int = int(cfg["crop"])
         self.norm = Normalization.from_state(checkpoint["normalization"])
@@ -76,7 +84,8 @@ class Predictor:
     def predict_split(self, dataset_dir: str | os.PathLike[str], split: str,
                       batch_size: int = 32, workers: int = 0) -> NDArray[np.float64]:
         """T_world_cam (N,4,4) float64 for every frame of ``split``, in manifest order."""
-        data = PoseDataset(dataset_dir, split, self.channels, self.resize_wh, self.crop, self.norm, train=False)
+        data = PoseDataset(dataset_dir, split, self.channels, self.resize_wh, self.crop, self.norm, train=False,
+                           range_only=self.range_only)
         self.check_dataset(dataset_dir, split)
         loader = make_loader(data, batch_size, workers, self.device.type == "cuda")
         xyz, q, _, _ = predict_labels(self.net, loader, self.device)
@@ -100,14 +109,18 @@ class Predictor:
             range_mm = None
         image = stack_channels(rgb, range_mm, self.resize_wh, "frame")
         row, col = crop_offsets(image.shape[:2], self.crop, None)
-        batch = to_tensor(image[row:row + self.crop, col:col + self.crop], self.norm)[None].to(self.device)
+        image = image[row:row + self.crop, col:col + self.crop]
+        if self.range_only:
+            blank_colour(image, self.norm.mean)
+        batch = to_tensor(image, self.norm)[None].to(self.device)
         xyz, q = self.net(batch)
         return poses_from_labels(xyz.double().cpu().numpy(), q.double().cpu().numpy(), self.norm.position_mean_m)[0]
 
 
-def load_run(run_dir: str | os.PathLike[str], device: str = "cpu", which: str = "best") -> Predictor:
+def load_run(run_dir: str | os.PathLike[str], device: str = "cpu", which: str = "best",
+             range_only: bool = False) -> Predictor:
     """Predictor from ``run_dir/checkpoint_<which>.pt`` (``which``: 'best', 'last' or 'swa')."""
     if which not in CHECKPOINTS:
         raise TrainingError(f"which: expected one of {sorted(CHECKPOINTS)}, got {which!r}")
     path = Path(run_dir) / CHECKPOINTS[which]
-    return Predictor(load_checkpoint(path), device=device, source=str(path))
+    return Predictor(load_checkpoint(path), device=device, source=str(path), range_only=range_only)

@@ -1,5 +1,6 @@
-"""Table 2 of Jo et al. 2019: median pose errors of the four systems on each test split, and with a
-LiDAR map the rows "Proposed + map" and "+ ICP" beside them."""
+"""Table 2 of Jo et al. 2019: median pose errors of the four systems on each test split; beside them
+the rgbd network queried on its range channel alone (``--range-only``) and, with a LiDAR map, the
+rows "Proposed + map" and "+ ICP"."""
 
 from __future__ import annotations
 
@@ -12,17 +13,24 @@ from fusionloc.errors import FilterError
 
 @dataclass(frozen=True)
 class System:
-    """One row of Table 2: the network's input channels, whether the particle filter runs, and the
-    evaluation section its errors come from ('raw', 'pf', or with a map 'map' and 'icp')."""
+    """One row of Table 2: the network's input channels, whether the particle filter runs, the
+    evaluation section its errors come from ('raw', 'pf', or with a map 'map' and 'icp') and whether
+    the rgbd network is queried on range alone."""
 
     name: str
     channels: str
     pf: bool
     section: str = ""
+    range_only: bool = False
 
     @property
     def source(self) -> str:
         return self.section or ("pf" if self.pf else "raw")
+
+    @property
+    def query(self) -> str:
+        """The network and its input: 'rgb', 'rgbd' or 'rgbd-range' (the name of its evaluation folders)."""
+        return f"{self.channels}-range" if self.range_only else self.channels
 
 
 SYSTEMS = (
@@ -31,7 +39,12 @@ SYSTEMS = (
     System("PoseNet+PF", "rgb", True),
     System("Proposed", "rgbd", True),
 )
-# beside the paper's rows, with a LiDAR map of the training split (eval-reloc --table ... --map MAP)
+# beside the paper's rows, the rgbd network queried on range alone (eval-reloc --table ... --range-only)
+RANGE_SYSTEMS = (
+    System("PoseNet+Depth, range only", "rgbd", False, range_only=True),
+    System("Proposed, range only", "rgbd", True, range_only=True),
+)
+# and with a LiDAR map of the training split (eval-reloc --table ... --map MAP)
 MAP_SYSTEMS = (
     System("Proposed + map", "rgbd", True, "map"),
     System("+ ICP", "rgbd", True, "icp"),
@@ -49,7 +62,7 @@ def format_table2(results: Results, splits: Sequence[str]) -> str:
     """Markdown table: one row per system, columns Error XYZ (m) and Error Q (deg) per split."""
     if not splits:
         raise FilterError("splits: need at least one split")
-    systems = SYSTEMS + tuple(s for s in MAP_SYSTEMS if s.name in results)
+    systems = SYSTEMS + tuple(s for s in RANGE_SYSTEMS + MAP_SYSTEMS if s.name in results)
     missing = [(s.name, split) for s in systems for split in splits if split not in results.get(s.name, {})]
     if missing:
         raise FilterError(f"table 2: no result for {missing[0][0]} on split {missing[0][1]!r}")

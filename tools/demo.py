@@ -141,15 +141,19 @@ def calibration_error_text(truth_yaml: Path, estimate_yaml: Path) -> str:
 def ordering_findings(table_dir: Path, splits: list[str], target_m: float) -> list[str]:
     """Whether the paper's Table 2 ordering holds on each split, from the evaluations behind the table."""
     from fusionloc.config import read_yaml_mapping
-    from fusionloc.reloc.table2 import SYSTEMS
+    from fusionloc.reloc.table2 import RANGE_SYSTEMS, SYSTEMS
 
     lines = []
     for split in splits:
-        m = {ch: read_yaml_mapping(table_dir / f"{split}_{ch}" / "metrics.yaml")
-             for ch in ("rgb", "rgbd")}
-        t = {row.name: m[row.channels][row.source]["translation_median_m"] for row in SYSTEMS}
+        m = {q: read_yaml_mapping(table_dir / f"{split}_{q}" / "metrics.yaml")
+             for q in ("rgb", "rgbd", "rgbd-range") if (table_dir / f"{split}_{q}" / "metrics.yaml").is_file()}
+        t = {row.name: m[row.query][row.source]["translation_median_m"] for row in SYSTEMS + RANGE_SYSTEMS
+             if row.query in m}
+        ranged = "Proposed, range only"
+        range_text = (f"; range only {t[ranged]:.2f} m (target: {'met' if t[ranged] <= target_m else 'not met'})"
+                      if ranged in t else "")
         r_rgb, r_rgbd = m["rgb"]["raw"]["rotation_median_deg"], m["rgbd"]["raw"]["rotation_median_deg"]
-        best = min(t, key=t.__getitem__)
+        best = min((row.name for row in SYSTEMS), key=t.__getitem__)
         lines.append(
             f"- {split}: lowest median translation error: {best} ({t[best]:.2f} m); "
             f"depth {'helps' if r_rgbd < r_rgb else 'does not help'} rotation ({r_rgb:.2f} -> {r_rgbd:.2f} deg); "
@@ -157,7 +161,7 @@ def ordering_findings(table_dir: Path, splits: list[str], target_m: float) -> li
             f"({t['PoseNet']:.2f} -> {t['PoseNet+PF']:.2f} m) and "
             f"{'helps' if t['Proposed'] < t['PoseNet+Depth'] else 'does not help'} for rgbd "
             f"({t['PoseNet+Depth']:.2f} -> {t['Proposed']:.2f} m); Proposed {t['Proposed']:.2f} m "
-            f"(target <= {target_m:g} m: {'met' if t['Proposed'] <= target_m else 'not met'}).")
+            f"(target <= {target_m:g} m: {'met' if t['Proposed'] <= target_m else 'not met'}){range_text}.")
     return lines
 
 
@@ -221,8 +225,8 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     splits = ["val", *(s for s in c.drive_images if s.startswith("test"))]
     table2 = demo.run("Table 2", [
         "eval-reloc", "--table", demo.path("run_rgb"), demo.path("run_rgbd"), "--splits", *splits,
-        "--sigma-from", "val", "--particles", str(c.particles), "--map", demo.path("map"), "-o", demo.path("table2"),
-        "--overwrite"],
+        "--sigma-from", "val", "--particles", str(c.particles), "--range-only", "--map", demo.path("map"),
+        "-o", demo.path("table2"), "--overwrite"],
         capture=True)
 
     findings = ordering_findings(out / "table2", splits, c.proposed_target_m)
@@ -294,7 +298,10 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         "in the training season, which also chose the checkpoints (median translation error) and set the "
         "filter's sigmas (`--sigma-from val`), so its column is not an independent test. The rows "
         "\"Proposed + map\" and \"+ ICP\" add the LiDAR map of the train split (`build-map`): the filter "
-        "weighs each scan against it and the rgbd network only seeds the particles (docs/method.md).",
+        "weighs each scan against it and the rgbd network only seeds the particles (docs/method.md). The rows "
+        "\"..., range only\" query the same rgbd network with its colour replaced by the training mean colour "
+        "(`--range-only`), as RGB dropout showed it samples in training: another season changes the colours more "
+        "than the range.",
         "",
         "```",
         table2.rstrip(),

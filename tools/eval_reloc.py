@@ -11,7 +11,10 @@ error_cdf.png; the table mode writes OUT/table2.md and one such folder per run, 
 With ``--map MAPDIR`` (a map of the training split from ``build-map``; RUN or --table) the rgbd
 network also runs through the filter with the map and ICP: map.tum and icp.tum, and Table 2's rows
 "Proposed + map" and "+ ICP" beside the paper's rows. Each frame's scan is read from the split's
-source bags (dataset.yaml), paired as build-dataset paired it.
+source bags (dataset.yaml), paired as build-dataset paired it. With ``--range-only`` the rgbd network
+sees its range channel alone, the colour replaced by the training mean as RGB dropout does in
+training (RUN: every output; --table: the rows "PoseNet+Depth, range only" and "Proposed, range
+only" beside the others, in the folders SPLIT_rgbd-range).
 """
 
 from __future__ import annotations
@@ -48,6 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "walk from the run's errors on this held-out split (e.g. val) instead of --sigma")
     parser.add_argument("--map", type=Path, metavar="MAPDIR", help="LiDAR map of the training split (build-map): "
                         "also run the filter with the map and ICP (with RUN or --table)")
+    parser.add_argument("--range-only", action="store_true", help="query the rgbd network on its range channel "
+                        "alone (RUN: every output; --table: two more rows); for a season other than the training one")
     parser.add_argument("--device", default="cpu", help="torch device for the network (default cpu)")
     parser.add_argument("--batch-size", type=positive_int, default=32, help="inference batch size")
     parser.add_argument("--which", choices=("best", "last", "swa"), default="best",
@@ -73,6 +78,8 @@ def _mode(args: argparse.Namespace) -> str:
         raise UsageError("--table needs --splits S1 [S2 ...]")
     if args.map is not None and mode == "pred":
         raise UsageError("--map needs the scans of a dataset split: use it with RUN --split NAME or --table")
+    if args.range_only and mode == "pred":
+        raise UsageError("--range-only queries a network: use it with RUN --split NAME or --table")
     if args.sigma_from and mode == "pred":
         raise UsageError("--sigma-from needs a run (RUN or --table); with --pred give --sigma-position and "
                          "--sigma-orientation")
@@ -132,7 +139,7 @@ def _run_mode(args: argparse.Namespace) -> int:
     from fusionloc.reloc.split_eval import evaluate_map, evaluate_run, run_dataset
 
     dataset = run_dataset(args.run, args.dataset)
-    predictor = load_run(args.run, device=args.device, which=args.which)
+    predictor = load_run(args.run, device=args.device, which=args.which, range_only=args.range_only)
     config, map_config = run_filter_config(predictor, dataset, args) if args.pf or args.map else (None, None)
     ev = evaluate_run(predictor, args.run, dataset, args.split, config if args.pf else None,
                       batch_size=args.batch_size, seed=args.seed)
@@ -140,8 +147,8 @@ def _run_mode(args: argparse.Namespace) -> int:
         assert config is not None   # run_filter_config ran: --map was given
         ev = evaluate_map(ev, dataset, args.split, config, load_map(args, map_config), args.seed)
     info = {"source": {"run": str(args.run), "dataset": str(dataset), "split": args.split,
-                       "channels": predictor.channels, "checkpoint": args.which, "sigma_from": args.sigma_from,
-                       "map": None if args.map is None else str(args.map)}}
+                       "channels": predictor.channels, "range_only": args.range_only, "checkpoint": args.which,
+                       "sigma_from": args.sigma_from, "map": None if args.map is None else str(args.map)}}
     write_evaluation(args.output, ev, train_positions_m=predictor.train_positions_m, info=info,
                      title=f"{args.split} ({predictor.channels})", overwrite=args.overwrite)
     _report(ev, args.output)
@@ -185,31 +192,35 @@ def _table_mode(args: argparse.Namespace) -> int:
     from fusionloc.reloc.eval_io import write_evaluation
     from fusionloc.reloc.inference import load_run
     from fusionloc.reloc.split_eval import evaluate_map, evaluate_run, run_dataset
-    from fusionloc.reloc.table2 import MAP_SYSTEMS, SYSTEMS, format_table2
+    from fusionloc.reloc.table2 import MAP_SYSTEMS, RANGE_SYSTEMS, SYSTEMS, format_table2
 
-    systems = SYSTEMS + (MAP_SYSTEMS if args.map is not None else ())
+    systems = SYSTEMS + (RANGE_SYSTEMS if args.range_only else ()) + (MAP_SYSTEMS if args.map is not None else ())
     results: dict[str, dict[str, tuple[float, float]]] = {s.name: {} for s in systems}
+    # (run, channels, range only): each query of a network, named as System.query names it
+    queries = [(args.table[0], "rgb", False), (args.table[1], "rgbd", False)]
+    queries += [(args.table[1], "rgbd", True)] if args.range_only else []
     with atomic_dir(args.output, overwrite=args.overwrite) as tmp:
-        for run_dir, channels in zip(args.table, ("rgb", "rgbd"), strict=True):
-            predictor = load_run(run_dir, device=args.device, which=args.which)
+        for run_dir, channels, range_only in queries:
+            predictor = load_run(run_dir, device=args.device, which=args.which, range_only=range_only)
             if predictor.channels != channels:
                 raise FilterError(f"{run_dir}: Table 2 needs a {channels} run here, this run is {predictor.channels}")
+            query = f"{channels}-range" if range_only else channels
             dataset = run_dataset(run_dir, args.dataset)
             config, map_config = run_filter_config(predictor, dataset, args)
-            mapping = load_map(args, map_config) if args.map is not None and channels == "rgbd" else None
+            mapping = load_map(args, map_config) if args.map is not None and query == "rgbd" else None
             for split in args.splits:
                 ev = evaluate_run(predictor, run_dir, dataset, split, config, batch_size=args.batch_size,
                                   seed=args.seed)
                 if mapping is not None:
                     ev = evaluate_map(ev, dataset, split, config, mapping, args.seed)
                 for system in systems:
-                    if system.channels == channels:
+                    if system.query == query:
                         results[system.name][split] = ev.medians(system.source)
                 info = {"source": {"run": str(run_dir), "dataset": str(dataset), "split": split,
-                                   "channels": channels, "checkpoint": args.which, "sigma_from": args.sigma_from,
-                                   "map": None if mapping is None else str(args.map)}}
-                write_evaluation(tmp / f"{split}_{channels}", ev, train_positions_m=predictor.train_positions_m,
-                                 info=info, title=f"{split} ({channels})", overwrite=True)
+                                   "channels": channels, "range_only": range_only, "checkpoint": args.which,
+                                   "sigma_from": args.sigma_from, "map": None if mapping is None else str(args.map)}}
+                write_evaluation(tmp / f"{split}_{query}", ev, train_positions_m=predictor.train_positions_m,
+                                 info=info, title=f"{split} ({query})", overwrite=True)
         table = format_table2(results, args.splits)
         (tmp / "table2.md").write_text(table, encoding="utf-8")
     print(table, end="")

@@ -2,9 +2,9 @@
 
 For every point (training frames, input size, seed) it trains the demo preset's recipe (rgb and
 rgbd, ``tools/demo.py``) on that many frames spread evenly over DATASET's train split, writes
-Table 2 on val and the test splits (``eval-reloc --table --sigma-from val``) and keeps the CPU
-minutes the two trainings took. A point already evaluated in OUT is read back, not retrained, so
-an interrupted curve continues where it stopped. Writes ``OUT/curve.csv`` (one row per point,
+Table 2 on val and the test splits (``eval-reloc --table --sigma-from val --range-only``) and keeps
+the CPU minutes the two trainings took. A point already trained in OUT is not retrained and one
+already evaluated is read back, so an interrupted curve continues where it stopped. Writes ``OUT/curve.csv`` (one row per point,
 channels and split), ``OUT/curve.md`` (medians over seeds) and ``OUT/curve_<input>.png``.
 """
 
@@ -19,10 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from fusionloc.reloc.table2 import SYSTEMS
+from fusionloc.reloc.table2 import RANGE_SYSTEMS, SYSTEMS
 from fusionloc.tools.cli import add_verbose, non_negative_int, run_main, size_wxh
 from fusionloc.tools.demo import PRESETS, Demo, train_argv
 
+ROWS = SYSTEMS + RANGE_SYSTEMS  # the rows of Table 2 each point reports
 FIELDS = ["frames", "input", "seed", "method", "split", "translation_median_m", "rotation_median_deg",
           "train_cpu_min", "train_wall_min"]
 
@@ -66,22 +67,24 @@ def evaluate_point(demo: Demo, dataset: str, frames: int, size: InputSize, seed:
     point = f"f{frames}_{size.name}_s{seed}"
     table = demo.out / point / "table2"
     timing_file = demo.out / point / "train_minutes.csv"
-    if not all((table / f"{split}_{ch}" / "metrics.yaml").is_file() for split in splits for ch in ("rgb", "rgbd")):
+    if not timing_file.is_file():
         cpu_s = wall_s = 0.0
         for channels in ("rgb", "rgbd"):
             demo.run(f"{point}: train {channels}", train_argv(
                 demo.config, channels, dataset, demo.path(point, f"run_{channels}"), resize=size.resize,
                 crop=size.crop, frames=frames, seed=seed))
             cpu_s, wall_s = cpu_s + demo.steps[-1].cpu_seconds, wall_s + demo.steps[-1].seconds
+        write_text_atomic(timing_file, f"cpu_min,wall_min\n{cpu_s / 60:.3f},{wall_s / 60:.3f}\n")
+    if not all((table / f"{split}_{system.query}" / "metrics.yaml").is_file() for split in splits for system in ROWS):
         demo.run(f"{point}: Table 2", [
             "eval-reloc", "--table", demo.path(point, "run_rgb"), demo.path(point, "run_rgbd"), "--splits", *splits,
-            "--sigma-from", "val", "--particles", str(demo.config.particles), "-o", str(table), "--overwrite"])
-        write_text_atomic(timing_file, f"cpu_min,wall_min\n{cpu_s / 60:.3f},{wall_s / 60:.3f}\n")
+            "--sigma-from", "val", "--particles", str(demo.config.particles), "--range-only", "-o", str(table),
+            "--overwrite"])
     cpu_min, wall_min = (float(v) for v in timing_file.read_text(encoding="utf-8").splitlines()[1].split(","))
     rows = []
-    for system in SYSTEMS:
+    for system in ROWS:
         for split in splits:
-            m = read_yaml_mapping(table / f"{split}_{system.channels}" / "metrics.yaml")[system.source]
+            m = read_yaml_mapping(table / f"{split}_{system.query}" / "metrics.yaml")[system.source]
             rows.append({"frames": frames, "input": size.name, "seed": seed, "method": system.name, "split": split,
                          "translation_median_m": float(m["translation_median_m"]),
                          "rotation_median_deg": float(m["rotation_median_deg"]),
@@ -95,7 +98,7 @@ def summary_lines(rows: list[dict[str, object]], splits: list[str]) -> list[str]
     lines = ["| input | frames | method | " + " | ".join(f"{s} (m / °)" for s in splits)
              + " | seeds | train CPU min |", "|---|---:|---|" + "---:|" * (len(splits) + 2)]
     keys = sorted({(str(r["input"]), int(r["frames"]), str(r["method"])) for r in rows},  # type: ignore[call-overload]
-                  key=lambda k: (k[0], k[1], [row.name for row in SYSTEMS].index(k[2])))
+                  key=lambda k: (k[0], k[1], [row.name for row in ROWS].index(k[2])))
     for size, frames, method in keys:
         mine = [r for r in rows if (r["input"], r["frames"], r["method"]) == (size, frames, method)]
         cells = []
@@ -124,7 +127,7 @@ def write_outputs(out: Path, rows: list[dict[str, object]], splits: list[str]) -
         mine = [r for r in rows if r["input"] == size]
         frames = np.array(sorted({int(r["frames"]) for r in mine}), dtype=np.float64)  # type: ignore[call-overload]
         curves = {}
-        for method in ("PoseNet", "Proposed"):
+        for method in ("PoseNet", "Proposed", "Proposed, range only"):
             for split in splits:
                 curves[f"{method} {split}"] = np.array([np.median([
                     float(r["translation_median_m"]) for r in mine  # type: ignore[arg-type]

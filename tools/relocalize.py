@@ -50,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--map", type=Path, metavar="MAPDIR", help="LiDAR map of the training split (build-map): "
                         "weigh each scan against it and refine with ICP")
     add_filter_arguments(parser, from_file=True)
+    parser.add_argument("--range-only", action="store_true", help="query the rgbd network on its range channel "
+                        "alone (the colour replaced by the training mean); for a season other than the training one")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--which", choices=("best", "last", "swa"), default="best",
                         help="checkpoint to load (swa: the weight average of train-reloc --swa-epochs)")
@@ -107,7 +109,8 @@ def run(args: argparse.Namespace) -> int:
         log.info("intrinsics from the %s", camera_source)
         map_model, icp = (None, None) if args.map is None else load_map_stage(args.map, args.run, args.filter_from)
         reloc = Relocalizer(args.run, dataclasses.replace(calib, camera=camera), config, use_pf=not args.no_pf,
-                            device=args.device, which=args.which, rng=args.seed, map_model=map_model, icp=icp)
+                            device=args.device, which=args.which, rng=args.seed, map_model=map_model, icp=icp,
+                            range_only=args.range_only)
         image = bag.resolve_topic(args.image_topic, IMAGE_TYPES, "image")
         lidar = None
         if reloc.needs_scan or args.lidar_topic or args.map is not None:
@@ -169,7 +172,7 @@ def _evaluate(args: argparse.Namespace, eval_dir: Path, stamps_ns: Any, T_raw: A
             mapped.T_world_cam_icp[index], mapped.icp_accepted[index], mapped.map_config, mapped.icp_config,
             mapped.map_source))
     info = {"source": {"bag": str(args.bag), "run": str(args.run), "gt": str(args.gt), "channels": reloc.channels,
-                       "frames_relocalized": int(len(stamps_ns)), "frames_with_ground_truth": int(len(index))}}
+                       "range_only": args.range_only, "frames_relocalized": int(len(stamps_ns)), "frames_with_ground_truth": int(len(index))}}
     write_evaluation(eval_dir, ev, train_positions_m=reloc.predictor.train_positions_m, info=info,
                      title=f"{Path(args.bag).name} ({reloc.channels})", overwrite=args.overwrite)
     for section, values in ev.metrics().items():

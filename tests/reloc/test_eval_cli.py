@@ -99,6 +99,8 @@ def test_bad_inputs_give_one_line_errors(tum_pair: tuple[Path, Path, np.ndarray]
     assert "--split" in _one_line_error(capsys)
     assert eval_main(["-o", out]) == 2
     assert "exactly one of" in _one_line_error(capsys)
+    assert eval_main(["--pred", str(pred), "--gt", str(gt), "--range-only", "-o", out]) == 2
+    assert "--range-only queries a network" in _one_line_error(capsys)
     with pytest.raises(SystemExit) as usage:
         eval_main(["--pred", str(pred), "--gt", str(gt), "--particles", "0", "-o", out])
     assert usage.value.code == 2
@@ -153,3 +155,46 @@ def test_table2_on_tiny_runs(tiny_runs: tuple[Path, Path, Path], tmp_path: Path,
     # the runs are checked against their columns
     assert eval_main(["--table", str(run_rgbd), str(run_rgb), "--splits", "test1", "-o", str(tmp_path / "x")]) == 1
     assert "needs a rgb run" in capsys.readouterr().err
+
+
+def test_range_only_queries_ignore_the_colour(tiny_runs: tuple[Path, Path, Path]) -> None:
+    from train_fixtures import scene_frame
+
+    from fusionloc.errors import TrainingError
+    from fusionloc.reloc.inference import load_run
+
+    dataset, run_rgb, run_rgbd = tiny_runs
+    rgb, range_mm = scene_frame(1.0, (80, 64), np.random.default_rng(0))
+    recoloured = (255 - rgb).astype(np.uint8)
+    full, ranged = load_run(run_rgbd), load_run(run_rgbd, range_only=True)
+    assert not np.allclose(full.predict(rgb, range_mm), full.predict(recoloured, range_mm))
+    np.testing.assert_array_equal(ranged.predict(rgb, range_mm), ranged.predict(recoloured, range_mm))
+    # a split predicts as its frames one by one do
+    frame = ranged.predict_split(dataset, "test1")[0]
+    assert not np.allclose(frame, full.predict_split(dataset, "test1")[0])
+    with pytest.raises(TrainingError, match="need an rgbd model"):
+        load_run(run_rgb, range_only=True)
+
+
+def test_table2_range_only_rows(tiny_runs: tuple[Path, Path, Path], tmp_path: Path,
+                                capsys: pytest.CaptureFixture[str]) -> None:
+    dataset, run_rgb, run_rgbd = tiny_runs
+    out = tmp_path / "table"
+    assert eval_main(["--table", str(run_rgb), str(run_rgbd), "--splits", "test1", "--dataset", str(dataset),
+                      "--particles", "100", "--sigma-from", "train", "--range-only", "-o", str(out)]) == 0
+    rows = (out / "table2.md").read_text().splitlines()
+    assert [r.split(" | ")[0] for r in rows[2:]] == ["| PoseNet", "| PoseNet+Depth", "| PoseNet+PF", "| Proposed",
+                                                     "| PoseNet+Depth, range only", "| Proposed, range only"]
+    ranged = yaml.safe_load((out / "test1_rgbd-range" / "metrics.yaml").read_text())
+    assert ranged["source"]["range_only"] is True
+    assert yaml.safe_load((out / "test1_rgbd" / "metrics.yaml").read_text())["source"]["range_only"] is False
+    assert float(rows[6].strip("| ").split(" | ")[1]) == pytest.approx(ranged["raw"]["translation_median_m"], abs=5e-4)
+    # the run mode gives the same range-only errors
+    single = tmp_path / "single"
+    assert eval_main([str(run_rgbd), "--split", "test1", "--range-only", "-o", str(single)]) == 0
+    assert yaml.safe_load((single / "metrics.yaml").read_text())["raw"] == ranged["raw"]
+    # an rgb run in the rgbd column cannot be queried on range
+    capsys.readouterr()
+    assert eval_main(["--table", str(run_rgb), str(run_rgb), "--splits", "test1", "--range-only",
+                      "-o", str(tmp_path / "x")]) == 1
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1

@@ -28,7 +28,7 @@ def test_tiny_demo_runs_the_whole_pipeline(tmp_path):
     for split in ("train", "test1", "test2"):
         assert len(read_manifest(out / "dataset", split)) > 5
     table2 = (out / "table2" / "table2.md").read_text()
-    for row in ("PoseNet", "PoseNet+Depth", "PoseNet+PF", "Proposed"):
+    for row in ("PoseNet", "PoseNet+Depth", "PoseNet+PF", "Proposed", "Proposed, range only"):
         assert re.search(rf"^\| {re.escape(row)} \|", table2, re.MULTILINE), table2
     stamps, T = read_tum(out / "relocalize" / "test1_pf.tum")
     assert len(stamps) > 5 and np.all(np.diff(stamps) > 0)
@@ -46,11 +46,16 @@ def test_tiny_demo_runs_the_whole_pipeline(tmp_path):
     run_config = yaml.safe_load((curve / "f12_114x64-c64_s0" / "run_rgbd" / "config.yaml").read_text())
     assert run_config["train_frames"] == 12
     rows = (curve / "curve.csv").read_text().splitlines()
-    assert len(rows) == 1 + 4 * 2 and rows[1].startswith("12,114x64-c64,0,PoseNet,val,")
+    assert len(rows) == 1 + 6 * 2 and rows[1].startswith("12,114x64-c64,0,PoseNet,val,")
     assert (curve / "curve_114x64-c64.png").stat().st_size > 1000
-    assert "| 114x64-c64 | 12 | Proposed |" in (curve / "curve.md").read_text()
+    assert "| 114x64-c64 | 12 | Proposed, range only |" in (curve / "curve.md").read_text()
     again = subprocess.run(argv, capture_output=True, text=True, timeout=600)
-    assert again.returncode == 0 and "train-reloc" not in again.stdout
+    assert again.returncode == 0 and "train-reloc" not in again.stdout and "eval-reloc" not in again.stdout
+    assert (curve / "curve.csv").read_text().splitlines() == rows
+    # a trained point whose Table 2 is missing is evaluated again, not retrained
+    (curve / "f12_114x64-c64_s0" / "table2" / "test1_rgbd-range" / "metrics.yaml").unlink()
+    partial = subprocess.run(argv, capture_output=True, text=True, timeout=600)
+    assert partial.returncode == 0 and "train-reloc" not in partial.stdout and "eval-reloc" in partial.stdout
     assert (curve / "curve.csv").read_text().splitlines() == rows
 
 

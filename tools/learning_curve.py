@@ -4,8 +4,9 @@ For every point (training frames, input size, seed) it trains the demo preset's 
 rgbd, ``tools/demo.py``) on that many frames spread evenly over DATASET's train split, writes
 Table 2 on val and the test splits (``eval-reloc --table --sigma-from val --range-only``) and keeps
 the CPU minutes the two trainings took. A point already trained in OUT is not retrained and one
-already evaluated is read back, so an interrupted curve continues where it stopped. Writes ``OUT/curve.csv`` (one row per point,
-channels and split), ``OUT/curve.md`` (medians over seeds) and ``OUT/curve_<input>.png``.
+already evaluated is read back, so an interrupted curve continues where it stopped. Writes
+``OUT/curve.csv`` (one row per point, channels and split), ``OUT/curve.md`` (medians over seeds)
+and ``OUT/curve_<input>.png``.
 """
 
 from __future__ import annotations

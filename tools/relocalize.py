@@ -172,7 +172,8 @@ def _evaluate(args: argparse.Namespace, eval_dir: Path, stamps_ns: Any, T_raw: A
             mapped.T_world_cam_icp[index], mapped.icp_accepted[index], mapped.map_config, mapped.icp_config,
             mapped.map_source))
     info = {"source": {"bag": str(args.bag), "run": str(args.run), "gt": str(args.gt), "channels": reloc.channels,
-                       "range_only": args.range_only, "frames_relocalized": int(len(stamps_ns)), "frames_with_ground_truth": int(len(index))}}
+                       "range_only": args.range_only, "frames_relocalized": int(len(stamps_ns)),
+                       "frames_with_ground_truth": int(len(index))}}
     write_evaluation(eval_dir, ev, train_positions_m=reloc.predictor.train_positions_m, info=info,
                      title=f"{Path(args.bag).name} ({reloc.channels})", overwrite=args.overwrite)
     for section, values in ev.metrics().items():

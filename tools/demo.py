@@ -55,7 +55,7 @@ class DemoConfig:
     lr: float = 1e-3
     lr_schedule: str = "cosine"
     beta: float = 20.0          # PoseNet's quaternion weight; 500 (the paper's) starves the positions on loops
-    color_jitter: float = 0.8   # both networks: random colour maps against the seasons' light
+    color_jitter: float = 0.0   # both networks; at 0.8 most networks stayed at the mean pose on loops
     rgb_dropout: float = 0.5    # rgbd only: samples seen with range alone
     batch_size: int = 16
     threads: int = 2            # PyTorch threads: training is bit-identical only for the same count
@@ -275,9 +275,10 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         + ", ".join(f"{k} {c.drive_loops[k]:g} loop(s) in {v} images" for k, v in c.drive_images.items())
         + f" at {c.drive_resolution}, datasets stored at {c.dataset_size}, networks trained from scratch for "
         f"{c.epochs} epochs on {c.crop}-px crops ({c.lr_schedule} learning rate from {c.lr:g}; quaternion weight "
-        f"beta {c.beta:g} against the paper's 500; colour jitter "
-        f"{c.color_jitter:g} for both networks and RGB dropout {c.rgb_dropout:g} for rgbd, which the paper does "
-        "not use: see docs/method.md). The paper's scale (5 000-frame splits, 455x256 → 224 crops, "
+        f"beta {c.beta:g} against the paper's 500; "
+        + (f"colour jitter {c.color_jitter:g} for both networks and " if c.color_jitter else "")
+        + f"RGB dropout {c.rgb_dropout:g} for rgbd, which the paper does not use: see docs/method.md). "
+        "The paper's scale (5 000-frame splits, 455x256 → 224 crops, "
         "ImageNet-initialised GoogLeNet, GPU) is in docs/paper-scale.md.",
         "",
         "## 1. Calibration",

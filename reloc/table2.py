@@ -29,8 +29,12 @@ class System:
 
     @property
     def query(self) -> str:
-        """The network and its input: 'rgb', 'rgbd' or 'rgbd-range' (the name of its evaluation folders)."""
-        return f"{self.channels}-range" if self.range_only else self.channels
+        return query_name(self.channels, self.range_only)
+
+
+def query_name(channels: str, range_only: bool) -> str:
+    """The network and its input: 'rgb', 'rgbd' or 'rgbd-range' (the name of its evaluation folders)."""
+    return f"{channels}-range" if range_only else channels
 
 
 SYSTEMS = (

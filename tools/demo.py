@@ -146,7 +146,8 @@ def ordering_findings(table_dir: Path, splits: list[str], target_m: float) -> li
     lines = []
     for split in splits:
         m = {q: read_yaml_mapping(table_dir / f"{split}_{q}" / "metrics.yaml")
-             for q in ("rgb", "rgbd", "rgbd-range") if (table_dir / f"{split}_{q}" / "metrics.yaml").is_file()}
+             for q in {row.query for row in SYSTEMS + RANGE_SYSTEMS}
+             if (table_dir / f"{split}_{q}" / "metrics.yaml").is_file()}
         t = {row.name: m[row.query][row.source]["translation_median_m"] for row in SYSTEMS + RANGE_SYSTEMS
              if row.query in m}
         ranged = "Proposed, range only"

@@ -192,7 +192,7 @@ def _table_mode(args: argparse.Namespace) -> int:
     from fusionloc.reloc.eval_io import write_evaluation
     from fusionloc.reloc.inference import load_run
     from fusionloc.reloc.split_eval import evaluate_map, evaluate_run, run_dataset
-    from fusionloc.reloc.table2 import MAP_SYSTEMS, RANGE_SYSTEMS, SYSTEMS, format_table2
+    from fusionloc.reloc.table2 import MAP_SYSTEMS, RANGE_SYSTEMS, SYSTEMS, format_table2, query_name
 
     systems = SYSTEMS + (RANGE_SYSTEMS if args.range_only else ()) + (MAP_SYSTEMS if args.map is not None else ())
     results: dict[str, dict[str, tuple[float, float]]] = {s.name: {} for s in systems}
@@ -204,7 +204,7 @@ def _table_mode(args: argparse.Namespace) -> int:
             predictor = load_run(run_dir, device=args.device, which=args.which, range_only=range_only)
             if predictor.channels != channels:
                 raise FilterError(f"{run_dir}: Table 2 needs a {channels} run here, this run is {predictor.channels}")
-            query = f"{channels}-range" if range_only else channels
+            query = query_name(channels, range_only)
             dataset = run_dataset(run_dir, args.dataset)
             config, map_config = run_filter_config(predictor, dataset, args)
             mapping = load_map(args, map_config) if args.map is not None and query == "rgbd" else None

@@ -1,9 +1,10 @@
 """Write an :class:`~fusionloc.reloc.evaluate.Evaluation` to a folder, atomically, and read back the
 filter settings it used.
 
-``OUT/pred.tum``, ``OUT/pf.tum`` (with the filter), ``OUT/map.tum`` and ``OUT/icp.tum`` (with the map),
-``OUT/gt.tum``, ``OUT/errors.csv`` (one row per frame), ``OUT/metrics.yaml`` (sections ``raw``, ``pf``,
-``map``, ``icp``, the filter and map settings and what they did), ``OUT/trajectory.png``,
+``OUT/pred.tum``, ``OUT/pf.tum`` (with the filter), ``OUT/odom.tum`` (the filter with LiDAR odometry),
+``OUT/map.tum`` and ``OUT/icp.tum`` (with the map), ``OUT/gt.tum``, ``OUT/errors.csv`` (one row per frame),
+``OUT/metrics.yaml`` (sections ``raw``, ``pf``, ``odom``, ``map``, ``icp``, the filter and map settings and
+what they did), ``OUT/trajectory.png``,
 ``OUT/error_cdf.png`` and, with the map, ``OUT/error_time.png``.
 """
 
@@ -33,7 +34,9 @@ def format_errors_csv(ev: Evaluation) -> str:
     head = ["frame", "stamp_s", "raw_translation_m", "raw_rotation_deg"]
     if ev.filtered is not None:
         head += ["pf_translation_m", "pf_rotation_deg", "pf_event"]
-    mapped = ev.map_errors()
+    stages = ev.stage_errors()
+    if ev.odometry is not None:
+        head += ["odom_translation_m", "odom_rotation_deg", "odom_event"]
     if ev.mapped is not None:
         head += ["map_translation_m", "map_rotation_deg", "map_event", "icp_translation_m", "icp_rotation_deg",
                  "icp_accepted"]
@@ -43,8 +46,11 @@ def format_errors_csv(ev: Evaluation) -> str:
         row = [str(i), stamp, f"{ev.raw_translation_m[i]:.6f}", f"{ev.raw_rotation_deg[i]:.6f}"]
         if ev.filtered is not None and ev.pf_translation_m is not None and ev.pf_rotation_deg is not None:
             row += [f"{ev.pf_translation_m[i]:.6f}", f"{ev.pf_rotation_deg[i]:.6f}", ev.filtered.events[i]]
+        if ev.odometry is not None:
+            odom_t, odom_r = stages["odom"]
+            row += [f"{odom_t[i]:.6f}", f"{odom_r[i]:.6f}", ev.odometry.events[i]]
         if ev.mapped is not None:
-            (map_t, map_r), (icp_t, icp_r) = mapped["map"], mapped["icp"]
+            (map_t, map_r), (icp_t, icp_r) = stages["map"], stages["icp"]
             row += [f"{map_t[i]:.6f}", f"{map_r[i]:.6f}", ev.mapped.filtered.events[i], f"{icp_t[i]:.6f}",
                     f"{icp_r[i]:.6f}", str(int(ev.mapped.icp_accepted[i]))]
         out.write(",".join(row) + "\n")
@@ -56,6 +62,9 @@ def metrics_document(ev: Evaluation, info: Mapping[str, object] | None = None) -
     doc: dict[str, object] = dict(ev.metrics())
     if ev.filtered is not None and ev.pf_config is not None:
         doc["filter"] = {"config": ev.pf_config.to_dict(), "events": ev.filtered.event_counts()}
+    if ev.odometry is not None and ev.motions is not None:
+        doc["odometry_filter"] = {"events": ev.odometry.event_counts(),
+                                  "motions": int(np.isfinite(ev.motions).all(axis=(1, 2)).sum())}
     if ev.mapped is not None:
         doc["map_filter"] = {"map": ev.mapped.map_source, "config": ev.mapped.map_config.to_dict(),
                              "events": ev.mapped.filtered.event_counts(), "icp": ev.mapped.icp_config.to_dict(),
@@ -107,11 +116,16 @@ def write_evaluation(out_dir: str | os.PathLike[str], ev: Evaluation, *, train_p
         if ev.filtered is not None:
             write_tum(tmp / "pf.tum", ev.stamps_ns, ev.filtered.T_world_cam, "particle filter T_world_cam")
         extra: dict[str, NDArray[np.float64]] = {}
+        if ev.odometry is not None:
+            write_tum(tmp / "odom.tum", ev.stamps_ns, ev.odometry.T_world_cam,
+                      "particle filter with LiDAR odometry, T_world_cam")
+            extra["PF + odometry"] = ev.odometry.T_world_cam[:, :3, 3]
         if ev.mapped is not None:
             write_tum(tmp / "map.tum", ev.stamps_ns, ev.mapped.filtered.T_world_cam,
                       "particle filter with the LiDAR map, T_world_cam")
             write_tum(tmp / "icp.tum", ev.stamps_ns, ev.mapped.T_world_cam_icp, "+ ICP refinement, T_world_cam")
-            extra = {"PF + map": ev.mapped.filtered.T_world_cam[:, :3, 3], "+ ICP": ev.mapped.T_world_cam_icp[:, :3, 3]}
+            extra |= {"PF + map": ev.mapped.filtered.T_world_cam[:, :3, 3],
+                      "+ ICP": ev.mapped.T_world_cam_icp[:, :3, 3]}
         (tmp / "errors.csv").write_text(format_errors_csv(ev), encoding="utf-8")
         doc = metrics_document(ev, info)
         (tmp / "metrics.yaml").write_text(yaml.safe_dump(doc, sort_keys=False), encoding="utf-8")
@@ -123,8 +137,9 @@ def write_evaluation(out_dir: str | os.PathLike[str], ev: Evaluation, *, train_p
         if ev.pf_translation_m is not None and ev.pf_rotation_deg is not None:
             trans[f"{raw_label} + PF"] = ev.pf_translation_m
             rot[f"{raw_label} + PF"] = ev.pf_rotation_deg
-        for name, label in (("map", f"{raw_label} + PF + map"), ("icp", "+ ICP")):
-            if name in (errors := ev.map_errors()):
+        for name, label in (("odom", f"{raw_label} + PF + odometry"), ("map", f"{raw_label} + PF + map"),
+                            ("icp", "+ ICP")):
+            if name in (errors := ev.stage_errors()):
                 trans[label], rot[label] = errors[name]
         plot_error_cdf(tmp / "error_cdf.png", trans, rot)
         if ev.mapped is not None:

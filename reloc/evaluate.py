@@ -1,4 +1,5 @@
-"""Evaluate a sequence of regressed poses against ground truth, raw and through the particle filter."""
+"""Evaluate a sequence of regressed poses against ground truth, raw, through the particle filter (with
+constant-velocity motion, and with the motion measured by LiDAR odometry) and with a LiDAR map."""
 
 from __future__ import annotations
 
@@ -41,7 +42,8 @@ class MapRun:
 
 @dataclass(frozen=True)
 class Evaluation:
-    """Poses (N,4,4) of one sequence, their per-frame errors and, with the filter, its output."""
+    """Poses (N,4,4) of one sequence, their per-frame errors and, with the filter, its output; with
+    odometry (each frame's T_prev_cur (N,4,4), NaN where none) the filter's output driven by it."""
 
     stamps_ns: NDArray[np.int64]
     T_world_cam_gt: Array
@@ -53,28 +55,35 @@ class Evaluation:
     pf_rotation_deg: Array | None = None
     pf_config: FilterConfig | None = None
     mapped: MapRun | None = None
+    motions: Array | None = None
+    odometry: FilteredSequence | None = None
 
-    def map_errors(self) -> dict[str, tuple[Array, Array]]:
-        """``{'map': (translation m, rotation deg), 'icp': ...}`` per frame with the map, else empty."""
-        if self.mapped is None:
-            return {}
-        return {"map": pose_errors(self.mapped.filtered.T_world_cam, self.T_world_cam_gt, "map-filtered poses",
-                                   "ground-truth poses"),
-                "icp": pose_errors(self.mapped.T_world_cam_icp, self.T_world_cam_gt, "ICP poses",
-                                   "ground-truth poses")}
+    def stage_errors(self) -> dict[str, tuple[Array, Array]]:
+        """``{'odom': (translation m, rotation deg), 'map': ..., 'icp': ...}`` per frame: the filter with
+        odometry (when it ran) and with the map (when it ran)."""
+        stages = {}
+        if self.odometry is not None:
+            stages["odom"] = pose_errors(self.odometry.T_world_cam, self.T_world_cam_gt, "odometry-filtered poses",
+                                         "ground-truth poses")
+        if self.mapped is not None:
+            stages["map"] = pose_errors(self.mapped.filtered.T_world_cam, self.T_world_cam_gt, "map-filtered poses",
+                                        "ground-truth poses")
+            stages["icp"] = pose_errors(self.mapped.T_world_cam_icp, self.T_world_cam_gt, "ICP poses",
+                                        "ground-truth poses")
+        return stages
 
     def metrics(self) -> dict[str, dict[str, float | int]]:
-        """``{'raw': summary, 'pf': summary, 'map': ..., 'icp': ...}`` (``pf`` only with the filter, ``map``
-        and ``icp`` only with the map); see :func:`summarize`."""
+        """``{'raw': summary, 'pf': ..., 'odom': ..., 'map': ..., 'icp': ...}`` (``pf`` only with the filter,
+        ``odom`` only with odometry, ``map`` and ``icp`` only with the map); see :func:`summarize`."""
         out = {"raw": summarize(self.raw_translation_m, self.raw_rotation_deg)}
         if self.pf_translation_m is not None and self.pf_rotation_deg is not None:
             out["pf"] = summarize(self.pf_translation_m, self.pf_rotation_deg)
-        for name, (trans, rot) in self.map_errors().items():
+        for name, (trans, rot) in self.stage_errors().items():
             out[name] = summarize(trans, rot)
         return out
 
     def medians(self, name: str) -> tuple[float, float]:
-        """(translation median (m), rotation median (deg)) of a section: 'raw', 'pf', 'map' or 'icp'."""
+        """(translation median (m), rotation median (deg)) of a section: 'raw', 'pf', 'odom', 'map' or 'icp'."""
         section = self.metrics()[name]
         return float(section["translation_median_m"]), float(section["rotation_median_deg"])
 
@@ -107,13 +116,20 @@ def evaluation_of(stamps_ns: NDArray[np.int64], T_world_cam_pred: Array, T_world
     return Evaluation(stamps_ns, T_world_cam_gt, T_world_cam_pred, raw_t, raw_r, filtered, pf_t, pf_r, pf_config)
 
 
+def odometry_filter(ev: Evaluation, motions: Array, config: FilterConfig, rng: RngLike = 0) -> Evaluation:
+    """``ev`` with its predictions also filtered with each frame's measured motion T_prev_cur (N,4,4)."""
+    filtered = filter_sequence(ev.stamps_ns, ev.T_world_cam_raw, config, rng, motions)
+    return replace(ev, motions=np.asarray(motions), odometry=filtered)
+
+
 def map_step(pf: ParticleFilter, icp: IcpRefiner, T_world_cam_meas: Array | None, stamp_ns: int,
-             scan: Scan | None) -> tuple[StepResult, Array, bool]:
-    """One frame of the map stage: the filter's step with the scan, then ICP from its estimate with the
-    scan motion-compensated by the filter's velocity. Returns the step, the refined pose (the estimate
-    where ICP did not run or its gates failed) and whether ICP was accepted; an accepted refinement
-    also corrects the particles (:meth:`ParticleFilter.correct`)."""
-    result = pf.step(T_world_cam_meas, stamp_ns, scan)
+             scan: Scan | None, motion: Array | None = None) -> tuple[StepResult, Array, bool]:
+    """One frame of the map stage: the filter's step with the scan (and the measured motion T_prev_cur,
+    if any), then ICP from its estimate with the scan motion-compensated by the filter's velocity.
+    Returns the step, the refined pose (the estimate where ICP did not run or its gates failed) and
+    whether ICP was accepted; an accepted refinement also corrects the particles
+    (:meth:`ParticleFilter.correct`)."""
+    result = pf.step(T_world_cam_meas, stamp_ns, scan, motion)
     T = result.T_world_cam
     if scan is None or not np.all(np.isfinite(T)) or "offmap" in result.events:
         return result, T, False
@@ -125,9 +141,11 @@ def map_step(pf: ParticleFilter, icp: IcpRefiner, T_world_cam_meas: Array | None
 
 
 def map_filter_sequence(stamps_ns: ArrayLike, T_world_cam_meas: ArrayLike, scans: Iterable[Scan | None],
-                        config: FilterConfig, map_model: MapModel, icp: IcpRefiner, rng: RngLike = 0) -> MapRun:
+                        config: FilterConfig, map_model: MapModel, icp: IcpRefiner, rng: RngLike = 0,
+                        motions: Array | None = None) -> MapRun:
     """The filter with the map over measured poses (N,4,4) and each frame's scan (camera frame), then
-    ICP from each estimate with the scan motion-compensated by the filter's velocity."""
+    ICP from each estimate with the scan motion-compensated by the filter's velocity; ``motions``
+    (N,4,4, NaN where none): each frame's T_prev_cur from odometry for the filter's prediction."""
     T_meas = check_poses(T_world_cam_meas, "predicted poses")
     stamps = check_stamps(stamps_ns, "stamps_ns")
     pf = ParticleFilter(config, rng, map_model)
@@ -140,7 +158,8 @@ def map_filter_sequence(stamps_ns: ArrayLike, T_world_cam_meas: ArrayLike, scans
     for i, scan in enumerate(scans):
         if i >= n:
             raise FilterError(f"scans: more scans than the {n} measured poses")
-        result, out_icp[i], accepted[i] = map_step(pf, icp, T_meas[i], int(stamps[i]), scan)
+        motion = None if motions is None else motions[i]
+        result, out_icp[i], accepted[i] = map_step(pf, icp, T_meas[i], int(stamps[i]), scan, motion)
         out_T[i], out_cov[i], ess[i] = result.T_world_cam, result.covariance, result.ess
         events.append("+".join(result.events))
         frames += 1

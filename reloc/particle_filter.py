@@ -5,7 +5,9 @@ Each particle carries a position (m), an orientation quaternion (x y z w), a lin
 
 1. predict: constant-velocity motion (Algorithm 1, line 6) driven by white linear and angular
    acceleration noise, so the position and orientation process noise are set separately, plus an
-   optional random walk of the position itself (``position_noise_m``);
+   optional random walk of the position itself (``position_noise_m``); or, where the frame comes
+   with a measured motion T_prev_cur (LiDAR odometry, :mod:`fusionloc.reloc.odometry`), each
+   particle moves by it in its own camera frame with the odometry's noise;
 2. weight: wᵢ ∝ exp(-‖P̂ₜ - xᵢ‖² / 2σ²) with the regressed pose P̂ₜ (line 7), in log space;
    the position and quaternion parts may have separate scales;
 3. estimate: weighted mean position, Markley quaternion average, 6x6 covariance;
@@ -91,6 +93,13 @@ class FilterConfig:
     gate_orientation_deg: float = 60.0
     recovery_after: int = 5  # consecutive inconsistent measurements before re-seeding
     reseed_fraction: float = 0.5
+    # a measured motion T_prev_cur (odometry) moves each particle with these noises, per camera axis:
+    # a fraction of the step's translation, plus random walks of position (m per √s) and rotation (rad per √s);
+    # and a frame predicted with it re-seeds after odometry_recovery_after inconsistent measurements in a row
+    odometry_translation_fraction: float = 0.05
+    odometry_position_noise_m: float = 0.2
+    odometry_rotation_noise_rad: float = 0.01
+    odometry_recovery_after: int = 10
 
     def __post_init__(self) -> None:
         if self.particles < 2:
@@ -104,14 +113,16 @@ class FilterConfig:
             if value is not None and not (value > 0 and math.isfinite(value)):
                 raise FilterError(f"{name}: expected a finite value > 0, got {value}")
         for name in ("velocity_noise_m_s", "angular_velocity_noise_rad_s", "position_noise_m", "init_position_m",
-                     "init_orientation_rad", "init_velocity_m_s", "init_angular_velocity_rad_s"):
+                     "init_orientation_rad", "init_velocity_m_s", "init_angular_velocity_rad_s",
+                     "odometry_translation_fraction", "odometry_position_noise_m", "odometry_rotation_noise_rad"):
             value = getattr(self, name)
             if not (value >= 0 and math.isfinite(value)):
                 raise FilterError(f"{name}: expected a finite value >= 0, got {value}")
         if self.resample not in ("always", "ess"):
             raise FilterError(f"resample: expected 'always' or 'ess', got {self.resample!r}")
-        if self.recovery_after < 1:
-            raise FilterError(f"recovery_after: expected >= 1, got {self.recovery_after}")
+        for name in ("recovery_after", "odometry_recovery_after"):
+            if getattr(self, name) < 1:
+                raise FilterError(f"{name}: expected >= 1, got {getattr(self, name)}")
         if not 0 < self.reseed_fraction <= 1:
             raise FilterError(f"reseed_fraction: expected in (0, 1], got {self.reseed_fraction}")
 
@@ -181,6 +192,7 @@ class ParticleFilter:
         self.last_stamp_ns: int | None = None
         self.last_dt_s = 0.0
         self.inconsistent_run = 0
+        self.odometry_step = False  # whether the last prediction used a measured motion
         self.coarse_left = 0  # frames still weighed with the map's coarse field after a draw
         self.far_run = 0  # frames in a row whose CNN pose lay beyond the gate of every particle (with a map)
         self._process_std = np.repeat([c.velocity_noise_m_s, c.angular_velocity_noise_rad_s], 3)[:, None]
@@ -271,6 +283,27 @@ class ParticleFilter:
         q_rows /= np.sqrt(np.einsum("ij,ij->j", q_rows, q_rows))
         s[QUAT] = q_rows
 
+    def _predict_odometry(self, dt_s: float, T_prev_cur: Array) -> None:
+        """Each particle composed with the measured motion: T_world_cur = T_world_prev · T_prev_cur · δ,
+        δ drawn per particle from the odometry's noise in the camera frame; the velocities become the
+        motion's, in the world frame, for the frames without odometry that follow."""
+        c, s = self.config, self.state
+        n = s.shape[1]
+        t_rel = T_prev_cur[:3, 3]
+        rotvec_rel = quat.log_rotvec(quat.from_matrix(T_prev_cur[:3, :3])[None, :])[0]
+        root_dt = math.sqrt(dt_s)
+        t_std = c.odometry_translation_fraction * float(np.linalg.norm(t_rel)) + c.odometry_position_noise_m * root_dt
+        t_cam = t_rel[None, :] + self.rng.standard_normal((n, 3)) * t_std
+        r_cam = rotvec_rel[None, :] + self.rng.standard_normal((n, 3)) * (c.odometry_rotation_noise_rad * root_dt)
+        R_world_prev = quat.to_matrix(s[QUAT].T)  # (N,3,3)
+        step_world = np.einsum("nij,nj->in", R_world_prev, t_cam)
+        s[POS] += step_world
+        s[VEL] = step_world / dt_s
+        s[ANG] = np.einsum("nij,nj->in", R_world_prev, r_cam) / dt_s  # ω_world = R ω_cam
+        q = quat.multiply(s[QUAT].T, quat.exp_rotvec(r_cam))  # q_world_cur = q_world_prev ⊗ q_prev_cur
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        s[QUAT] = q.T
+
     def _log_likelihood(self, position: Array, quat_xyzw: Array, state: Array | None = None,
                         truncated: bool = False) -> tuple[Array, bool]:
         """Per-particle log-likelihood and whether any particle lies inside the gate. ``truncated``:
@@ -324,14 +357,17 @@ class ParticleFilter:
         return float(1.0 / np.dot(self.weights, self.weights))
 
     # -- public ----------------------------------------------------------------------------------
-    def step(self, T_world_cam_meas: ArrayLike | None, stamp_ns: int, scan: Scan | None = None) -> StepResult:
+    def step(self, T_world_cam_meas: ArrayLike | None, stamp_ns: int, scan: Scan | None = None,
+             motion: ArrayLike | None = None) -> StepResult:
         """Advance to ``stamp_ns`` and apply the measured pose (4,4); None or NaN predicts only.
-        With a map, ``scan`` is the frame's scan (points (M,3) in the camera frame, times (M,) s or None)."""
+        With a map, ``scan`` is the frame's scan (points (M,3) in the camera frame, times (M,) s or None).
+        ``motion`` is the camera's measured motion T_prev_cur (4,4) since the previous step (odometry);
+        None or NaN: constant velocity."""
         position, quat_xyzw = self._measurement(T_world_cam_meas)
-        return self.step_tq(position, quat_xyzw, stamp_ns, scan)
+        return self.step_tq(position, quat_xyzw, stamp_ns, scan, motion)
 
     def step_tq(self, position: Array | None, quat_xyzw: Array | None, stamp_ns: int,
-                scan: Scan | None = None) -> StepResult:
+                scan: Scan | None = None, motion: ArrayLike | None = None) -> StepResult:
         """:meth:`step` with the measurement as position (3,) and unit quaternion (4,) x y z w."""
         stamp_ns = int(stamp_ns)
         measured = None if position is None or quat_xyzw is None else (position, quat_xyzw)
@@ -356,7 +392,13 @@ class ParticleFilter:
         if stamp_ns <= self.last_stamp_ns:
             raise FilterError(f"stamp_ns: stamps must increase, got {stamp_ns} after {self.last_stamp_ns}")
         self.last_dt_s = (stamp_ns - self.last_stamp_ns) * 1e-9
-        self._predict(self.last_dt_s)
+        T_prev_cur = None if motion is None else check_shape(motion, (4, 4), "motion")
+        self.odometry_step = T_prev_cur is not None and bool(np.all(np.isfinite(T_prev_cur)))
+        if self.odometry_step:
+            assert T_prev_cur is not None
+            self._predict_odometry(self.last_dt_s, T_prev_cur)
+        else:
+            self._predict(self.last_dt_s)
         self.last_stamp_ns = stamp_ns
         if self.map_model is not None:
             return self._update_map(measured, self._scan_points(scan))
@@ -374,7 +416,8 @@ class ParticleFilter:
             events.append("outlier")
         if events:
             self.inconsistent_run += 1
-            if self.inconsistent_run < self.config.recovery_after:
+            limit = self.config.odometry_recovery_after if self.odometry_step else self.config.recovery_after
+            if self.inconsistent_run < limit:
                 self._normalise()
                 return self._finish(tuple(events))
             self._reseed(position, quat_xyzw)
@@ -523,19 +566,21 @@ class FilteredSequence:
 
 
 def filter_sequence(stamps_ns: ArrayLike, T_world_cam_meas: ArrayLike, config: FilterConfig | None = None,
-                    rng: RngLike = None) -> FilteredSequence:
-    """Run the filter over measured poses (N,4,4) at increasing ``stamps_ns`` (N,); NaN rows predict only."""
+                    rng: RngLike = None, motions: ArrayLike | None = None) -> FilteredSequence:
+    """Run the filter over measured poses (N,4,4) at increasing ``stamps_ns`` (N,); NaN rows predict only.
+    ``motions`` (N,4,4): each frame's T_prev_cur from odometry, NaN where there is none."""
     T_meas = check_shape(T_world_cam_meas, (None, 4, 4), "T_world_cam_meas")
     stamps = np.asarray(stamps_ns)
     if stamps.shape != (len(T_meas),):
         raise FilterError(f"stamps_ns: expected shape ({len(T_meas)},), got {stamps.shape}")
+    moves = None if motions is None else check_shape(motions, (len(T_meas), 4, 4), "motions")
     pf = ParticleFilter(config, rng)
     out_T = np.empty_like(T_meas)
     out_cov = np.empty((len(T_meas), 6, 6))
     ess = np.empty(len(T_meas))
     events: list[str] = []
     for i, (stamp, T) in enumerate(zip(stamps, T_meas, strict=True)):
-        result = pf.step(T, int(stamp))
+        result = pf.step(T, int(stamp), motion=None if moves is None else moves[i])
         out_T[i], out_cov[i], ess[i] = result.T_world_cam, result.covariance, result.ess
         events.append("+".join(result.events))
     return FilteredSequence(out_T, out_cov, ess, events)

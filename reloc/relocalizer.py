@@ -11,7 +11,9 @@ and update the particle filter::
 With a map (``map_model`` and ``icp``) the filter also weighs each scan against the map (the CNN
 seeds it) and the output pose is the ICP refinement of its estimate when ICP's gates pass (which also
 corrects the particles, ``reloc.evaluate.map_step``), else the estimate; ``point_times_s`` (seconds
-after ``stamp_ns`` per point) lets the scan be motion-compensated.
+after ``stamp_ns`` per point) lets the scan be motion-compensated. With ``odometry`` the filter
+predicts each frame with the camera's motion since the previous one, registered from their scans
+(:class:`fusionloc.reloc.odometry.ScanOdometry`), instead of constant velocity.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from fusionloc.errors import FilterError, InputError
 from fusionloc.reloc.evaluate import map_step
 from fusionloc.reloc.icp import IcpRefiner
 from fusionloc.reloc.map_likelihood import MapModel
+from fusionloc.reloc.odometry import OdometryConfig, ScanOdometry
 from fusionloc.reloc.particle_filter import FilterConfig, ParticleFilter
 from fusionloc.rng import RngLike
 
@@ -96,7 +99,8 @@ class Relocalizer:
     def __init__(self, run: str | os.PathLike[str] | Any, calib: Calibration, pf_config: FilterConfig | None = None,
                  *, use_pf: bool = True, settings: RenderSettings | None = None, device: str = "cpu",
                  which: str = "best", rng: RngLike = 0, map_model: MapModel | None = None,
-                 icp: IcpRefiner | None = None, range_only: bool = False) -> None:
+                 icp: IcpRefiner | None = None, range_only: bool = False,
+                 odometry: OdometryConfig | None = None) -> None:
         if isinstance(run, (str, os.PathLike)):
             from fusionloc.reloc.inference import load_run
 
@@ -111,6 +115,9 @@ class Relocalizer:
             raise FilterError("map_model and icp go together, and with the particle filter")
         self.filter = ParticleFilter(pf_config or FilterConfig(), rng, map_model) if use_pf else None
         self.icp = icp
+        if odometry is not None and not use_pf:
+            raise FilterError("odometry drives the particle filter: it needs use_pf")
+        self.odometry = None if odometry is None else ScanOdometry(odometry)
         self.last: FrameResult | None = None
 
     @property
@@ -149,17 +156,21 @@ class Relocalizer:
         if self.filter is None:
             self.last = FrameResult(int(stamp_ns), T_raw, None, T_raw, ())
             return T_raw, None
+        scan = None
+        if self.icp is not None or self.odometry is not None:
+            if scan_points_lidar is None:
+                raise FilterError("scan_points_lidar: with a map or odometry, a LiDAR scan is needed for every frame")
+            T = self.calib.T_cam_lidar
+            points = check_shape(scan_points_lidar, (None, 3), "scan_points_lidar") @ T[:3, :3].T + T[:3, 3]
+            times = None if point_times_s is None else np.asarray(point_times_s, dtype=np.float64)
+            scan = (points, times)
+        motion = None if self.odometry is None else self.odometry.step(scan, int(stamp_ns))
         if self.icp is None:
-            result = self.filter.step(T_raw, int(stamp_ns))
+            result = self.filter.step(T_raw, int(stamp_ns), motion=motion)
             self.last = FrameResult(int(stamp_ns), result.T_world_cam, result.covariance, T_raw, result.events,
                                     result.ess)
             return result.T_world_cam, result.covariance
-        if scan_points_lidar is None:
-            raise FilterError("scan_points_lidar: with a map, a LiDAR scan is needed for every frame")
-        T = self.calib.T_cam_lidar
-        points = check_shape(scan_points_lidar, (None, 3), "scan_points_lidar") @ T[:3, :3].T + T[:3, 3]
-        times = None if point_times_s is None else np.asarray(point_times_s, dtype=np.float64)
-        result, T_out, accepted = map_step(self.filter, self.icp, T_raw, int(stamp_ns), (points, times))
+        result, T_out, accepted = map_step(self.filter, self.icp, T_raw, int(stamp_ns), scan, motion)
         self.last = FrameResult(int(stamp_ns), T_out, result.covariance, T_raw, result.events, result.ess,
                                 result.T_world_cam, accepted)
         return T_out, result.covariance

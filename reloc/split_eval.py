@@ -1,6 +1,6 @@
 """Evaluating a trained run on a split of its dataset: the split's ground truth, the network's poses,
-the particle filter, and with a map the filter-with-map and ICP over the split's scans (read back
-from the source bags)."""
+the particle filter, with LiDAR odometry the filter driven by the scans' motion, and with a map the
+filter-with-map and ICP over the split's scans (the scans read back from the source bags)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
+from tqdm import tqdm
 
 from fusionloc.dataset.layout import read_manifest
 from fusionloc.dataset.tum import read_tum
@@ -22,11 +23,13 @@ from fusionloc.reloc.inference import Predictor
 from fusionloc.reloc.lidar_map import LidarMap, check_map_frame, split_scans, split_sources
 from fusionloc.reloc.map_likelihood import MapModel
 from fusionloc.reloc.metrics import check_stamps
+from fusionloc.reloc.odometry import scan_odometry
 from fusionloc.reloc.particle_filter import FilterConfig, Scan
 from fusionloc.reloc.run_config import CONFIG_FILE, read_config
 
 Array = NDArray[np.float64]
 log = logging.getLogger("eval-reloc")
+ODOMETRY_WARN_FRACTION = 0.1
 
 
 def run_dataset(run_dir: str | os.PathLike[str], dataset: Path | None) -> Path:
@@ -63,16 +66,30 @@ def split_camera_scans(dataset: Path, split: str) -> Iterator[Scan]:
         yield points.astype(np.float64), times_s
 
 
+def split_motions(dataset: Path, split: str, stamps_ns: NDArray[np.int64]) -> Array:
+    """Each frame's camera motion T_prev_cur (N,4,4) by LiDAR odometry over the split's scans, NaN where
+    the registration was refused (and for the first frame)."""
+    log.info("LiDAR odometry over %d scans of split %r", len(stamps_ns), split)
+    motions = scan_odometry(tqdm(split_camera_scans(dataset, split), total=len(stamps_ns), unit="scan",
+                                 desc=f"odometry {split}"), stamps_ns)
+    refused = sum(not np.isfinite(motion).all() for motion in motions[1:])
+    if refused > ODOMETRY_WARN_FRACTION * len(stamps_ns):
+        log.warning("split %r: odometry refused %d of %d scan pairs (the filter moves at constant velocity there)",
+                    split, refused, len(stamps_ns) - 1)
+    return motions
+
+
 def evaluate_map(ev: Evaluation, dataset: Path, split: str, config: FilterConfig,
                  mapping: tuple[LidarMap, MapModel, IcpRefiner], seed: int) -> Evaluation:
-    """``ev`` with the filter-with-map and ICP run over the split's scans."""
+    """``ev`` with the filter-with-map and ICP run over the split's scans (predicting with ``ev``'s
+    odometry motions when it has them)."""
     lidar_map, model, icp = mapping
     check_map_frame(lidar_map, split_sources(dataset, split)[1], f"split {split!r} of {dataset}")
     if lidar_map.info.get("split") == split and Path(str(lidar_map.info.get("dataset", ""))) == dataset.resolve():
         log.warning("the map was built from split %r itself: its errors are not a test", split)
     log.info("filtering %d frames of split %r with the map", len(ev.stamps_ns), split)
     run = map_filter_sequence(ev.stamps_ns, ev.T_world_cam_raw, split_camera_scans(dataset, split), config, model,
-                              icp, seed)
+                              icp, seed, ev.motions)
     warning = map_warning(run)
     if warning:
         log.warning("split %r: %s", split, warning)

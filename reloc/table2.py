@@ -1,6 +1,6 @@
 """Table 2 of Jo et al. 2019: median pose errors of the four systems on each test split; beside them
-the rgbd network queried on its range channel alone (``--range-only``) and, with a LiDAR map, the
-rows "Proposed + map" and "+ ICP"."""
+the rgbd network queried on its range channel alone (``--range-only``), the filters driven by LiDAR
+odometry (``--odometry``) and, with a LiDAR map, the rows "Proposed + map" and "+ ICP"."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from fusionloc.errors import FilterError
 @dataclass(frozen=True)
 class System:
     """One row of Table 2: the network's input channels, whether the particle filter runs, the
-    evaluation section its errors come from ('raw', 'pf', or with a map 'map' and 'icp') and whether
+    evaluation section its errors come from ('raw', 'pf', 'odom', or with a map 'map' and 'icp') and whether
     the rgbd network is queried on range alone."""
 
     name: str
@@ -48,11 +48,29 @@ RANGE_SYSTEMS = (
     System("PoseNet+Depth, range only", "rgbd", False, range_only=True),
     System("Proposed, range only", "rgbd", True, range_only=True),
 )
+# the filters predicting with LiDAR odometry instead of constant velocity (eval-reloc --table ... --odometry)
+ODOMETRY_SYSTEMS = (
+    System("PoseNet+PF + odometry", "rgb", True, "odom"),
+    System("Proposed + odometry", "rgbd", True, "odom"),
+)
+RANGE_ODOMETRY_SYSTEMS = (System("Proposed, range only + odometry", "rgbd", True, "odom", range_only=True),)
+MAP_ODOMETRY_NOTE = "The filter of the map rows predicts with LiDAR odometry (--odometry)."
 # and with a LiDAR map of the training split (eval-reloc --table ... --map MAP)
 MAP_SYSTEMS = (
     System("Proposed + map", "rgbd", True, "map"),
     System("+ ICP", "rgbd", True, "icp"),
 )
+OPTIONAL_SYSTEMS = RANGE_SYSTEMS + ODOMETRY_SYSTEMS + RANGE_ODOMETRY_SYSTEMS + MAP_SYSTEMS
+
+
+def table_systems(*, range_only: bool, odometry: bool, mapped: bool) -> tuple[System, ...]:
+    """The rows of a table with these options, in the order they are printed."""
+    chosen = set(SYSTEMS)
+    chosen |= set(RANGE_SYSTEMS) if range_only else set()
+    chosen |= set(ODOMETRY_SYSTEMS) if odometry else set()
+    chosen |= set(RANGE_ODOMETRY_SYSTEMS) if range_only and odometry else set()
+    chosen |= set(MAP_SYSTEMS) if mapped else set()
+    return tuple(s for s in SYSTEMS + OPTIONAL_SYSTEMS if s in chosen)
 
 # results[system name][split] = (translation median (m), rotation median (deg))
 Results = Mapping[str, Mapping[str, tuple[float, float]]]
@@ -62,11 +80,11 @@ def _cell(value: float, digits: int) -> str:
     return "-" if not math.isfinite(value) else f"{value:.{digits}f}"
 
 
-def format_table2(results: Results, splits: Sequence[str]) -> str:
-    """Markdown table: one row per system, columns Error XYZ (m) and Error Q (deg) per split."""
+def format_table2(results: Results, splits: Sequence[str], notes: Sequence[str] = ()) -> str:
+    """Markdown table: one row per system, columns Error XYZ (m) and Error Q (deg) per split; then ``notes``."""
     if not splits:
         raise FilterError("splits: need at least one split")
-    systems = SYSTEMS + tuple(s for s in RANGE_SYSTEMS + MAP_SYSTEMS if s.name in results)
+    systems = SYSTEMS + tuple(s for s in OPTIONAL_SYSTEMS if s.name in results)
     missing = [(s.name, split) for s in systems for split in splits if split not in results.get(s.name, {})]
     if missing:
         raise FilterError(f"table 2: no result for {missing[0][0]} on split {missing[0][1]!r}")
@@ -76,4 +94,4 @@ def format_table2(results: Results, splits: Sequence[str]) -> str:
         row = results[system.name]
         cells = [_cell(row[s][0], 3) for s in splits] + [_cell(row[s][1], 2) for s in splits]
         lines.append("| " + " | ".join([system.name, *cells]) + " |")
-    return "\n".join(lines) + "\n"
+    return "\n".join([*lines, *(["", *notes] if notes else [])]) + "\n"

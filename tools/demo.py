@@ -141,18 +141,18 @@ def calibration_error_text(truth_yaml: Path, estimate_yaml: Path) -> str:
 def ordering_findings(table_dir: Path, splits: list[str], target_m: float) -> list[str]:
     """Whether the paper's Table 2 ordering holds on each split, from the evaluations behind the table."""
     from fusionloc.config import read_yaml_mapping
-    from fusionloc.reloc.table2 import RANGE_SYSTEMS, SYSTEMS
+    from fusionloc.reloc.table2 import OPTIONAL_SYSTEMS, SYSTEMS
 
     lines = []
     for split in splits:
         m = {q: read_yaml_mapping(table_dir / f"{split}_{q}" / "metrics.yaml")
-             for q in {row.query for row in SYSTEMS + RANGE_SYSTEMS}
+             for q in {row.query for row in SYSTEMS + OPTIONAL_SYSTEMS}
              if (table_dir / f"{split}_{q}" / "metrics.yaml").is_file()}
-        t = {row.name: m[row.query][row.source]["translation_median_m"] for row in SYSTEMS + RANGE_SYSTEMS
-             if row.query in m}
-        ranged = "Proposed, range only"
-        range_text = (f"; range only {t[ranged]:.2f} m (target: {'met' if t[ranged] <= target_m else 'not met'})"
-                      if ranged in t else "")
+        t = {row.name: m[row.query][row.source]["translation_median_m"] for row in SYSTEMS + OPTIONAL_SYSTEMS
+             if row.query in m and row.source in m[row.query]}
+        variants_text = "".join(
+            f"; {name} {t[name]:.2f} m (target: {'met' if t[name] <= target_m else 'not met'})"
+            for name in ("Proposed, range only", "Proposed + odometry", "Proposed, range only + odometry") if name in t)
         r_rgb, r_rgbd = m["rgb"]["raw"]["rotation_median_deg"], m["rgbd"]["raw"]["rotation_median_deg"]
         best = min((row.name for row in SYSTEMS), key=t.__getitem__)
         lines.append(
@@ -162,7 +162,7 @@ def ordering_findings(table_dir: Path, splits: list[str], target_m: float) -> li
             f"({t['PoseNet']:.2f} -> {t['PoseNet+PF']:.2f} m) and "
             f"{'helps' if t['Proposed'] < t['PoseNet+Depth'] else 'does not help'} for rgbd "
             f"({t['PoseNet+Depth']:.2f} -> {t['Proposed']:.2f} m); Proposed {t['Proposed']:.2f} m "
-            f"(target <= {target_m:g} m: {'met' if t['Proposed'] <= target_m else 'not met'}){range_text}.")
+            f"(target <= {target_m:g} m: {'met' if t['Proposed'] <= target_m else 'not met'}){variants_text}.")
     return lines
 
 
@@ -226,8 +226,8 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     splits = ["val", *(s for s in c.drive_images if s.startswith("test"))]
     table2 = demo.run("Table 2", [
         "eval-reloc", "--table", demo.path("run_rgb"), demo.path("run_rgbd"), "--splits", *splits,
-        "--sigma-from", "val", "--particles", str(c.particles), "--range-only", "--map", demo.path("map"),
-        "-o", demo.path("table2"), "--overwrite"],
+        "--sigma-from", "val", "--particles", str(c.particles), "--range-only", "--odometry",
+        "--map", demo.path("map"), "-o", demo.path("table2"), "--overwrite"],
         capture=True)
 
     findings = ordering_findings(out / "table2", splits, c.proposed_target_m)
@@ -240,7 +240,8 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
         "--filter-from", demo.path("table2", "test1_rgbd", "metrics.yaml"), "--overwrite"])
     demo.run("relocalize the test1 recording with the map", [
         "relocalize", demo.path("drives", "test1", "recording.bag"), "--run", demo.path("run_rgbd"),
-        "--calib", demo.path("calib.yaml"), "--map", demo.path("map"), "-o", demo.path("relocalize_map", "test1.tum"),
+        "--calib", demo.path("calib.yaml"), "--map", demo.path("map"), "--odometry",
+        "-o", demo.path("relocalize_map", "test1.tum"),
         "--gt", "/odom", "--filter-from", demo.path("table2", "test1_rgbd", "metrics.yaml"), "--overwrite"])
 
     curve = ""
@@ -299,8 +300,11 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         "Median errors. test1 (autumn) and test2 (winter) are the paper's test conditions; val is a second drive "
         "in the training season, which also chose the checkpoints (median translation error) and set the "
         "filter's sigmas (`--sigma-from val`), so its column is not an independent test. The rows "
+        "\"... + odometry\" predict the filter with the camera's motion from LiDAR odometry (scan-to-scan ICP, "
+        "`--odometry`) instead of constant velocity. The rows "
         "\"Proposed + map\" and \"+ ICP\" add the LiDAR map of the train split (`build-map`): the filter "
-        "weighs each scan against it and the rgbd network only seeds the particles (docs/method.md). The rows "
+        "weighs each scan against it, predicts with the odometry, and the rgbd network only seeds the particles "
+        "(docs/method.md). The rows "
         "\"..., range only\" query the same rgbd network with its colour replaced by the training mean colour "
         "(`--range-only`), as RGB dropout showed it samples in training: another season changes the colours more "
         "than the range.",
@@ -319,7 +323,7 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         "",
         *_images(out / "relocalize", out),
         "",
-        "With the map (`relocalize --map`):",
+        "With the map and LiDAR odometry (`relocalize --map --odometry`):",
         "",
         *_images(out / "relocalize_map", out),
         "",

@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "walk from the run's errors on this held-out split (e.g. val) instead of --sigma")
     parser.add_argument("--map", type=Path, metavar="MAPDIR", help="LiDAR map of the training split (build-map): "
                         "also run the filter with the map and ICP (with RUN or --table)")
+    parser.add_argument("--odometry", action="store_true", help="also filter with the camera's motion from LiDAR "
+                        "odometry over the split's scans (RUN: the 'odom' section; --table: the '+ odometry' rows); "
+                        "with --map the map stage predicts with it too")
     parser.add_argument("--range-only", action="store_true", help="query the rgbd network on its range channel "
                         "alone (RUN: every output; --table: two more rows); for a season other than the training one")
     parser.add_argument("--device", default="cpu", help="torch device for the network (default cpu)")
@@ -76,8 +79,9 @@ def _mode(args: argparse.Namespace) -> str:
         raise UsageError("--pred and --gt go together")
     if mode == "table" and not args.splits:
         raise UsageError("--table needs --splits S1 [S2 ...]")
-    if args.map is not None and mode == "pred":
-        raise UsageError("--map needs the scans of a dataset split: use it with RUN --split NAME or --table")
+    for flag, given in (("--map", args.map is not None), ("--odometry", args.odometry)):
+        if given and mode == "pred":
+            raise UsageError(f"{flag} needs the scans of a dataset split: use it with RUN --split NAME or --table")
     if args.range_only and mode == "pred":
         raise UsageError("--range-only queries a network: use it with RUN --split NAME or --table")
     if args.sigma_from and mode == "pred":
@@ -135,20 +139,26 @@ def _report(ev: Any, out: Path) -> None:
 
 def _run_mode(args: argparse.Namespace) -> int:
     from fusionloc.reloc.eval_io import write_evaluation
+    from fusionloc.reloc.evaluate import odometry_filter
     from fusionloc.reloc.inference import load_run
-    from fusionloc.reloc.split_eval import evaluate_map, evaluate_run, run_dataset
+    from fusionloc.reloc.split_eval import evaluate_map, evaluate_run, run_dataset, split_motions
 
     dataset = run_dataset(args.run, args.dataset)
     predictor = load_run(args.run, device=args.device, which=args.which, range_only=args.range_only)
-    config, map_config = run_filter_config(predictor, dataset, args) if args.pf or args.map else (None, None)
+    filtering = args.pf or args.map is not None or args.odometry
+    config, map_config = run_filter_config(predictor, dataset, args) if filtering else (None, None)
     ev = evaluate_run(predictor, args.run, dataset, args.split, config if args.pf else None,
                       batch_size=args.batch_size, seed=args.seed)
+    if args.odometry:
+        assert config is not None   # run_filter_config ran: --odometry was given
+        ev = odometry_filter(ev, split_motions(dataset, args.split, ev.stamps_ns), config, args.seed)
     if args.map is not None:
         assert config is not None   # run_filter_config ran: --map was given
         ev = evaluate_map(ev, dataset, args.split, config, load_map(args, map_config), args.seed)
     info = {"source": {"run": str(args.run), "dataset": str(dataset), "split": args.split,
                        "channels": predictor.channels, "range_only": args.range_only, "checkpoint": args.which,
-                       "sigma_from": args.sigma_from, "map": None if args.map is None else str(args.map)}}
+                       "sigma_from": args.sigma_from, "map": None if args.map is None else str(args.map),
+                       "odometry": args.odometry}}
     write_evaluation(args.output, ev, train_positions_m=predictor.train_positions_m, info=info,
                      title=f"{args.split} ({predictor.channels})", overwrite=args.overwrite)
     _report(ev, args.output)
@@ -190,15 +200,17 @@ def _pred_mode(args: argparse.Namespace) -> int:
 def _table_mode(args: argparse.Namespace) -> int:
     from fusionloc.atomic import atomic_dir
     from fusionloc.reloc.eval_io import write_evaluation
+    from fusionloc.reloc.evaluate import odometry_filter
     from fusionloc.reloc.inference import load_run
-    from fusionloc.reloc.split_eval import evaluate_map, evaluate_run, run_dataset
-    from fusionloc.reloc.table2 import MAP_SYSTEMS, RANGE_SYSTEMS, SYSTEMS, format_table2, query_name
+    from fusionloc.reloc.split_eval import evaluate_map, evaluate_run, run_dataset, split_motions
+    from fusionloc.reloc.table2 import MAP_ODOMETRY_NOTE, format_table2, query_name, table_systems
 
-    systems = SYSTEMS + (RANGE_SYSTEMS if args.range_only else ()) + (MAP_SYSTEMS if args.map is not None else ())
+    systems = table_systems(range_only=args.range_only, odometry=args.odometry, mapped=args.map is not None)
     results: dict[str, dict[str, tuple[float, float]]] = {s.name: {} for s in systems}
     # (run, channels, range only): each query of a network, named as System.query names it
     queries = [(args.table[0], "rgb", False), (args.table[1], "rgbd", False)]
     queries += [(args.table[1], "rgbd", True)] if args.range_only else []
+    motions: dict[tuple[Path, str], Any] = {}  # each split's odometry, shared by the queries
     with atomic_dir(args.output, overwrite=args.overwrite) as tmp:
         for run_dir, channels, range_only in queries:
             predictor = load_run(run_dir, device=args.device, which=args.which, range_only=range_only)
@@ -211,6 +223,10 @@ def _table_mode(args: argparse.Namespace) -> int:
             for split in args.splits:
                 ev = evaluate_run(predictor, run_dir, dataset, split, config, batch_size=args.batch_size,
                                   seed=args.seed)
+                if args.odometry:
+                    if (dataset, split) not in motions:
+                        motions[dataset, split] = split_motions(dataset, split, ev.stamps_ns)
+                    ev = odometry_filter(ev, motions[dataset, split], config, args.seed)
                 if mapping is not None:
                     ev = evaluate_map(ev, dataset, split, config, mapping, args.seed)
                 for system in systems:
@@ -218,10 +234,12 @@ def _table_mode(args: argparse.Namespace) -> int:
                         results[system.name][split] = ev.medians(system.source)
                 info = {"source": {"run": str(run_dir), "dataset": str(dataset), "split": split,
                                    "channels": channels, "range_only": range_only, "checkpoint": args.which,
-                                   "sigma_from": args.sigma_from, "map": None if mapping is None else str(args.map)}}
+                                   "sigma_from": args.sigma_from, "map": None if mapping is None else str(args.map),
+                                   "odometry": args.odometry}}
                 write_evaluation(tmp / f"{split}_{query}", ev, train_positions_m=predictor.train_positions_m,
                                  info=info, title=f"{split} ({query})", overwrite=True)
-        table = format_table2(results, args.splits)
+        notes = [MAP_ODOMETRY_NOTE] if args.map is not None and args.odometry else []
+        table = format_table2(results, args.splits, notes)
         (tmp / "table2.md").write_text(table, encoding="utf-8")
     print(table, end="")
     print(f"wrote {args.output / 'table2.md'}")

@@ -7,7 +7,9 @@ pose topic of the bag, or a TUM file of camera poses) also the evaluation folder
 With ``--map MAPDIR`` (``build-map`` of the training split) the filter also weighs each scan against
 the map, the CNN seeds it, and the trajectory is the ICP refinement of its estimate (the estimate
 where ICP's gates fail); ``--filter-from`` then also takes the map settings of that evaluation (the
-spread of the particles drawn around a CNN pose, matched on a held-out split).
+spread of the particles drawn around a CNN pose, matched on a held-out split). With ``--odometry``
+the filter predicts each frame with the camera's motion registered from consecutive scans (LiDAR
+odometry) instead of constant velocity.
 """
 
 from __future__ import annotations
@@ -50,6 +52,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--map", type=Path, metavar="MAPDIR", help="LiDAR map of the training split (build-map): "
                         "weigh each scan against it and refine with ICP")
     add_filter_arguments(parser, from_file=True)
+    parser.add_argument("--odometry", action="store_true", help="predict the filter with LiDAR odometry "
+                        "(scan-to-scan ICP) instead of constant velocity; needs the bag's PointCloud2 topic")
     parser.add_argument("--range-only", action="store_true", help="query the rgbd network on its range channel "
                         "alone (the colour replaced by the training mean); for a season other than the training one")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
@@ -93,11 +97,13 @@ def run(args: argparse.Namespace) -> int:
     from fusionloc.dataset.probe import recording_camera
     from fusionloc.dataset.stream import pair_frames, scan_point_times, stream_frames
     from fusionloc.dataset.tum import write_tum
+    from fusionloc.reloc.odometry import OdometryConfig
     from fusionloc.reloc.relocalizer import Relocalizer
     from fusionloc.reloc.track import load_map_stage, relocalize_frames
 
-    if args.map is not None and args.no_pf:
-        raise UsageError("--map needs the particle filter (leave out --no-pf)")
+    for flag, given in (("--map", args.map is not None), ("--odometry", args.odometry)):
+        if given and args.no_pf:
+            raise UsageError(f"{flag} needs the particle filter (leave out --no-pf)")
     eval_dir = args.eval_dir or args.output.with_name(args.output.stem + "_eval")
     refuse_existing(args.output, *((eval_dir,) if args.gt else ()), overwrite=args.overwrite)
     calib = read_calibration(args.calib)
@@ -110,11 +116,15 @@ def run(args: argparse.Namespace) -> int:
         map_model, icp = (None, None) if args.map is None else load_map_stage(args.map, args.run, args.filter_from)
         reloc = Relocalizer(args.run, dataclasses.replace(calib, camera=camera), config, use_pf=not args.no_pf,
                             device=args.device, which=args.which, rng=args.seed, map_model=map_model, icp=icp,
-                            range_only=args.range_only)
+                            range_only=args.range_only, odometry=OdometryConfig() if args.odometry else None)
         image = bag.resolve_topic(args.image_topic, IMAGE_TYPES, "image")
         lidar = None
-        if reloc.needs_scan or args.lidar_topic or args.map is not None:
+        scans_used = args.map is not None or args.odometry
+        if reloc.needs_scan or args.lidar_topic or scans_used:
             if POINTCLOUD2 not in bag.topics.values():
+                if scans_used:
+                    raise FilterError(f"{args.bag}: --map and --odometry need scans but the bag has no PointCloud2 "
+                                      "topic")
                 raise FilterError(f"{args.bag}: the run {args.run} uses {reloc.channels} input but the bag has no "
                                   "PointCloud2 topic (use an rgb run)")
             lidar = bag.resolve_topic(args.lidar_topic, (POINTCLOUD2,), "lidar")
@@ -123,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
             raise FilterError(f"{args.bag}: {len(stamps_ns)} scan/image pair(s) on {image}"
                               f"{' and ' + lidar if lidar else ''}, need at least 2")
         frames = stream_frames(bag, lidar, image, scan_index, image_index)
-        times = scan_point_times(args.bag, lidar, scan_index) if args.map is not None and lidar is not None else None
+        times = scan_point_times(args.bag, lidar, scan_index) if scans_used and lidar is not None else None
         track = relocalize_frames(reloc, frames, stamps_ns, times, progress=not args.no_progress)
     n = len(stamps_ns)
     T_out, T_raw, accepted = track.T_world_cam, track.T_world_cam_raw, track.icp_accepted
@@ -142,6 +152,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_pf and warning:
         log.warning("%s", warning)
     source = "network poses" if args.no_pf else "particle filter" if mapped is None else "particle filter + map + ICP"
+    source += " with LiDAR odometry" if args.odometry else ""
     write_tum(args.output, stamps_ns, T_out, f"relocalize {args.bag} with {args.run} ({source}), T_world_cam")
     print(f"wrote {args.output}: {n} frames ({reloc.channels}, {source})")
     if args.gt:
@@ -172,7 +183,8 @@ def _evaluate(args: argparse.Namespace, eval_dir: Path, stamps_ns: Any, T_raw: A
             mapped.T_world_cam_icp[index], mapped.icp_accepted[index], mapped.map_config, mapped.icp_config,
             mapped.map_source))
     info = {"source": {"bag": str(args.bag), "run": str(args.run), "gt": str(args.gt), "channels": reloc.channels,
-                       "range_only": args.range_only, "frames_relocalized": int(len(stamps_ns)),
+                       "range_only": args.range_only, "odometry": args.odometry,
+                       "frames_relocalized": int(len(stamps_ns)),
                        "frames_with_ground_truth": int(len(index))}}
     write_evaluation(eval_dir, ev, train_positions_m=reloc.predictor.train_positions_m, info=info,
                      title=f"{Path(args.bag).name} ({reloc.channels})", overwrite=args.overwrite)

@@ -11,6 +11,11 @@ the current one the registration's own, found in ``passes`` rounds of register-t
 Without it a 5 m/s drive with sweeps ±0.04 s off the stamps gives 0.2 m errors per 2.3 m step;
 with it 0.02 m (simulated demo drive).
 
+ICP converges only near its guess: at a U-turn a frame can turn 30° more than the last pair did.
+When the registration from the guess fails the fitness gate it is started again from the guess
+turned about the camera's vertical axis (its y, the optical frame's down) by each of
+``yaw_hypotheses_deg``, and the one with the highest fitness is kept.
+
 A registration is refused (None: the filter falls back on its constant-velocity motion for that
 frame) when its fitness (fraction of points with a correspondence) is below ``min_fitness``, or it
 implies a speed above ``max_speed_m_s`` or a turn rate above ``max_turn_deg_s``.
@@ -44,6 +49,7 @@ class OdometryConfig:
     max_correspondence_m: float = 1.0
     iterations: int = 30
     passes: int = 2
+    yaw_hypotheses_deg: tuple[float, ...] = (-45.0, -30.0, -15.0, 15.0, 30.0, 45.0)
     min_fitness: float = 0.5
     max_speed_m_s: float = 30.0
     max_turn_deg_s: float = 90.0
@@ -111,13 +117,21 @@ class ScanOdometry:
             self._previous = self._deskewed_cloud(scan, twist)
             return None
         dt_s = (stamp_ns - previous_stamp) * 1e-9
-        T = from_rotvec(twist[:3] * dt_s, twist[3:] * dt_s)  # the constant-velocity guess
-        for _ in range(c.passes):
-            cloud = self._deskewed_cloud(scan, twist)
-            result = o3d.pipelines.registration.registration_icp(
-                cloud, previous, c.max_correspondence_m, T,
+
+        def register(cloud: Any, guess: Array) -> Any:
+            return o3d.pipelines.registration.registration_icp(
+                cloud, previous, c.max_correspondence_m, guess,
                 o3d.pipelines.registration.TransformationEstimationPointToPlane(),
                 o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=c.iterations))
+
+        T = from_rotvec(twist[:3] * dt_s, twist[3:] * dt_s)  # the constant-velocity guess
+        for k in range(c.passes):
+            cloud = self._deskewed_cloud(scan, twist)
+            result = register(cloud, T)
+            if k == 0 and result.fitness < c.min_fitness:  # restart from the guess turned about the vertical
+                turned = [register(cloud, from_rotvec([0.0, math.radians(yaw), 0.0]) @ T)
+                          for yaw in c.yaw_hypotheses_deg]
+                result = max([result, *turned], key=lambda r: r.fitness)
             T = np.asarray(result.transformation)
             twist = np.concatenate(to_rotvec(T)) / dt_s
         self._previous = cloud

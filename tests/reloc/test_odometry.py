@@ -74,6 +74,22 @@ def test_odometry_deskews_sweeps_that_start_off_the_stamp(road: tuple[np.ndarray
     assert np.median(deskewed) < 0.03
 
 
+def test_odometry_registers_a_turn_beyond_its_guess(road: tuple[np.ndarray, cKDTree]) -> None:
+    """A frame that turns 50° about the vertical after a straight drive, in scans of the boxes alone (no
+    ground to hold a wrong alignment): ICP from the guess (no turn) fails the fitness gate, and the
+    yaw hypotheses register it."""
+    T_true = drive(3)
+    for T in T_true:
+        T[:3, :3] = R_WORLD_CAM
+    T_true[2, :3, :3] = from_rotvec([0.0, 0.0, np.radians(50.0)])[:3, :3] @ R_WORLD_CAM
+    scans = [(p[p[:, 1] < 1.8], None) for p, _ in scans_at(*road, T_true, np.random.default_rng(7),
+                                                            points=SCAN_POINTS)]  # camera 1.9 m up, y down
+    stamps = np.arange(3, dtype=np.int64) * 10 * STEP_NS  # 1 s apart: 50°/s, within the turn-rate gate
+    rot_deg, trans_m = motion_errors(scan_odometry(scans, stamps), T_true)
+    assert rot_deg[1] < 0.5 and trans_m[1] < 0.05
+    assert np.isnan(scan_odometry(scans, stamps, OdometryConfig(yaw_hypotheses_deg=()))[2]).all()
+
+
 def test_odometry_refuses_what_it_cannot_register(road: tuple[np.ndarray, cKDTree]) -> None:
     T_true = drive(3)
     scans = scans_at(*road, T_true, np.random.default_rng(4))

@@ -24,6 +24,7 @@ from fusionloc.dataset.tum import stamps_ns_to_text, write_tum
 from fusionloc.errors import FilterError
 from fusionloc.reloc.evaluate import Evaluation
 from fusionloc.reloc.map_likelihood import MapConfig
+from fusionloc.reloc.odometry import registered
 from fusionloc.reloc.particle_filter import FilterConfig
 from fusionloc.reloc.plots import plot_error_cdf, plot_error_time, plot_trajectory
 
@@ -64,7 +65,7 @@ def metrics_document(ev: Evaluation, info: Mapping[str, object] | None = None) -
         doc["filter"] = {"config": ev.pf_config.to_dict(), "events": ev.filtered.event_counts()}
     if ev.odometry is not None and ev.motions is not None:
         doc["odometry_filter"] = {"events": ev.odometry.event_counts(),
-                                  "motions": int(np.isfinite(ev.motions).all(axis=(1, 2)).sum())}
+                                  "motions": int(registered(ev.motions).sum())}
     if ev.mapped is not None:
         doc["map_filter"] = {"map": ev.mapped.map_source, "config": ev.mapped.map_config.to_dict(),
                              "events": ev.mapped.filtered.event_counts(), "icp": ev.mapped.icp_config.to_dict(),

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -65,23 +65,19 @@ class OdometryConfig:
         if not 0 < self.min_fitness <= 1:
             raise FilterError(f"odometry min_fitness: expected in (0, 1], got {self.min_fitness}")
 
-    def to_dict(self) -> dict[str, object]:
-        return asdict(self)
-
 
 class ScanOdometry:
     """Streaming scan-to-scan odometry: :meth:`step` with each frame's scan, in stamp order."""
 
     def __init__(self, config: OdometryConfig | None = None) -> None:
         self.config = config or OdometryConfig()
-        self._previous: Any = None  # the previous frame's deskewed cloud (open3d.geometry.PointCloud, with normals)
-        self._previous_stamp_ns: int | None = None  # the stamp of that cloud
+        self._previous: Any = None  # the last step's deskewed cloud (open3d.geometry.PointCloud, with normals)
         self._last_stamp_ns: int | None = None
         self._twist = np.zeros(6)  # [ω, v] of the camera in its own frame (rad/s, m/s), from the last registration
 
     def reset(self) -> None:
         """Forget the previous scan: the next one starts a new chain of registrations."""
-        self._previous, self._previous_stamp_ns, self._twist = None, None, np.zeros(6)
+        self._previous, self._twist = None, np.zeros(6)
 
     def _deskewed_cloud(self, scan: Scan, twist: Array) -> Any:
         """The scan's cloud with every point moved to the frame's stamp with ``twist`` [ω, v]."""
@@ -104,14 +100,13 @@ class ScanOdometry:
 
         c = self.config
         stamp_ns = int(stamp_ns)
-        if self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns:
-            raise FilterError(f"odometry stamps must increase, got {stamp_ns} after {self._last_stamp_ns}")
+        previous, previous_stamp = self._previous, self._last_stamp_ns  # a cloud is always the last step's
+        if previous_stamp is not None and stamp_ns <= previous_stamp:
+            raise FilterError(f"odometry stamps must increase, got {stamp_ns} after {previous_stamp}")
         self._last_stamp_ns = stamp_ns
-        previous, previous_stamp = self._previous, self._previous_stamp_ns
         if scan is None or len(scan[0]) < 10:
             self.reset()
             return None
-        self._previous_stamp_ns = stamp_ns
         twist = self._twist
         if previous is None or previous_stamp is None:
             self._previous = self._deskewed_cloud(scan, twist)
@@ -141,6 +136,11 @@ class ScanOdometry:
             return None
         self._twist = twist
         return T
+
+
+def registered(motions: Array) -> NDArray[np.bool_]:
+    """Which frames (N,) of :func:`scan_odometry`'s motions (N,4,4) have a registration (no NaN)."""
+    return np.asarray(np.isfinite(motions).reshape(len(motions), -1).all(axis=1), dtype=bool)
 
 
 def scan_odometry(scans: Iterable[Scan | None], stamps_ns: NDArray[np.int64],

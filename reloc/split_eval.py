@@ -23,7 +23,7 @@ from fusionloc.reloc.inference import Predictor
 from fusionloc.reloc.lidar_map import LidarMap, check_map_frame, split_scans, split_sources
 from fusionloc.reloc.map_likelihood import MapModel
 from fusionloc.reloc.metrics import check_stamps
-from fusionloc.reloc.odometry import scan_odometry
+from fusionloc.reloc.odometry import registered, scan_odometry
 from fusionloc.reloc.particle_filter import FilterConfig, Scan
 from fusionloc.reloc.run_config import CONFIG_FILE, read_config
 
@@ -72,7 +72,7 @@ def split_motions(dataset: Path, split: str, stamps_ns: NDArray[np.int64]) -> Ar
     log.info("LiDAR odometry over %d scans of split %r", len(stamps_ns), split)
     motions = scan_odometry(tqdm(split_camera_scans(dataset, split), total=len(stamps_ns), unit="scan",
                                  desc=f"odometry {split}"), stamps_ns)
-    refused = sum(not np.isfinite(motion).all() for motion in motions[1:])
+    refused = int(np.count_nonzero(~registered(motions)[1:]))
     if refused > ODOMETRY_WARN_FRACTION * len(stamps_ns):
         log.warning("split %r: odometry refused %d of %d scan pairs (the filter moves at constant velocity there)",
                     split, refused, len(stamps_ns) - 1)

@@ -19,11 +19,14 @@ from fusionloc.errors import InputError
 
 @dataclass(frozen=True)
 class LidarScan:
-    """One scan: ``points_lidar`` (N,3) metres, ``rings`` (N,) laser index, stamp in ns."""
+    """One scan: ``points_lidar`` (N,3) metres, ``rings`` (N,) laser index, stamp in ns, and where
+    the scan was moved to another instant (``fusionloc.dataset.scan_motion``) the sensor's origin
+    when each point was measured, ``origins_lidar`` (N,3) in the same frame (None: the frame's origin)."""
 
     stamp_ns: int
     points_lidar: NDArray[np.float64]
     rings: NDArray[np.int64]
+    origins_lidar: NDArray[np.float32] | None = None
 
     @classmethod
     def build(cls, stamp_ns: int, points_lidar: NDArray[np.float64], rings: NDArray[np.int64] | None = None,

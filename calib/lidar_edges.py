@@ -7,8 +7,12 @@ Along each ring, ordered by azimuth, a point in front of its neighbours is an ed
 Rings come from the ``ring`` field, from the scan order (KITTI .bin: consecutive points are
 neighbours on a ring; a ring ends where the azimuth wraps or the elevation steps to the next
 laser, which in KITTI happens straight ahead), or from clustering elevation angles. Neighbours
-further apart in azimuth than ``max_gap_rad`` (missing returns) are not neighbours. Pure numpy;
-no I/O.
+further apart in azimuth than ``max_gap_rad`` (missing returns) are not neighbours.
+
+Ranges and azimuths are taken along the ray each point was measured on, from its sensor origin
+``origins`` (N,3) when the scan was moved to another instant: from the moved frame's origin a
+near point and its far neighbour shift by different angles (parallax), so the gap between them,
+and the edge placed in it, would no longer be where the scan saw it. Pure numpy; no I/O.
 """
 
 from __future__ import annotations
@@ -66,16 +70,25 @@ def ring_neighbours(points_lidar: NDArray[np.float64], rings: NDArray[np.int64],
     return order, linked
 
 
-def _ring_jumps(P: NDArray[np.float64], rings: ArrayLike, max_gap_rad: float, compensate_slope: bool
+def measured_rays(points_lidar: NDArray[np.float64], origins: ArrayLike | None) -> NDArray[np.float64]:
+    """Each point's ray (N,3) from its sensor origin (``origins`` (N,3); None: the frame's origin)."""
+    if origins is None:
+        return points_lidar
+    O = check_finite(check_shape(origins, (len(points_lidar), 3), "origins"), "origins")
+    return np.asarray(points_lidar - O, dtype=np.float64)
+
+
+def _ring_jumps(rays: NDArray[np.float64], rings: ArrayLike, max_gap_rad: float, compensate_slope: bool
                 ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
-    """Azimuth order and, in that order, ``r_{p-1} - r_p`` and ``r_{p+1} - r_p`` (0 without a neighbour)."""
+    """Azimuth order of the rays (N,3) and, in that order, ``r_{p-1} - r_p`` and ``r_{p+1} - r_p``
+    (0 without a neighbour)."""
     ring = np.asarray(rings).astype(np.int64, copy=False)
-    if ring.shape != (len(P),):
-        raise InputError(f"rings: expected shape ({len(P)},), got {ring.shape}")
-    order, linked = ring_neighbours(P, ring, max_gap_rad)
-    r_s = np.linalg.norm(P, axis=1)[order]
-    jump_next = np.zeros(len(P))
-    jump_prev = np.zeros(len(P))
+    if ring.shape != (len(rays),):
+        raise InputError(f"rings: expected shape ({len(rays)},), got {ring.shape}")
+    order, linked = ring_neighbours(rays, ring, max_gap_rad)
+    r_s = np.linalg.norm(rays, axis=1)[order]
+    jump_next = np.zeros(len(rays))
+    jump_prev = np.zeros(len(rays))
     jump_next[:-1] = np.where(linked, r_s[1:] - r_s[:-1], 0.0)
     jump_prev[1:] = np.where(linked, r_s[:-1] - r_s[1:], 0.0)
     if compensate_slope:
@@ -84,7 +97,7 @@ def _ring_jumps(P: NDArray[np.float64], rings: ArrayLike, max_gap_rad: float, co
 
 
 def edge_weights(points_lidar: ArrayLike, rings: ArrayLike, *, max_gap_rad: float = DEFAULT_MAX_GAP_RAD,
-                 compensate_slope: bool = False) -> NDArray[np.float64]:
+                 compensate_slope: bool = False, origins: ArrayLike | None = None) -> NDArray[np.float64]:
     """Velas eq. 1: edge weight X_p (N,) of every point from its ring neighbours in azimuth order.
 
     On a surface seen at a grazing angle every point's far neighbour is farther by the range
@@ -96,29 +109,31 @@ def edge_weights(points_lidar: ArrayLike, rings: ArrayLike, *, max_gap_rad: floa
     weights = np.zeros(len(P))
     if len(P) < 2:
         return weights
-    order, jump_prev, jump_next = _ring_jumps(P, rings, max_gap_rad, compensate_slope)
+    order, jump_prev, jump_next = _ring_jumps(measured_rays(P, origins), rings, max_gap_rad, compensate_slope)
     weights[order] = np.sqrt(np.maximum(np.maximum(jump_prev, jump_next), 0.0))
     return weights
 
 
 def edge_boundary_points(points_lidar: ArrayLike, rings: ArrayLike, *, max_gap_rad: float = DEFAULT_MAX_GAP_RAD,
-                         compensate_slope: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+                         compensate_slope: bool = False, origins: ArrayLike | None = None
+                         ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Edge weights (N,) as :func:`edge_weights`, and each point moved to where its edge is (N,3).
 
     An edge point is the last return on the near surface; the depth discontinuity lies between it
-    and its far neighbour, so the point is moved (at its own range) onto the ray half way between
-    the two. Points that are no edge stay where they are.
+    and its far neighbour, so the point is moved (at its own range from its origin) onto the ray
+    half way between the two. Points that are no edge stay where they are.
     """
     P = check_finite(check_shape(points_lidar, (None, 3), "points_lidar"), "points_lidar")
     weights = np.zeros(len(P))
     moved = P.copy()
     if len(P) < 2:
         return weights, moved
-    order, jump_prev, jump_next = _ring_jumps(P, rings, max_gap_rad, compensate_slope)
+    rays = measured_rays(P, origins)
+    order, jump_prev, jump_next = _ring_jumps(rays, rings, max_gap_rad, compensate_slope)
     best = np.maximum(np.maximum(jump_prev, jump_next), 0.0)
     weights[order] = np.sqrt(best)
-    P_s = P[order]
-    unit = P_s / np.linalg.norm(P_s, axis=1, keepdims=True)
+    rays_s = rays[order]
+    unit = rays_s / np.linalg.norm(rays_s, axis=1, keepdims=True)
     neighbour = unit.copy()
     is_edge = best > 1e-9  # range differences below a nanometre are rounding, not steps
     towards_next = is_edge & (jump_next >= jump_prev)
@@ -129,7 +144,7 @@ def edge_boundary_points(points_lidar: ArrayLike, rings: ArrayLike, *, max_gap_r
     neighbour[idx] = unit[idx - 1]
     mid = unit + neighbour
     mid /= np.linalg.norm(mid, axis=1, keepdims=True)
-    moved[order] = mid * np.linalg.norm(P_s, axis=1, keepdims=True)
+    moved[order] = (P - rays)[order] + mid * np.linalg.norm(rays_s, axis=1, keepdims=True)
     return weights, moved
 
 

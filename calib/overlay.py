@@ -90,7 +90,7 @@ def write_overlays(out_dir: Path, recording: Recording, run: CalibrationRun, con
             D = edge_distance_image(recording.images[view.image].image_rgb, config.edge_alpha, config.edge_gamma)
             heat = cv2.applyColorMap((np.clip(D / max(float(D.max()), 1e-9), 0, 1) * 255).astype(np.uint8),
                                      cv2.COLORMAP_BONE)
-            X = edge_weights(scan.points_lidar, scan.rings)
+            X = edge_weights(scan.points_lidar, scan.rings, origins=scan.origins_lidar)
             edge = X > config.min_edge_weight
             name = f"frame{k:02d}_edges_final.png"
             _png(_caption(_draw_points(heat, scan.points_lidar[edge], X[edge], run.T_cam_lidar, recording.camera,

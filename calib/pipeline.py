@@ -131,7 +131,8 @@ def _edge_frames(recording: Recording, views: list[EdgeView], config: CalibConfi
     frames = []
     for view in tqdm(views, desc="edge images", unit="frame", disable=not progress, leave=False):
         scans = [recording.scans[i] for i in view.scans]
-        edges = [edge_boundary_points(s.points_lidar, s.rings, compensate_slope=config.compensate_slope)
+        edges = [edge_boundary_points(s.points_lidar, s.rings, compensate_slope=config.compensate_slope,
+                                       origins=s.origins_lidar)
                  for s in scans]
         weights = np.concatenate([w for w, _ in edges])
         points = np.concatenate([p for _, p in edges])

@@ -41,6 +41,26 @@ def point_times_ns(values: NDArray[np.generic], scan_stamp_ns: int) -> NDArray[n
     return scan_stamp_ns + values.astype(np.int64)
 
 
+def point_motions(times_ns: ArrayLike, target_ns: int, track: PoseTrack, T_body_lidar: ArrayLike,
+                  tolerance_ns: int, max_gap_ns: int | None = None) -> NDArray[np.float64] | None:
+    """Per point (N,4,4), the LiDAR frame at its time ``t_i`` expressed in the LiDAR frame at
+    ``target_ns``: ``inv(T_world_lidar(t_target)) @ T_world_lidar(t_i)``; None when a pose is missing."""
+    t = np.asarray(times_ns, dtype=np.int64)
+    bins, inverse = np.unique(t // DESKEW_BIN_NS, return_inverse=True)
+    query = np.append(bins * DESKEW_BIN_NS + DESKEW_BIN_NS // 2, target_ns)
+    T_world_body, ok = track.interpolate(query, tolerance_ns, max_gap_ns)
+    if not ok.all():
+        return None
+    T_world_lidar = T_world_body @ np.asarray(T_body_lidar, dtype=np.float64)
+    T_target_point = invert(T_world_lidar[-1]) @ T_world_lidar[:-1]  # (B,4,4)
+    return np.asarray(T_target_point[inverse.reshape(-1)], dtype=np.float64)
+
+
+def apply_motions(points_lidar: NDArray[np.float64], motions: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Points (N,3) each moved by its own transform (N,4,4) from :func:`point_motions`."""
+    return np.einsum("nij,nj->ni", motions[:, :3, :3], points_lidar) + motions[:, :3, 3]
+
+
 def deskew_points(points_lidar: ArrayLike, times_ns: ArrayLike, target_ns: int, track: PoseTrack,
                   T_body_lidar: ArrayLike, tolerance_ns: int,
                   max_gap_ns: int | None = None) -> NDArray[np.float64] | None:
@@ -49,12 +69,5 @@ def deskew_points(points_lidar: ArrayLike, times_ns: ArrayLike, target_ns: int, 
     t = np.asarray(times_ns, dtype=np.int64)
     if t.shape != (len(P),):
         raise ValueError(f"times_ns: expected shape ({len(P)},), got {t.shape}")
-    bins, inverse = np.unique(t // DESKEW_BIN_NS, return_inverse=True)
-    query = np.append(bins * DESKEW_BIN_NS + DESKEW_BIN_NS // 2, target_ns)
-    T_world_body, ok = track.interpolate(query, tolerance_ns, max_gap_ns)
-    if not ok.all():
-        return None
-    T_world_lidar = T_world_body @ np.asarray(T_body_lidar, dtype=np.float64)
-    T_target_point = invert(T_world_lidar[-1]) @ T_world_lidar[:-1]  # (B,4,4)
-    M = T_target_point[inverse]
-    return np.einsum("nij,nj->ni", M[:, :3, :3], P) + M[:, :3, 3]
+    motions = point_motions(t, target_ns, track, T_body_lidar, tolerance_ns, max_gap_ns)
+    return None if motions is None else apply_motions(P, motions)

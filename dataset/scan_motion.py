@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 
 from fusionloc.calib.frames import CameraImage, LidarScan
 from fusionloc.dataset.bagread import Bag
-from fusionloc.dataset.deskew import deskew_points
+from fusionloc.dataset.deskew import apply_motions, point_motions
 from fusionloc.dataset.poses import PoseTrack, read_pose_track, read_static_transforms
 from fusionloc.dataset.probe import POSE_MESSAGE_TYPES
 from fusionloc.errors import InputError
@@ -62,16 +62,19 @@ def bag_motion(bag: Bag, lidar_frame: str, pose_topic: str | None) -> tuple[Pose
 def move_scans_to_images(scans: list[LidarScan], point_times_ns: list[NDArray[np.int64] | None],
                          images: list[CameraImage], motion: PoseMotion) -> tuple[list[LidarScan], int]:
     """Each scan moved to the LiDAR frame at the stamp of its nearest image (the scan's stamp becomes
-    that image's); a scan whose poses are missing is kept as it was. Returns (scans, how many moved)."""
+    that image's), with each point's sensor origin at its own time (``origins_lidar``); a scan whose
+    poses are missing is kept as it was. Returns (scans, how many moved)."""
     image_ns = np.array([img.stamp_ns for img in images], dtype=np.int64)
     out, moved = [], 0
     for scan, times in zip(scans, point_times_ns, strict=True):
         target = int(image_ns[np.argmin(np.abs(image_ns - scan.stamp_ns))])
         t = np.full(len(scan.points_lidar), scan.stamp_ns, dtype=np.int64) if times is None else times
-        points = deskew_points(scan.points_lidar, t, target, motion.track, motion.T_body_lidar, POSE_TOLERANCE_NS)
-        if points is None:
+        motions = point_motions(t, target, motion.track, motion.T_body_lidar, POSE_TOLERANCE_NS)
+        if motions is None:
             out.append(scan)
             continue
-        out.append(LidarScan(target, points, scan.rings))
+        # each point's sensor origin goes with it: its edge is found along the ray it was measured on
+        out.append(LidarScan(target, apply_motions(scan.points_lidar, motions), scan.rings,
+                             motions[:, :3, 3].astype(np.float32)))
         moved += 1
     return out, moved

@@ -67,3 +67,24 @@ def test_edge_points_move_half_way_to_their_far_neighbour():
     assert np.degrees(np.arctan2(moved[1, 1], moved[1, 0])) == pytest.approx(0.75)
     assert np.linalg.norm(moved[1]) == pytest.approx(2.0)
     np.testing.assert_allclose(moved[[0, 2, 3]], P[[0, 2, 3]], atol=1e-12)
+
+
+def test_edges_of_a_moved_scan_are_found_along_the_rays_they_were_measured_on():
+    # a ring swept while the sensor drives 0.4 m along +y: a near pole (2 m) in front of a far wall
+    # (6 m); each point is then moved into the frame of the sweep's start (as a deskew does)
+    az = np.radians(np.array([0.0, 0.5, 1.0, 1.5]))
+    P_measured = ring_points(np.array([2.0, 2.0, 6.0, 6.0]), np.zeros(4), az)
+    origins = np.stack([np.zeros(4), np.linspace(0.0, 0.4, 4), np.zeros(4)], axis=1)
+    P_moved = P_measured + origins
+    X, placed = edge_boundary_points(P_moved, np.zeros(4, int), origins=origins)
+    X_raw, placed_raw = edge_boundary_points(P_measured, np.zeros(4, int))
+    np.testing.assert_allclose(X, X_raw)
+    # the edge lands where the scan saw it, carried by the same motion as its point
+    np.testing.assert_allclose(placed[1], placed_raw[1] + origins[1], atol=1e-12)
+    np.testing.assert_allclose(edge_weights(P_moved, np.zeros(4, int), origins=origins), X_raw)
+    # from the moved frame's origin the far neighbour's parallax pulls the edge 0.25 deg off (9 mm at
+    # 2 m), as far as the half step itself
+    _, placed_parallax = edge_boundary_points(P_moved, np.zeros(4, int))
+    assert np.linalg.norm(placed_parallax[1] - placed[1]) > 0.9 * np.linalg.norm(placed[1] - P_moved[1])
+    with pytest.raises(InputError, match="origins"):
+        edge_weights(P_moved, np.zeros(4, int), origins=np.zeros((3, 3)))

@@ -6,8 +6,14 @@ A joint grid over the three rotations, then levels of cyclic grid scans along ea
 shrink around the best point, then a local optimiser (Powell) finishes. While a round raises the
 score by more than ``round_gain``, the search runs again centred on its result (at most
 ``rounds`` rounds), still inside the same absolute box: from a start far off along several axes
-at once, one round can stop on a ridge of the score that the next one leaves. An optimum on the
-box's bound is a warning naming the axis.
+at once, one round can stop on a ridge of the score that the next one leaves. Then ``restarts``
+more searches, each from a point drawn uniformly in the box, on at most ``restart_frames``
+evenly spaced frames (a basin is found on a few frames at a fraction of the cost); the best of
+them by the full score is searched again on every frame, and the highest score wins. The
+score has other local optima in the box, chiefly along the valleys where a rotation and a
+translation move the image alike (pitch with a vertical shift, yaw with a lateral one), and a
+search from a start beyond such a valley can end in it. An optimum on the box's bound is a
+warning naming the axis.
 
 Uncertainty per axis (docs/method.md), not limited by the search box::
 
@@ -69,6 +75,8 @@ class FineConfig:
     local_max_evals: int = 400
     rounds: int = 3
     round_gain: float = 1e-3
+    restarts: int = 5
+    restart_frames: int = 10
     tiles: int = 4
     curvature_px: float = 2.0
     uncertainty_drop: float = 0.05
@@ -80,6 +88,9 @@ class FineConfig:
     def __post_init__(self) -> None:
         if self.rounds < 1:
             raise InputError(f"fine config rounds: expected >= 1, got {self.rounds}")
+        if self.restarts < 0 or self.restart_frames < 1:
+            raise InputError(f"fine config: expected restarts >= 0 and restart_frames >= 1, got {self.restarts} "
+                             f"and {self.restart_frames}")
         for name in ("search_deg", "search_cm", "shrink", "curvature_px", "uncertainty_drop", "flat_tol",
                      "poor_deg", "poor_cm"):
             if not getattr(self, name) > 0:
@@ -184,11 +195,13 @@ def _local(objective: _Objective, start: NDArray[np.float64], config: FineConfig
     return (x, value) if value >= start_value else (start, start_value)
 
 
-def _search(objective: _Objective, config: FineConfig, half: NDArray[np.float64]
-            ) -> tuple[NDArray[np.float64], float]:
-    """Rounds of grid search and local optimisation, each centred on the last result, all inside
-    the absolute box ``|delta| <= half``; raises on a flat landscape."""
-    best, round_score = np.zeros(6), objective(np.zeros(6))
+def _search(objective: _Objective, config: FineConfig, half: NDArray[np.float64],
+            centre: NDArray[np.float64] | None = None) -> tuple[NDArray[np.float64], float]:
+    """Rounds of grid search and local optimisation from ``centre`` (default the start), each
+    centred on the last result, all inside the absolute box ``|delta| <= half``; raises on a flat
+    landscape."""
+    best = np.zeros(6) if centre is None else np.asarray(centre, dtype=np.float64)
+    round_score = objective(best)
     for round_index in range(config.rounds):
         best, best_score, spread = _grid_search(objective, config, half, best)
         if round_index == 0 and spread < config.flat_tol:
@@ -201,6 +214,37 @@ def _search(objective: _Objective, config: FineConfig, half: NDArray[np.float64]
         if not gained:
             break
     return best, round_score
+
+
+def _search_with_restarts(objective: _Objective, config: FineConfig, half: NDArray[np.float64],
+                          rng: np.random.Generator) -> tuple[NDArray[np.float64], float]:
+    """:func:`_search` from the start; then ``config.restarts`` searches on a few frames from points
+    drawn uniformly in the box, the best of them (full score) searched again on every frame; the
+    highest score."""
+    best, best_score = _search(objective, config, half)
+    if config.restarts == 0:
+        return best, best_score
+    scorer = objective.scorer
+    pick = np.unique(np.linspace(0, len(scorer.frames) - 1, min(config.restart_frames, len(scorer.frames)))
+                     .round().astype(int))
+    few = objective if len(pick) == len(scorer.frames) else \
+        _Objective(EdgeScorer([scorer.frames[i] for i in pick], scorer.camera), objective.T_start)
+    found = [_search(few, config, half, rng.uniform(-half, half))[0] for _ in range(config.restarts)]
+    full = [objective(x) for x in found]
+    k = int(np.argmax(full))
+    if full[k] > best_score:
+        x, value = _search(objective, config, half, found[k])
+        if value > best_score:
+            log.info("fine stage: a restart found a higher optimum (score %.6g against %.6g), %s from the start's",
+                     value, best_score, _describe(x - best))
+            best, best_score = x, value
+    objective.evaluations += few.evaluations if few is not objective else 0
+    return best, best_score
+
+
+def _describe(delta: NDArray[np.float64]) -> str:
+    """A search-space offset (deg, cm) in words."""
+    return f"{np.linalg.norm(delta[:3]):.2f} deg / {np.linalg.norm(delta[3:]):.2f} cm"
 
 
 def pixel_steps(scorer: EdgeScorer, T: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -292,11 +336,12 @@ def refine(scorer: EdgeScorer, T_start: ArrayLike, config: FineConfig | None = N
         raise CalibrationError("fine stage: no LiDAR edge point projects into the images at the start "
                                "extrinsic (check the initial calibration and the intrinsics)")
     half = np.array([cfg.search_deg] * 3 + [cfg.search_cm] * 3)
-    best, best_score = _search(objective, cfg, half)
+    gen = as_generator(rng)
+    best, best_score = _search_with_restarts(objective, cfg, half, gen)
     T_best = apply_delta(T0, best)
     sigma = np.sqrt(np.diag(score_covariance(scorer, T_best, cfg)))
     if cfg.bootstrap >= 2 and len(scorer.frames) >= 2:
-        sigma = np.maximum(sigma, _bootstrap_uncertainty(scorer, T0, cfg, half, rng))
+        sigma = np.maximum(sigma, _bootstrap_uncertainty(scorer, T0, cfg, half, gen))
     limits = np.array([cfg.poor_deg] * 3 + [cfg.poor_cm] * 3)
     poorly = [AXES[i] for i in range(6) if not sigma[i] <= limits[i]]
     at_bound = [AXES[i] for i in range(6) if abs(best[i]) > 0.98 * half[i]]

@@ -117,3 +117,32 @@ def test_bootstrap_uncertainty_over_frames():
                                                     joint_rotation_steps=3))
     values = np.array(list(result.uncertainty.values()))
     assert np.all(np.isfinite(values)) and np.all(values >= 0) and values[:3].max() < 0.5
+
+
+class _TwoPeaks:
+    """A score with a low peak at the start and a higher one elsewhere in the box (search units)."""
+
+    def __init__(self) -> None:
+        self.scorer = type("OneFrame", (), {"frames": [None]})()
+        self.T_start = np.eye(4)
+        self.evaluations = 0
+
+    def __call__(self, delta: np.ndarray) -> float:
+        self.evaluations += 1
+        scaled = np.asarray(delta) / np.array([2.0] * 3 + [10.0] * 3)
+        high = np.array([0.0, 0.0, 0.0, 0.6, -0.6, 0.0])
+        return float(0.5 * np.exp(-np.sum(scaled ** 2) / (2 * 0.15 ** 2))
+                     + np.exp(-np.sum((scaled - high) ** 2) / (2 * 0.25 ** 2)))
+
+
+def test_restarts_leave_a_lower_optimum_for_the_highest():
+    from fusionloc.calib.fine import _search_with_restarts
+
+    half = np.array([2.0] * 3 + [10.0] * 3)
+    alone, alone_score = _search_with_restarts(_TwoPeaks(), FineConfig(restarts=0), half, np.random.default_rng(0))
+    np.testing.assert_allclose(alone, 0.0, atol=0.05)  # the start's own search stays on its peak
+    best, best_score = _search_with_restarts(_TwoPeaks(), FineConfig(restarts=5), half, np.random.default_rng(0))
+    np.testing.assert_allclose(best, [0, 0, 0, 6.0, -6.0, 0], atol=0.05)
+    assert best_score > alone_score
+    with pytest.raises(InputError, match="restarts"):
+        FineConfig(restarts=-1)

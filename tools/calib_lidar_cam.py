@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 from fusionloc.atomic import refuse_existing
 from fusionloc.errors import InputError, UsageError
-from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main
+from fusionloc.tools.cli import add_verbose, non_negative_int, positive_float, positive_int, run_main
 
 if TYPE_CHECKING:
     from fusionloc.calib.pipeline import CalibConfig
@@ -46,6 +46,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="fine search half-width, cm (default 10 targetless, 2 after the target stage)")
     parser.add_argument("--bootstrap", type=positive_int, default=None,
                         help="also re-search this many frame resamples; the larger sigma is reported")
+    parser.add_argument("--restarts", type=non_negative_int, default=None,
+                        help="targetless: searches from this many random points of the box, to leave lower optima "
+                        "(default 5; 0 is faster)")
     parser.add_argument("--gamma", type=positive_float, default=None, help="IDT decay per pixel (default 0.98)")
     parser.add_argument("--pose-topic", help="targetless on a moving rig: the pose topic (Odometry, PoseStamped, "
                         "...) with which each scan is moved to its image's time (default: the bag's only one)")
@@ -93,6 +96,8 @@ def _config(args: argparse.Namespace) -> CalibConfig:
         config = replace(config, target_search_cm=args.search_cm)
     if args.bootstrap:
         fine = replace(fine, bootstrap=args.bootstrap)
+    if args.restarts is not None:
+        fine = replace(fine, restarts=args.restarts)
     config = replace(config, fine=FineConfig(**vars(fine)))
     if args.gamma:
         config = replace(config, edge_gamma=args.gamma)

@@ -89,3 +89,13 @@ def test_cli_refuses_one_kitti_frame_in_one_line(kitti_dir, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert rc == 1 and len(err.splitlines()) == 1 and not out.exists()
     assert "1 of 1 frames have >= 100 LiDAR edge points in view" in err and "refusing to refine" in err
+
+
+def test_cli_restarts_reach_the_fine_config(tmp_path, capsys):
+    from fusionloc.tools.calib_lidar_cam import _config, build_parser
+
+    args = build_parser().parse_args(["in", "-o", str(tmp_path / "c.yaml"), "--targetless", "--restarts", "0"])
+    assert _config(args).fine.restarts == 0
+    with pytest.raises(SystemExit) as usage:
+        main(["in", "-o", str(tmp_path / "c.yaml"), "--restarts", "-1"])
+    assert usage.value.code == 2 and "--restarts: expected an integer >= 0" in capsys.readouterr().err

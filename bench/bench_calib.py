@@ -12,8 +12,9 @@ refusal). Tuning and reporting sets are kept apart (see docs/benchmarks.md):
   method was developed on) from KITTI's calibration and from starts perturbed by 1-2 deg /
   5-10 cm, against KITTI's own calibration.
 - ``calib-kitti-report-*``: the same on frames no setting was chosen on: ``extra/000114`` +
-  ``extra/002155`` (same calibration day), and the single ``raw-format`` frame (whose runs must
-  be refused: one frame cannot constrain the extrinsic).
+  ``extra/002155`` (same calibration day), the single ``raw-format`` frame (whose runs must
+  be refused: one frame cannot constrain the extrinsic), and the other calibration day's two
+  frames, ``training/000000`` + ``extra/007347``, calibrated together.
 - ``calib-sweep-20-poses-s``: the whole coarse-to-fine run on a 20-pose sweep.
 - ``edge-image-ms-1280x720``: Sobel edges and the exact inverse distance transform of one
   1280x720 image, against OpenCV's own chessboard distance transform of the thresholded edges
@@ -178,16 +179,32 @@ def _kitti_cases(folder: Path, frames: tuple[int, int], starts: int) -> tuple[li
     return targetless_cases(recording, T_kitti, starts_around(T_kitti, starts, np.random.default_rng(7)), str(folder))
 
 
+def kitti_group(root: Path, members: list[tuple[str, str]], out: Path) -> Path:
+    """A KITTI-layout folder ``out`` of links to the frames ``members`` ((subfolder, frame stem), all
+    of one calibration group) of ``root``: frames kept in different folders calibrated together."""
+    for sub, suffix in (("velodyne", ".bin"), ("image_2", ".png"), ("calib", ".txt")):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+        for folder, stem in members:
+            (out / sub / f"{stem}{suffix}").symlink_to(root / folder / sub / f"{stem}{suffix}")
+    return out
+
+
 def _kitti_rows(quick: bool) -> list[BenchRow]:
+    import tempfile
+
     root = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kitti"
     if not root.is_dir():
         return [BenchRow("calib-kitti-report-rot-deg-median", float("nan"), None, "deg (no data)", None, "<= 0.2")]
     starts = 3 if quick else 8
     rows = []
-    for name, parts in (("tune", [(root / "training", (1, 5))]),
-                        ("report", [(root / "extra", (114, 2155)), (root / "raw-format", (0, 0))])):
-        results = [_kitti_cases(folder, frames, starts) for folder, frames in parts if folder.is_dir()]
-        rows += targetless_rows(f"calib-kitti-{name}", results, (0.2, 3.0), "from-kitti-moves-cm", 2.0)
+    with tempfile.TemporaryDirectory() as tmp:
+        # the other calibration day: training frame 0 and extra/007347
+        day2 = kitti_group(root, [("training", "000000"), ("extra", "007347")], Path(tmp) / "day2")
+        for name, parts in (("tune", [(root / "training", (1, 5))]),
+                            ("report", [(root / "extra", (114, 2155)), (root / "raw-format", (0, 0)),
+                                        (day2, (0, 7347))])):
+            results = [_kitti_cases(folder, frames, starts) for folder, frames in parts if folder.is_dir()]
+            rows += targetless_rows(f"calib-kitti-{name}", results, (0.2, 3.0), "from-kitti-moves-cm", 2.0)
     return rows
 
 

@@ -19,7 +19,7 @@ from fusionloc.bench.common import BenchRow, check
 
 TUNING_SEEDS = (0, 1, 2)
 REPORTING_SEEDS = (3, 4, 5, 6, 7, 8)
-RESOLUTION = (640, 360)
+RESOLUTION = (1280, 720)  # the rig camera's own size: at 640x360 a pixel is 2.9 cm at 10 m
 FRAMES = 60
 
 

@@ -3,7 +3,9 @@
 A sample is ``(image (C,S,S) float32, xyz (3,) float32, q_wxyz (4,) float32)``: the RGB (and
 range) channels, resized to ``resize_wh`` when stored at another size, cropped to ``S`` (random
 in training, centred in evaluation) and normalised with per-channel statistics of the training
-split; RGB is scaled to [0, 1], range to metres (0 = no return) before normalisation.
+split; RGB is scaled to [0, 1], range to metres (0 = no return) or, by the run's range encoding,
+to inverse range (1/m, 0 = no return, as for a return at infinity), optionally with the rows between
+the LiDAR's rings filled (:func:`encode_range`), before normalisation.
 Labels: camera position in the world minus the training split's mean position (computed in
 float64: map coordinates can be large) and the unit quaternion on the w >= 0 hemisphere.
 """
@@ -28,6 +30,48 @@ from fusionloc.reloc.augment import Augmentation, blank_colour
 CHANNELS = {"rgb": 3, "rgbd": 4}
 MM_PER_M = 1000.0
 STATS_MAX_FRAMES = 256
+RANGE_ENCODINGS = ("metres", "metres-filled", "inverse", "inverse-filled")
+# a gap between returns of one column up to this fraction of the image height is filled: a 16-ring
+# LiDAR's rings lie 2 deg apart, 4 % of a 54 deg field of view
+FILL_MAX_GAP_FRACTION = 0.06
+
+
+def check_range_encoding(encoding: str) -> str:
+    if encoding not in RANGE_ENCODINGS:
+        raise TrainingError(f"range_encoding: expected one of {RANGE_ENCODINGS}, got {encoding!r}")
+    return encoding
+
+
+def fill_column_gaps(inverse_range: NDArray[np.float32], max_gap_px: int) -> NDArray[np.float32]:
+    """``inverse_range`` (H,W) with each run of empty pixels (0) of a column that lies between two returns
+    at most ``max_gap_px`` rows apart filled by linear interpolation of the two: inverse depth is an
+    affine function of the image coordinates over a plane, so a facade or the road is filled exactly."""
+    height = inverse_range.shape[0]
+    rows = np.arange(height)[:, None]
+    valid = inverse_range > 0
+    above = np.maximum.accumulate(np.where(valid, rows, -1), axis=0)  # last return at or above each row
+    below = np.minimum.accumulate(np.where(valid, rows, height)[::-1], axis=0)[::-1]  # first at or below
+    fill = ~valid & (above >= 0) & (below < height) & (below - above <= max_gap_px)
+    cols = np.broadcast_to(np.arange(inverse_range.shape[1]), inverse_range.shape)
+    lo, hi = inverse_range[np.maximum(above, 0), cols], inverse_range[np.minimum(below, height - 1), cols]
+    t = (rows - above) / np.maximum(below - above, 1)
+    out = inverse_range.copy()
+    out[fill] = (lo + (hi - lo) * t)[fill]
+    return out
+
+
+def encode_range(range_m: NDArray[np.float32], encoding: str) -> NDArray[np.float32]:
+    """The range channel (H,W) as the network sees it: metres, or inverse range 1/r (1/m; no return is 0,
+    as a return at infinity, where in metres it reads as the nearest possible return); ``-filled``: with
+    the gaps between rings filled in inverse range (:func:`fill_column_gaps`), then back in metres."""
+    if encoding == "metres":
+        return range_m
+    inverse = np.divide(1.0, range_m, out=np.zeros_like(range_m), where=range_m > 0)
+    if encoding.endswith("-filled"):
+        inverse = fill_column_gaps(inverse, max(1, round(FILL_MAX_GAP_FRACTION * range_m.shape[0])))
+    if encoding.startswith("inverse"):
+        return inverse
+    return np.divide(1.0, inverse, out=np.zeros_like(inverse), where=inverse > 0)
 
 
 def channel_count(channels: str) -> int:
@@ -98,9 +142,9 @@ def read_range_mm(path: str | os.PathLike[str]) -> NDArray[np.uint16]:
     return np.asarray(image, dtype=np.uint16)
 
 
-def stack_channels(rgb: NDArray[np.uint8], range_mm: NDArray[np.uint16] | None,
-                   resize_wh: tuple[int, int], name: str = "frame") -> NDArray[np.float32]:
-    """(H,W,C) float32 at ``resize_wh``: RGB / 255 and, if given, range in metres."""
+def stack_channels(rgb: NDArray[np.uint8], range_mm: NDArray[np.uint16] | None, resize_wh: tuple[int, int],
+                   name: str = "frame", range_encoding: str = "metres") -> NDArray[np.float32]:
+    """(H,W,C) float32 at ``resize_wh``: RGB / 255 and, if given, the range channel in ``range_encoding``."""
     width, height = resize_wh
     if range_mm is not None and range_mm.shape != rgb.shape[:2]:
         raise DatasetError(f"{name}: range image {range_mm.shape} and RGB image {rgb.shape[:2]} differ in size")
@@ -113,6 +157,7 @@ def stack_channels(rgb: NDArray[np.uint8], range_mm: NDArray[np.uint16] | None,
     np.multiply(rgb, np.float32(1.0 / 255.0), out=out[..., :3])
     if range_mm is not None:
         np.multiply(range_mm, np.float32(1.0 / MM_PER_M), out=out[..., 3])
+        out[..., 3] = encode_range(out[..., 3], range_encoding)
     return out
 
 
@@ -136,11 +181,12 @@ class FrameReader:
     """Frames of one manifest at ``resize_wh``, (H,W,C) float32 before normalisation."""
 
     def __init__(self, root: str | os.PathLike[str], manifest: Manifest, channels: str,
-                 resize_wh: tuple[int, int]) -> None:
+                 resize_wh: tuple[int, int], range_encoding: str = "metres") -> None:
         self.root = Path(root)
         self.manifest = manifest
         self.use_range = channel_count(channels) == 4
         self.resize_wh = resize_wh
+        self.range_encoding = check_range_encoding(range_encoding)
 
     def __len__(self) -> int:
         return len(self.manifest)
@@ -149,7 +195,7 @@ class FrameReader:
         rgb_rel = self.manifest.rgb_paths[index]
         rgb = read_rgb(self.root / rgb_rel)
         range_mm = read_range_mm(self.root / range_relpath_for(rgb_rel)) if self.use_range else None
-        return stack_channels(rgb, range_mm, self.resize_wh, str(self.root / rgb_rel))
+        return stack_channels(rgb, range_mm, self.resize_wh, str(self.root / rgb_rel), self.range_encoding)
 
 
 class PoseDataset(Dataset):
@@ -158,12 +204,14 @@ class PoseDataset(Dataset):
 
     def __init__(self, root: str | os.PathLike[str], split: str, channels: str, resize_wh: tuple[int, int],
                  crop: int, norm: Normalization, train: bool, seed: int = 0,
-                 augment: Augmentation | None = None, frames: int = 0, range_only: bool = False) -> None:
+                 augment: Augmentation | None = None, frames: int = 0, range_only: bool = False,
+                 range_encoding: str = "metres") -> None:
         crop_offsets((resize_wh[1], resize_wh[0]), crop, None)
         if range_only and channel_count(channels) != 4:
             raise TrainingError(f"range only: needs rgbd samples, the channels are {channels!r}")
         self.range_only = range_only
-        self.reader = FrameReader(root, read_manifest(root, split).evenly_spaced(frames), channels, resize_wh)
+        self.reader = FrameReader(root, read_manifest(root, split).evenly_spaced(frames), channels, resize_wh,
+                                  range_encoding)
         self.crop = crop
         self.norm = norm
         self.train = train
@@ -191,10 +239,10 @@ class PoseDataset(Dataset):
 
 
 def compute_normalization(root: str | os.PathLike[str], split: str, channels: str,
-                          resize_wh: tuple[int, int], frames: int = 0) -> Normalization:
+                          resize_wh: tuple[int, int], frames: int = 0, range_encoding: str = "metres") -> Normalization:
     """Per-channel mean/std over up to ``STATS_MAX_FRAMES`` evenly spaced training frames (of the
     ``frames`` evenly spaced ones trained on; 0 = the whole split)."""
-    reader = FrameReader(root, read_manifest(root, split).evenly_spaced(frames), channels, resize_wh)
+    reader = FrameReader(root, read_manifest(root, split).evenly_spaced(frames), channels, resize_wh, range_encoding)
     n = len(reader)
     picks = np.unique(np.linspace(0, n - 1, min(n, STATS_MAX_FRAMES)).round().astype(int))
     total = np.zeros(channel_count(channels))

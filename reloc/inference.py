@@ -67,6 +67,7 @@ class Predictor:
         self.range_only = range_only
         self.resize_wh: tuple[int, int] = (int(cfg["resize"][0]), int(cfg["resize"][1]))
         self.crop: int = int(cfg["crop"])
+        self.range_encoding: str = str(cfg.get("range_encoding", "metres"))  # runs from before the field: metres
         self.norm = Normalization.from_state(checkpoint["normalization"])
         self.train_positions_m: NDArray[np.float64] = checkpoint["train_positions_m"].numpy().astype(np.float64)
         self.stored_frames: dict[str, object] | None = checkpoint.get("stored_frames")  # see dataset.layout
@@ -85,7 +86,7 @@ class Predictor:
                       batch_size: int = 32, workers: int = 0) -> NDArray[np.float64]:
         """T_world_cam (N,4,4) float64 for every frame of ``split``, in manifest order."""
         data = PoseDataset(dataset_dir, split, self.channels, self.resize_wh, self.crop, self.norm, train=False,
-                           range_only=self.range_only)
+                           range_only=self.range_only, range_encoding=self.range_encoding)
         self.check_dataset(dataset_dir, split)
         loader = make_loader(data, batch_size, workers, self.device.type == "cuda")
         xyz, q, _, _ = predict_labels(self.net, loader, self.device)
@@ -107,7 +108,7 @@ class Predictor:
                                     f"got {range_mm.dtype} {range_mm.shape}")
         else:
             range_mm = None
-        image = stack_channels(rgb, range_mm, self.resize_wh, "frame")
+        image = stack_channels(rgb, range_mm, self.resize_wh, "frame", self.range_encoding)
         row, col = crop_offsets(image.shape[:2], self.crop, None)
         image = image[row:row + self.crop, col:col + self.crop]
         if self.range_only:

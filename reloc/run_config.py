@@ -16,7 +16,7 @@ from fusionloc.atomic import write_text_atomic
 from fusionloc.config import config_from_dict, config_to_dict, read_yaml_mapping
 from fusionloc.errors import TrainingError
 from fusionloc.reloc.augment import Augmentation
-from fusionloc.reloc.data import channel_count
+from fusionloc.reloc.data import channel_count, check_range_encoding
 from fusionloc.reloc.posenet import MIN_CROP_PX
 
 CONFIG_FILE = "config.yaml"
@@ -57,6 +57,7 @@ class TrainConfig:
     color_jitter: float = 0.0  # strength of the random colour map (reloc/augment.py)
     rgb_dropout: float = 0.0  # probability of training an RGB-D sample on range alone
     shadows: float = 0.0  # probability of random shadow polygons on a sample's RGB
+    range_encoding: str = "metres"  # or "inverse", "inverse-filled" (reloc/data.py, encode_range)
     swa_epochs: int = 0  # average the weights of the last N epochs into checkpoint_swa.pt; 0 = off
     progress: bool = True
 
@@ -84,6 +85,7 @@ class TrainConfig:
             if not 0 <= getattr(self, name) < 1:
                 raise TrainingError(f"{name}: expected a probability in [0, 1), got {getattr(self, name)}")
         Augmentation(self.color_jitter, self.rgb_dropout, self.shadows)  # raises on values outside [0, 1]
+        check_range_encoding(self.range_encoding)
         if not 0 <= self.swa_epochs <= self.epochs:
             raise TrainingError(f"swa_epochs: expected 0 .. epochs ({self.epochs}), got {self.swa_epochs}")
         if self.lr_schedule not in LR_SCHEDULES:

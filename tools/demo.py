@@ -57,6 +57,7 @@ class DemoConfig:
     beta: float = 20.0          # PoseNet's quaternion weight; 500 (the paper's) starves the positions on loops
     color_jitter: float = 0.0   # both networks; at 0.8 most networks stayed at the mean pose on loops
     rgb_dropout: float = 0.5    # rgbd only: samples seen with range alone
+    range_encoding: str = "metres-filled"  # rgbd only: the rows between the LiDAR's rings filled
     batch_size: int = 16
     threads: int = 2            # PyTorch threads: training is bit-identical only for the same count
     particles: int = 1000
@@ -170,7 +171,7 @@ def train_argv(c: DemoConfig, channels: str, dataset: str, run_dir: str, *, resi
                crop: int | None = None, frames: int = 0, seed: int = 0) -> list[str]:
     """The ``train-reloc`` command of the demo's recipe (``resize``/``crop`` default to the preset's;
     ``frames`` > 0 trains on that many evenly spaced frames of the train split)."""
-    modality = ["--rgb-dropout", str(c.rgb_dropout)] if channels == "rgbd" else []
+    modality = ["--rgb-dropout", str(c.rgb_dropout), "--range-encoding", c.range_encoding] if channels == "rgbd" else []
     return ["train-reloc", dataset, "-o", run_dir, "--channels", channels, "--epochs", str(c.epochs),
             "--batch-size", str(c.batch_size), "--lr", str(c.lr), "--lr-schedule", c.lr_schedule,
             "--beta", f"{c.beta:g}",
@@ -279,7 +280,8 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         f"{c.epochs} epochs on {c.crop}-px crops ({c.lr_schedule} learning rate from {c.lr:g}; quaternion weight "
         f"beta {c.beta:g} against the paper's 500; "
         + (f"colour jitter {c.color_jitter:g} for both networks and " if c.color_jitter else "")
-        + f"RGB dropout {c.rgb_dropout:g} for rgbd, which the paper does not use: see docs/method.md). "
+        + f"RGB dropout {c.rgb_dropout:g} and the range channel {c.range_encoding} for rgbd, which the paper "
+        "does not use: see docs/method.md). "
         "The paper's scale (5 000-frame splits, 455x256 → 224 crops, "
         "ImageNet-initialised GoogLeNet, GPU) is in docs/paper-scale.md.",
         "",

@@ -23,7 +23,8 @@ FIELD_OF = {"dataset": "dataset", "output": "run_dir", "channels": "channels", "
             "train_frames": "train_frames",
             "freeze_bn": "freeze_bn", "threads": "threads", "progress": "progress", "weight_decay": "weight_decay",
             "lr_schedule": "lr_schedule", "color_jitter": "color_jitter", "rgb_dropout": "rgb_dropout",
-            "shadows": "shadows", "swa_epochs": "swa_epochs", "channels_last": "channels_last"}
+            "shadows": "shadows", "swa_epochs": "swa_epochs", "channels_last": "channels_last",
+            "range_encoding": "range_encoding"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -60,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="darken or brighten random polygons of a sample's RGB with probability P (default 0)")
     parser.add_argument("--rgb-dropout", type=float, metavar="P",
                         help="rgbd: train a sample on range alone with probability P (default 0)")
+    parser.add_argument("--range-encoding", choices=("metres", "metres-filled", "inverse", "inverse-filled"),
+                        help="rgbd: the range channel in metres (default) or as inverse range (1/m, no return = 0); "
+                             "-filled: with the rows between the LiDAR's rings filled")
     parser.add_argument("--swa-epochs", type=non_negative_int, metavar="N",
                         help="also write checkpoint_swa.pt, the mean of the weights after each of the last N "
                              "epochs (stochastic weight averaging; default 0 = off)")

@@ -68,7 +68,10 @@ def test_cli_tiny_run_end_to_end(dataset: Path, tmp_path: Path, monkeypatch: pyt
     # a relative dataset path is stored absolute: eval-reloc finds it from another working folder
     monkeypatch.chdir(dataset.parent)
     relative_run = tmp_path / "relative"
-    assert main([dataset.name, "-o", str(relative_run), "--epochs", "1", *TINY]) == 0
+    assert main([dataset.name, "-o", str(relative_run), "--epochs", "1", "--range-encoding", "metres-filled",
+                 *TINY]) == 0
+    assert load_run(relative_run).range_encoding == "metres-filled"  # queried as it was trained
+    assert predictor.range_encoding == "metres"
     stored = Path(read_config(relative_run / "config.yaml")["dataset"])
     assert stored.is_absolute() and stored.resolve() == dataset.resolve()
     monkeypatch.chdir(tmp_path)

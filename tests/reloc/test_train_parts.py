@@ -134,3 +134,42 @@ def test_cosine_schedule_runs_from_lr_to_the_floor() -> None:
     assert epoch_lr(TrainConfig(dataset="d", run_dir="r", lr=2e-4), 7) == 2e-4
     with pytest.raises(TrainingError, match="lr_schedule"):
         TrainConfig(dataset="d", run_dir="r", lr_schedule="step").validate()
+
+
+def test_range_encodings_inverse_and_ring_gaps_filled_exactly_on_a_plane() -> None:
+    from fusionloc.reloc.data import encode_range, fill_column_gaps
+
+    # a ground plane seen by a pinhole camera: inverse depth 1/z = (v - cy) / (f h), affine in the row v
+    height, width, f, h, cy = 64, 40, 50.0, 1.5, 20.0
+    rows = np.arange(height, dtype=np.float32)[:, None]
+    inverse_true = np.broadcast_to(np.clip((rows - cy) / (f * h), 0.0, None), (height, width)).astype(np.float32)
+    rings = np.zeros((height, width), np.float32)
+    rings[24:61:3] = np.divide(1.0, inverse_true[24:61:3])  # returns on every third row below the horizon (m)
+    rings[39, 5] = 0.0  # one missing return: a 5-row gap in column 5, over the default limit of 4 at 64 rows
+    inverse = encode_range(rings, "inverse")
+    assert np.array_equal(inverse > 0, rings > 0)
+    assert inverse[rings > 0] == pytest.approx(inverse_true[rings > 0], rel=1e-5)
+    filled = encode_range(rings, "inverse-filled")
+    inside = np.zeros((height, width), bool)
+    inside[24:61] = True  # between the first and the last ring
+    inside[37:42, 5] = False
+    assert filled[inside] == pytest.approx(inverse_true[inside], rel=1e-4, abs=1e-6)
+    assert not filled[~inside].any()  # nothing above the first ring, below the last, or in the wide gap
+    assert fill_column_gaps(inverse, max_gap_px=6)[37:42, 5] == pytest.approx(inverse_true[37:42, 5], rel=1e-4)
+    assert encode_range(rings, "metres") is rings
+    metres = encode_range(rings, "metres-filled")
+    assert metres[inside] == pytest.approx(1.0 / inverse_true[inside], rel=1e-4)
+    assert np.array_equal(metres > 0, filled > 0)
+
+
+def test_range_encoding_travels_from_the_config_to_the_samples(tmp_path: Path) -> None:
+    from fusionloc.reloc.run_config import TrainConfig
+
+    root = write_tiny_dataset(tmp_path / "d", {"train": 3}, size_wh=(80, 64))
+    metres = compute_normalization(root, "train", "rgbd", (80, 64))
+    inverse = compute_normalization(root, "train", "rgbd", (80, 64), range_encoding="inverse")
+    assert inverse.mean[3] < metres.mean[3]  # 1/r of returns beyond 1 m is below r
+    data = PoseDataset(root, "train", "rgbd", (80, 64), 64, inverse, train=False, range_encoding="inverse")
+    assert data.reader.range_encoding == "inverse"
+    with pytest.raises(TrainingError, match="range_encoding: expected one of"):
+        TrainConfig(dataset="d", run_dir="r", resize=[80, 64], crop=64, range_encoding="log").validate()

@@ -32,6 +32,7 @@ from fusionloc.dataset.metadata import camera_dict, check_compatible
 from fusionloc.dataset.recording import InputOptions, load_kitti
 from fusionloc.dataset.summary import format_summary
 from fusionloc.dataset.tum import read_tum
+from fusionloc.reloc.data import RANGE_ENCODINGS
 from fusionloc.reloc.run_config import TrainConfig, read_config
 
 CAMERA = pinhole(64, 48, 50.0, 51.0, 31.5, 23.5, (-0.1, 0.01, 0.001, -0.001, 0.0))
@@ -323,6 +324,7 @@ def _run_config(content, reader="run config.yaml"):
             value = getattr(result, name)
             assert np.isfinite(value) and value >= 0, f"{name}: {value!r} accepted"
         assert 0 <= result.dropout < 1 and 0 <= result.dropout_aux < 1
+        assert result.range_encoding in RANGE_ENCODINGS, f"range_encoding: {result.range_encoding!r} accepted"
 
 
 @pytest.mark.parametrize("size", [".inf", ".nan"])   # found by make fuzz after 9 409 inputs

@@ -16,10 +16,7 @@ Each particle carries a position (m), an orientation quaternion (x y z w), a lin
 Robustness beyond the paper: a measurement farther than the gate from every particle is an
 outlier and is not applied; so is one whose likelihood underflows for every particle
 (``degenerate``). After ``recovery_after`` such measurements in a row a fraction of the particles
-is re-seeded around the latest measurement (``reseed``), which recovers from a kidnapping. The
-re-seeding measurement then weighs all particles, so the filter moves onto it; where the frame's
-motion was measured (odometry), it weighs only the particles drawn around it, and the next
-measurement decides between those and the ones that went on tracking.
+is re-seeded around the latest measurement (``reseed``), which recovers from a kidnapping.
 A missing or NaN measurement predicts only.
 
 With a map (:class:`~fusionloc.reloc.map_likelihood.MapModel`) each step also weighs the particles by
@@ -423,14 +420,9 @@ class ParticleFilter:
             if self.inconsistent_run < limit:
                 self._normalise()
                 return self._finish(tuple(events))
-            drawn = self._reseed(position, quat_xyzw)
+            self._reseed(position, quat_xyzw)
             events.append("reseed")
             loglik, _ = self._log_likelihood(position, quat_xyzw)
-            if self.odometry_step:
-                # with a measured motion the particles that were found inconsistent with the measurement
-                # are kept as they are, beside the ones drawn around it, and the next measurements decide
-                # between the two: a run of heading-flipped CNN poses does not move a filter that tracks
-                loglik[np.setdiff1d(np.arange(len(loglik)), drawn)] = 0.0
         else:
             events.append("update")
         self.inconsistent_run = 0
@@ -529,8 +521,8 @@ class ParticleFilter:
             s[VEL] += gain * (T_refined[:3, 3] - T_estimate[:3, 3])[:, None]
             s[ANG] += gain * quat.log_rotvec(q_c[None, :])[0][:, None]
 
-    def _reseed(self, position: Array, quat_xyzw: Array) -> NDArray[np.intp]:
-        """Replace the lowest-weight fraction of particles by draws around the measurement; returns their rows."""
+    def _reseed(self, position: Array, quat_xyzw: Array) -> None:
+        """Replace the lowest-weight fraction of particles by draws around the measurement."""
         n = self.config.particles
         k = max(1, int(round(self.config.reseed_fraction * n)))
         rows = np.argsort(self.log_weights)[:k]
@@ -538,7 +530,6 @@ class ParticleFilter:
         angular = self.state[ANG] @ self.weights
         self._seed(rows, position, quat_xyzw, velocity, angular)
         self.log_weights[rows] = self.log_weights.max()
-        return rows
 
     def _finish(self, events: tuple[str, ...]) -> StepResult:
         if events[0] == "init":

@@ -161,26 +161,3 @@ def test_a_measured_motion_moves_each_particle_in_its_own_frame() -> None:
     assert np.allclose(pf.state[7:10, 0], [10.0, 0.0, 0.0])  # the velocity becomes the motion's (m/s)
     with pytest.raises(InputError, match="motion: expected shape"):
         pf.step(None, 2 * STEP_NS, motion=np.eye(3)[:, :2])
-
-
-def test_a_run_of_heading_flipped_cnn_poses_does_not_move_a_filter_that_tracks() -> None:
-    """The CNN faces the other way for 10 frames in a row (its positions stay right): the filter
-    re-seeds around the last of them, keeps the particles that track, and the next good CNN pose
-    chooses those, so the estimate does not turn round after the run."""
-    rng = np.random.default_rng(3)
-    T_true = u_turn(120)
-    n = len(T_true)
-    T_cnn = T_true.copy()
-    T_cnn[:, :3, 3] += rng.normal(0.0, 1.0, (n, 3)) * [1, 1, 0.1]
-    flipped = slice(40, 50)  # the filter re-seeds after 10 outliers in a row
-    T_cnn[flipped, :3, :3] = T_cnn[flipped, :3, :3] @ from_rotvec([0.0, np.pi, 0.0])[:3, :3]  # about camera y
-    motions = np.full((n, 4, 4), np.nan)
-    motions[1:] = relative(T_true)
-    stamps = np.arange(n, dtype=np.int64) * STEP_NS
-    config = FilterConfig(particles=500, sigma_position_m=1.0, sigma_orientation=0.02, gate_position_m=6.0,
-                          gate_orientation_deg=10.0, position_noise_m=1.0)
-    ev = odometry_filter(evaluate_sequence(stamps, T_cnn, T_true, config, rng=0), motions, config, 0)
-    assert ev.odometry is not None
-    assert "reseed" in ev.odometry.events[49]
-    rotation_deg = np.array([transform_error(T, G)[0] for T, G in zip(ev.odometry.T_world_cam, T_true, strict=True)])
-    assert rotation_deg[50:].max() < 5.0 and np.median(rotation_deg[50:]) < 1.0

@@ -57,7 +57,7 @@ class DemoConfig:
     beta: float = 20.0          # PoseNet's quaternion weight; 500 (the paper's) starves the positions on loops
     color_jitter: float = 0.0   # both networks; at 0.8 most networks stayed at the mean pose on loops
     rgb_dropout: float = 0.5    # rgbd only: samples seen with range alone
-    range_encoding: str = "metres-filled"  # rgbd only: the rows between the LiDAR's rings filled
+    range_encoding: str = "metres"  # rgbd only; metres-filled was no better over seeds (docs/benchmarks.md)
     batch_size: int = 16
     threads: int = 2            # PyTorch threads: training is bit-identical only for the same count
     particles: int = 1000

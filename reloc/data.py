@@ -3,9 +3,9 @@
 A sample is ``(image (C,S,S) float32, xyz (3,) float32, q_wxyz (4,) float32)``: the RGB (and
 range) channels, resized to ``resize_wh`` when stored at another size, cropped to ``S`` (random
 in training, centred in evaluation) and normalised with per-channel statistics of the training
-split; RGB is scaled to [0, 1], range to metres (0 = no return) or, by the run's range encoding,
-to inverse range (1/m, 0 = no return, as for a return at infinity), optionally with the rows between
-the LiDAR's rings filled (:func:`encode_range`), before normalisation.
+split; RGB is scaled to [0, 1], range by the run's range encoding to metres (0 = no return) or to
+inverse range (1/m, 0 = no return, as for a return at infinity), either with or without the rows
+between the LiDAR's rings filled (:func:`encode_range`), before normalisation.
 Labels: camera position in the world minus the training split's mean position (computed in
 float64: map coordinates can be large) and the unit quaternion on the w >= 0 hemisphere.
 """

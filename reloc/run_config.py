@@ -57,7 +57,7 @@ class TrainConfig:
     color_jitter: float = 0.0  # strength of the random colour map (reloc/augment.py)
     rgb_dropout: float = 0.0  # probability of training an RGB-D sample on range alone
     shadows: float = 0.0  # probability of random shadow polygons on a sample's RGB
-    range_encoding: str = "metres"  # or "inverse", "inverse-filled" (reloc/data.py, encode_range)
+    range_encoding: str = "metres"  # or "metres-filled", "inverse", "inverse-filled" (reloc/data.py, encode_range)
     swa_epochs: int = 0  # average the weights of the last N epochs into checkpoint_swa.pt; 0 = off
     progress: bool = True
 

@@ -173,3 +173,9 @@ def test_range_encoding_travels_from_the_config_to_the_samples(tmp_path: Path) -
     assert data.reader.range_encoding == "inverse"
     with pytest.raises(TrainingError, match="range_encoding: expected one of"):
         TrainConfig(dataset="d", run_dir="r", resize=[80, 64], crop=64, range_encoding="log").validate()
+    # train-reloc's parser stays free of the data module's imports, so it spells the choices out itself
+    from fusionloc.reloc.data import RANGE_ENCODINGS
+    from fusionloc.tools.train_reloc import build_parser
+
+    flag = next(a for a in build_parser()._actions if "--range-encoding" in a.option_strings)
+    assert tuple(flag.choices) == RANGE_ENCODINGS

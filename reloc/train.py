@@ -26,7 +26,7 @@ import logging
 import math
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -190,6 +190,7 @@ class _Session:
     best_epoch: int = 0
     best_value: float = math.inf
     payload: dict[str, Any] | None = None
+    started_s: float = field(default_factory=time.perf_counter)  # when this process began its epochs
 
 
 def _device(cfg: TrainConfig, ctx: DistContext) -> torch.device:
@@ -357,8 +358,10 @@ def _finish_epoch(s: _Session, epoch: int, row: dict[str, Any]) -> None:
     if is_best:
         copy_checkpoint(s.run_dir / LAST, s.run_dir / BEST)
     write_text_atomic(s.run_dir / METRICS_FILE, _format_metrics(s.rows))
-    log.info("epoch %d/%d: loss %.4f, val median %s m / %s deg, %.1f img/s", epoch + 1, cfg.epochs,
-             row["loss"], _fmt(row["val_median_m"]), _fmt(row["val_median_deg"]), row["images_per_s"])
+    done = epoch + 1 - s.start_epoch  # epochs of this process, validation and checkpoints included
+    eta_min = (time.perf_counter() - s.started_s) / done * (cfg.epochs - epoch - 1) / 60
+    log.info("epoch %d/%d: loss %.4f, val median %s m / %s deg, %.1f img/s, ETA %.1f min", epoch + 1, cfg.epochs,
+             row["loss"], _fmt(row["val_median_m"]), _fmt(row["val_median_deg"]), row["images_per_s"], eta_min)
 
 
 def _train(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) -> TrainResult:

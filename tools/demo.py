@@ -6,7 +6,7 @@ Runs, as a user would, the console programs of the toolkit: a target sweep → `
 ``train-reloc`` rgb and rgbd → ``eval-reloc --table --map`` (Table 2 with the map rows) →
 ``relocalize`` (with and without ``--map``) on the test1 recording, and writes
 ``OUT/report.md`` with the tables, pictures and the exact commands. Every split drives whole loops
-of the campus (both lanes and the U-turns). Sizes come from a preset (``demo``, about 12 minutes on
+of the campus (both lanes and the U-turns). Sizes come from a preset (``demo``, about 15 minutes on
 2 CPU cores, docs/benchmarks.md; ``reproduce``, the same recipe at 4x the training frames with one
 learning-curve point; ``tiny``, the CI smoke test); they are not the paper's setting, and the report
 says so.
@@ -18,6 +18,7 @@ import argparse
 import dataclasses
 import os
 import platform
+import re
 import resource
 import shlex
 import shutil
@@ -59,7 +60,10 @@ class DemoConfig:
     rgb_dropout: float = 0.5    # rgbd only: samples seen with range alone
     range_encoding: str = "metres"  # rgbd only; metres-filled was no better over seeds (docs/benchmarks.md)
     batch_size: int = 16
-    threads: int = 2            # PyTorch threads: training is bit-identical only for the same count
+    # PyTorch threads of each training; the rgb and rgbd networks train at the same time, one thread each
+    # (1.6x faster on 2 cores than one after the other with two threads). Training is bit-identical
+    # only for the same thread count.
+    threads: int = 1
     particles: int = 1000
     world_seed: int = 7
     extrinsic_seed: int = 3
@@ -87,6 +91,7 @@ class StepLog:
     command: str
     seconds: float
     cpu_seconds: float   # user + system time of the step's processes
+    together: bool = False  # ran at the same time as the steps next to it that have this set
 
 
 def children_cpu_seconds() -> float:
@@ -125,8 +130,61 @@ class Demo:
         print(f"   ({seconds:.1f} s)", flush=True)
         return stdout
 
+    def run_together(self, jobs: list[tuple[str, list[str]]]) -> None:
+        """Runs the steps at the same time: each one's output goes to OUT/logs/<step>.log and its lines are
+        echoed with the step's title as they come; each is logged with its own wall and CPU seconds. When
+        one fails the others are stopped."""
+        logs = self.out / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        start = time.perf_counter()
+        running: list[tuple[str, str, subprocess.Popen[bytes], Path]] = []
+        try:
+            for title, argv in jobs:
+                exe = self.bin / argv[0]
+                shown = shlex.join(argv)
+                log_path = logs / (re.sub(r"[^A-Za-z0-9]+", "_", title).strip("_") + ".log")
+                print(f"\n== {title} (at the same time as the other steps below; output in {log_path})\n$ {shown}",
+                      flush=True)
+                with open(log_path, "wb") as log_file:
+                    proc = subprocess.Popen([str(exe) if exe.exists() else argv[0], *argv[1:]], stdout=log_file,
+                                            stderr=subprocess.STDOUT)
+                running.append((title, shown, proc, log_path))
+            offsets = dict.fromkeys((title for title, *_ in running), 0)
+            while running:
+                time.sleep(0.25)
+                for title, shown, proc, log_path in list(running):
+                    offsets[title] = _echo_new_lines(log_path, offsets[title], title)
+                    pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+                    if pid == 0:
+                        continue
+                    proc.returncode = os.waitstatus_to_exitcode(status)  # reaped here, not by Popen
+                    running.remove((title, shown, proc, log_path))
+                    _echo_new_lines(log_path, offsets[title], title)
+                    if proc.returncode != 0:
+                        raise FusionlocError(f"demo step '{title}' failed (exit {proc.returncode}; its output is in "
+                                             f"{log_path}): {shown}")
+                    seconds = time.perf_counter() - start
+                    self.steps.append(StepLog(title, shown, seconds, usage.ru_utime + usage.ru_stime, together=True))
+                    print(f"   {title}: done ({seconds:.1f} s)", flush=True)
+        finally:
+            for *_, proc, _ in running:
+                proc.terminate()
+                proc.wait()
+
     def path(self, *parts: str) -> str:
         return str(self.out.joinpath(*parts))
+
+
+def _echo_new_lines(log_path: Path, offset: int, title: str) -> int:
+    """Prints the complete lines written to ``log_path`` after byte ``offset``, each after ``[title]``;
+    returns the offset after the last complete line."""
+    with open(log_path, "rb") as log_file:
+        log_file.seek(offset)
+        data = log_file.read()
+    end = data.rfind(b"\n") + 1
+    for line in data[:end].decode("utf-8", "replace").splitlines():
+        print(f"   [{title}] {line}", flush=True)
+    return offset + end
 
 
 def calibration_error_text(truth_yaml: Path, estimate_yaml: Path) -> str:
@@ -178,7 +236,7 @@ def train_argv(c: DemoConfig, channels: str, dataset: str, run_dir: str, *, resi
             "--color-jitter", str(c.color_jitter), *modality, "--resize", resize or c.dataset_size,
             "--crop", str(crop or c.crop), *(["--train-frames", str(frames)] if frames else []), "--seed", str(seed),
             "--val-split", "val",
-            "--workers", "0", "--threads", str(c.threads), "--overwrite"]
+            "--workers", "0", "--threads", str(c.threads), "--no-progress", "--overwrite"]
 
 
 def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
@@ -203,12 +261,12 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     if (out / "dataset" / "dataset.yaml").is_file():
         print(f"replacing the earlier demo dataset in {out / 'dataset'}", flush=True)
         shutil.rmtree(out / "dataset")
-    for split, images in c.drive_images.items():
-        demo.run(f"simulate the {split} drive", [
-            "sim-rig", "drive", demo.path("drives", split), "--condition", DRIVE_CONDITIONS[split],
-            "--loops", f"{c.drive_loops[split]:g}", "--images", str(images),
-            "--seed", str(DRIVE_SEEDS[split]), "--world-seed", str(c.world_seed),
-            "--extrinsic-seed", str(c.extrinsic_seed), "--resolution", c.drive_resolution, "--overwrite"])
+    demo.run_together([(f"simulate the {split} drive", [
+        "sim-rig", "drive", demo.path("drives", split), "--condition", DRIVE_CONDITIONS[split],
+        "--loops", f"{c.drive_loops[split]:g}", "--images", str(images),
+        "--seed", str(DRIVE_SEEDS[split]), "--world-seed", str(c.world_seed),
+        "--extrinsic-seed", str(c.extrinsic_seed), "--resolution", c.drive_resolution, "--overwrite"])
+        for split, images in c.drive_images.items()])
     for split in c.drive_images:
         demo.run(f"build the {split} split", [
             "build-dataset", demo.path("drives", split, "recording.bag"), "-o", demo.path("dataset"),
@@ -220,9 +278,9 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
         "--overwrite"])
 
     # 3. train rgb and rgbd, Table 2
-    for channels in ("rgb", "rgbd"):
-        demo.run(f"train PoseNet ({channels})",
-                 train_argv(c, channels, demo.path("dataset"), demo.path(f"run_{channels}")))
+    demo.run_together([(f"train PoseNet ({channels})",
+                        train_argv(c, channels, demo.path("dataset"), demo.path(f"run_{channels}")))
+                       for channels in ("rgb", "rgbd")])
     # val (a second drive in the training season) shows the networks within the season they saw
     splits = ["val", *(s for s in c.drive_images if s.startswith("test"))]
     table2 = demo.run("Table 2", [
@@ -235,15 +293,17 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     print("\n".join(findings), flush=True)
 
     # 4. relocalize the raw test1 recording, with the filter settings Table 2 matched on val
-    demo.run("relocalize the test1 recording", [
-        "relocalize", demo.path("drives", "test1", "recording.bag"), "--run", demo.path("run_rgbd"),
-        "--calib", demo.path("calib.yaml"), "-o", demo.path("relocalize", "test1_pf.tum"), "--gt", "/odom",
-        "--filter-from", demo.path("table2", "test1_rgbd", "metrics.yaml"), "--overwrite"])
-    demo.run("relocalize the test1 recording with the map", [
-        "relocalize", demo.path("drives", "test1", "recording.bag"), "--run", demo.path("run_rgbd"),
-        "--calib", demo.path("calib.yaml"), "--map", demo.path("map"), "--odometry",
-        "-o", demo.path("relocalize_map", "test1.tum"),
-        "--gt", "/odom", "--filter-from", demo.path("table2", "test1_rgbd", "metrics.yaml"), "--overwrite"])
+    demo.run_together([
+        ("relocalize the test1 recording", [
+            "relocalize", demo.path("drives", "test1", "recording.bag"), "--run", demo.path("run_rgbd"),
+            "--calib", demo.path("calib.yaml"), "-o", demo.path("relocalize", "test1_pf.tum"), "--gt", "/odom",
+            "--filter-from", demo.path("table2", "test1_rgbd", "metrics.yaml"), "--no-progress", "--overwrite"]),
+        ("relocalize the test1 recording with the map", [
+            "relocalize", demo.path("drives", "test1", "recording.bag"), "--run", demo.path("run_rgbd"),
+            "--calib", demo.path("calib.yaml"), "--map", demo.path("map"), "--odometry",
+            "-o", demo.path("relocalize_map", "test1.tum"),
+            "--gt", "/odom", "--filter-from", demo.path("table2", "test1_rgbd", "metrics.yaml"), "--no-progress",
+            "--overwrite"])])
 
     curve = ""
     if c.curve_frames:
@@ -335,7 +395,10 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         "",
         "| step | seconds | CPU seconds | command |",
         "|---|---:|---:|---|",
-        *[f"| {s.title} | {s.seconds:.1f} | {s.cpu_seconds:.1f} | `{s.command}` |" for s in demo.steps],
+        *[f"| {s.title} | {s.seconds:.1f}{' (together)' if s.together else ''} | {s.cpu_seconds:.1f} | `{s.command}` |"
+          for s in demo.steps],
+        "",
+        "Steps marked (together) ran at the same time, so their wall times overlap.",
         "",
         "Configuration: `" + repr(dataclasses.asdict(c)) + "`",
         "",

@@ -21,6 +21,7 @@ from fusionloc.reloc.data import (
     Normalization,
     PoseDataset,
     channel_count,
+    check_range_encoding,
     crop_offsets,
     make_loader,
     poses_from_labels,
@@ -67,7 +68,8 @@ class Predictor:
         self.range_only = range_only
         self.resize_wh: tuple[int, int] = (int(cfg["resize"][0]), int(cfg["resize"][1]))
         self.crop: int = int(cfg["crop"])
-        self.range_encoding: str = str(cfg.get("range_encoding", "metres"))  # runs from before the field: metres
+        # runs from before the field: metres
+        self.range_encoding: str = check_range_encoding(str(cfg.get("range_encoding", "metres")))
         self.norm = Normalization.from_state(checkpoint["normalization"])
         self.train_positions_m: NDArray[np.float64] = checkpoint["train_positions_m"].numpy().astype(np.float64)
         self.stored_frames: dict[str, object] | None = checkpoint.get("stored_frames")  # see dataset.layout

@@ -109,9 +109,13 @@ class Demo:
         self.steps: list[StepLog] = []
         self.bin = Path(sys.executable).parent
 
-    def run(self, title: str, argv: list[str], *, capture: bool = False) -> str:
+    def _command(self, argv: list[str]) -> list[str]:
+        """``argv`` with its program taken from this interpreter's environment when it is installed there."""
         exe = self.bin / argv[0]
-        cmd = [str(exe) if exe.exists() else argv[0], *argv[1:]]
+        return [str(exe) if exe.exists() else argv[0], *argv[1:]]
+
+    def run(self, title: str, argv: list[str], *, capture: bool = False) -> str:
+        cmd = self._command(argv)
         shown = shlex.join(argv)
         print(f"\n== {title}\n$ {shown}", flush=True)
         start, cpu_start = time.perf_counter(), children_cpu_seconds()
@@ -130,24 +134,23 @@ class Demo:
         print(f"   ({seconds:.1f} s)", flush=True)
         return stdout
 
-    def run_together(self, jobs: list[tuple[str, list[str]]]) -> None:
+    def run_together(self, jobs: list[tuple[str, list[str]]]) -> list[StepLog]:
         """Runs the steps at the same time: each one's output goes to OUT/logs/<step>.log and its lines are
-        echoed with the step's title as they come; each is logged with its own wall and CPU seconds. When
-        one fails the others are stopped."""
+        echoed with the step's title as they come; each is logged with its own wall and CPU seconds, and
+        the logs are returned in the order the steps finished. When one fails the others are stopped."""
         logs = self.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
         start = time.perf_counter()
         running: list[tuple[str, str, subprocess.Popen[bytes], Path]] = []
+        finished: list[StepLog] = []
         try:
             for title, argv in jobs:
-                exe = self.bin / argv[0]
                 shown = shlex.join(argv)
                 log_path = logs / (re.sub(r"[^A-Za-z0-9]+", "_", title).strip("_") + ".log")
                 print(f"\n== {title} (at the same time as the other steps below; output in {log_path})\n$ {shown}",
                       flush=True)
                 with open(log_path, "wb") as log_file:
-                    proc = subprocess.Popen([str(exe) if exe.exists() else argv[0], *argv[1:]], stdout=log_file,
-                                            stderr=subprocess.STDOUT)
+                    proc = subprocess.Popen(self._command(argv), stdout=log_file, stderr=subprocess.STDOUT)
                 running.append((title, shown, proc, log_path))
             offsets = dict.fromkeys((title for title, *_ in running), 0)
             while running:
@@ -164,12 +167,14 @@ class Demo:
                         raise FusionlocError(f"demo step '{title}' failed (exit {proc.returncode}; its output is in "
                                              f"{log_path}): {shown}")
                     seconds = time.perf_counter() - start
-                    self.steps.append(StepLog(title, shown, seconds, usage.ru_utime + usage.ru_stime, together=True))
+                    finished.append(StepLog(title, shown, seconds, usage.ru_utime + usage.ru_stime, together=True))
+                    self.steps.append(finished[-1])
                     print(f"   {title}: done ({seconds:.1f} s)", flush=True)
         finally:
             for *_, proc, _ in running:
                 proc.terminate()
                 proc.wait()
+        return finished
 
     def path(self, *parts: str) -> str:
         return str(self.out.joinpath(*parts))

@@ -69,11 +69,11 @@ def evaluate_point(demo: Demo, dataset: str, frames: int, size: InputSize, seed:
     table = demo.out / point / "table2"
     timing_file = demo.out / point / "train_minutes.csv"
     if not timing_file.is_file():
-        demo.run_together([(f"{point}: train {channels}", train_argv(
+        trainings = demo.run_together([(f"{point}: train {channels}", train_argv(
             demo.config, channels, dataset, demo.path(point, f"run_{channels}"), resize=size.resize,
             crop=size.crop, frames=frames, seed=seed)) for channels in ("rgb", "rgbd")])
-        cpu_s = sum(step.cpu_seconds for step in demo.steps[-2:])
-        wall_s = max(step.seconds for step in demo.steps[-2:])  # the two trained at the same time
+        cpu_s = sum(step.cpu_seconds for step in trainings)
+        wall_s = max(step.seconds for step in trainings)  # the two trained at the same time
         write_text_atomic(timing_file, f"cpu_min,wall_min\n{cpu_s / 60:.3f},{wall_s / 60:.3f}\n")
     if not all((table / f"{split}_{system.query}" / "metrics.yaml").is_file() for split in splits for system in ROWS):
         demo.run(f"{point}: Table 2", [

@@ -14,11 +14,12 @@ BUSY = "import time\nt = time.process_time()\nwhile time.process_time() - t < {c
 def test_steps_together_echo_their_lines_and_keep_their_own_cpu_seconds(tmp_path, capsys):
     demo = Demo(tmp_path, PRESETS["tiny"])
     start = time.perf_counter()
-    demo.run_together([("first step", [sys.executable, "-c", BUSY.format(cpu=0.6, text="first done")]),
-                       ("second step", [sys.executable, "-c", BUSY.format(cpu=0.1, text="second done")])])
+    finished = demo.run_together([("first step", [sys.executable, "-c", BUSY.format(cpu=0.6, text="first done")]),
+                                  ("second step", [sys.executable, "-c", BUSY.format(cpu=0.1, text="second done")])])
     wall = time.perf_counter() - start
     out = capsys.readouterr().out
     assert "[first step] first done" in out and "[second step] second done" in out
+    assert finished == demo.steps  # both logged, in the order they finished
     steps = {step.title: step for step in demo.steps}
     assert set(steps) == {"first step", "second step"} and all(step.together for step in steps.values())
     # each step's CPU time is its own process's, not the sum of both

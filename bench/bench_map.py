@@ -12,7 +12,7 @@ import numpy as np
 
 from fusionloc.bench.common import BenchRow, check, median_seconds
 from fusionloc.reloc.icp import IcpRefiner, open3d_refine
-from fusionloc.reloc.lidar_map import estimate_normals
+from fusionloc.reloc.lidar_map import map_normals
 from fusionloc.reloc.map_likelihood import MapConfig, MapModel, voxel_subsample
 from fusionloc.reloc.map_synthetic import STEP_NS, box_road, drive, scans_at
 from fusionloc.reloc.particle_filter import POS, QUAT, FilterConfig, ParticleFilter
@@ -26,7 +26,7 @@ def _world(frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
     from scipy.spatial import cKDTree
 
     T_true = drive(frames)
-    return points, estimate_normals(points, 0.15), T_true, scans_at(points, cKDTree(points), T_true, rng, 20000)
+    return points, map_normals(points, 0.15), T_true, scans_at(points, cKDTree(points), T_true, rng, 20000)
 
 
 def map_update_row(quick: bool) -> BenchRow:
@@ -101,7 +101,7 @@ def _campus_icp_cases(scans: int) -> tuple[IcpRefiner, list[tuple[np.ndarray, np
     options = MapOptions()
     points, _ = accumulate_map(((i, scan(summer, T) @ T[:3, :3].T + T[:3, 3]) for i, T in enumerate(T_map_lidar)),
                                options)
-    icp = IcpRefiner(points, estimate_normals(points, options.voxel_m))
+    icp = IcpRefiner(points, map_normals(points, options.voxel_m))
     cases = []
     for i, T in enumerate(T_map_lidar[5::max(1, scans // 10)][:10]):
         start = T @ from_rotvec([0.0, 0.0, np.radians(0.5)], [0.25 * np.cos(i), 0.25 * np.sin(i), 0.05])  # LiDAR frame

@@ -78,6 +78,41 @@ class IcpResult:
     reason: str = ""
 
 
+class PlaneTarget:
+    """What point-to-plane ICP registers to: points (N,3) with unit normals (N,3) and their KD-tree."""
+
+    def __init__(self, points: Array, normals: Array) -> None:
+        self.points, self.normals = points, normals
+        self.tree = cKDTree(points)
+
+
+def point_to_plane(source: Array, target: PlaneTarget, T: Array, iterations: int,
+                   max_correspondence_m: float) -> tuple[Array, float, float]:
+    """Gauss-Newton on Σ ((T pᵢ - qᵢ) · nᵢ)² from ``T`` (4,4) for the source points (M,3), each
+    matched to its nearest target point within ``max_correspondence_m``; stops after ``iterations``
+    or once a step is under 1e-4 rad and 1 mm. Returns (T, fitness, rmse) with the fitness (share of
+    source points matched) and the point-to-plane RMSE of the last step's correspondences; the RMSE
+    is NaN (and T the last pose reached) when fewer than 6 points were matched. Deterministic: the
+    same input gives the same bits, which Open3D's parallel reductions do not."""
+    fitness, rmse = 0.0, float("nan")
+    for _ in range(iterations):
+        world = source @ T[:3, :3].T + T[:3, 3]
+        dist, idx = target.tree.query(world, distance_upper_bound=max_correspondence_m)
+        ok = np.isfinite(dist)
+        fitness = float(ok.mean())
+        if ok.sum() < 6:
+            return T, fitness, float("nan")
+        p, q, n = world[ok], target.points[idx[ok]], target.normals[idx[ok]]
+        r = np.einsum("ij,ij->i", p - q, n)
+        rmse = float(np.sqrt(np.mean(r**2)))
+        J = np.hstack([np.cross(p, n), n])  # d r / d [ω, v] of the left perturbation
+        delta = np.linalg.lstsq(J, -r, rcond=None)[0]
+        T = from_rotvec(delta[:3], delta[3:]) @ T
+        if np.linalg.norm(delta[:3]) < 1e-4 and np.linalg.norm(delta[3:]) < 1e-3:  # 0.006 deg, 1 mm
+            break
+    return T, fitness, rmse
+
+
 class IcpRefiner:
     """Point-to-plane ICP of scans against a map (points (N,3), normals (N,3), world frame)."""
 
@@ -89,8 +124,15 @@ class IcpRefiner:
                               f"{nrm.shape}")
         self.config = config or IcpConfig()
         keep = np.unique(voxel_keys(pts, self.config.map_voxel_m), return_index=True)[1]  # one point per voxel
-        self.points, self.normals = pts[keep], nrm[keep]
-        self.tree = cKDTree(self.points)
+        self.target = PlaneTarget(pts[keep], nrm[keep])
+
+    @property
+    def points(self) -> Array:
+        return self.target.points
+
+    @property
+    def normals(self) -> Array:
+        return self.target.normals
 
     def refine(self, T_world_cam: Array, points_cam: Array) -> IcpResult:
         """ICP from the pose (4,4) with the scan points (M,3) in the camera frame; gated (module docstring)."""
@@ -104,21 +146,9 @@ class IcpRefiner:
         T, fitness, rmse = T0, 0.0, float("nan")
         # iterate on a subset until it converges, then polish on all points (the gates see the last pass)
         for source, iterations in ((coarse, c.iterations - c.fine_iterations), (src, c.fine_iterations)):
-            for _ in range(iterations):
-                world = source @ T[:3, :3].T + T[:3, 3]
-                dist, idx = self.tree.query(world, distance_upper_bound=c.max_correspondence_m)
-                ok = np.isfinite(dist)
-                fitness = float(ok.mean())
-                if ok.sum() < 6:
-                    return IcpResult(T0, False, fitness, float("nan"), "no correspondences")
-                p, q, n = world[ok], self.points[idx[ok]], self.normals[idx[ok]]
-                r = np.einsum("ij,ij->i", p - q, n)
-                rmse = float(np.sqrt(np.mean(r**2)))
-                J = np.hstack([np.cross(p, n), n])  # d r / d [ω, v] of the left perturbation
-                delta = np.linalg.lstsq(J, -r, rcond=None)[0]
-                T = from_rotvec(delta[:3], delta[3:]) @ T
-                if np.linalg.norm(delta[:3]) < 1e-4 and np.linalg.norm(delta[3:]) < 1e-3:  # 0.006 deg, 1 mm
-                    break
+            T, fitness, rmse = point_to_plane(source, self.target, T, iterations, c.max_correspondence_m)
+            if iterations and not math.isfinite(rmse):
+                return IcpResult(T0, False, fitness, rmse, "no correspondences")
         rot_deg, trans_m = transform_error(T, T0)
         if fitness < c.min_fitness:
             return IcpResult(T0, False, fitness, rmse, f"fitness {fitness:.2f} < {c.min_fitness}")

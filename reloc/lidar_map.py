@@ -223,13 +223,18 @@ def accumulate_map(frames: Iterator[tuple[int, Array]], options: MapOptions) -> 
     return centroids[keep], stats
 
 
-def estimate_normals(points_world: Array, voxel_m: float) -> Array:
-    """Unit normals (N,3) by Open3D's PCA over the nearest neighbours within 4 voxels."""
+def estimate_normals(points: Array, radius_m: float) -> Array:
+    """Unit normals (N,3) by Open3D's PCA over the nearest neighbours within ``radius_m``."""
     import open3d as o3d
 
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_world))
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4.0 * voxel_m, max_nn=NORMAL_NEIGHBOURS))
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=NORMAL_NEIGHBOURS))
     return np.asarray(cloud.normals, dtype=np.float64)
+
+
+def map_normals(points_world: Array, voxel_m: float) -> Array:
+    """A map's unit normals (N,3): PCA over the nearest neighbours within 4 voxels."""
+    return estimate_normals(points_world, 4.0 * voxel_m)
 
 
 def build_split_map(dataset: str | os.PathLike[str], split: str, options: MapOptions | None = None,
@@ -278,7 +283,7 @@ def build_split_map(dataset: str | os.PathLike[str], split: str, options: MapOpt
     }
     info["route"] = f"{ROUTE_TUM}: the {len(T_world_cam)} poses of {split}/poses.tum"
     route = PoseTrack(stamps_ns, T_world_cam, world_frame, "camera")
-    return LidarMap(points, estimate_normals(points, opts.voxel_m), info, str(dataset), route)
+    return LidarMap(points, map_normals(points, opts.voxel_m), info, str(dataset), route)
 
 
 def write_map(out_dir: str | os.PathLike[str], lidar_map: LidarMap, *, overwrite: bool = False,
@@ -324,7 +329,7 @@ def read_map(path: str | os.PathLike[str]) -> LidarMap:
     if not np.all(np.isfinite(points)):
         raise FormatError(f"{ply}: NaN or inf in the map points")
     normals = (np.asarray(cloud.normals, dtype=np.float64) if cloud.has_normals()
-               else estimate_normals(points, float(info.get("voxel_m", 0.1))))
+               else map_normals(points, float(info.get("voxel_m", 0.1))))
     route_tum = root / ROUTE_TUM
     route = PoseTrack.from_unsorted(*read_tum(route_tum), str(info["frame"]), "camera", str(route_tum)) \
         if route_tum.is_file() else None

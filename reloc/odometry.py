@@ -1,8 +1,12 @@
 """LiDAR odometry: the camera's motion between consecutive frames from their scans, for the particle
 filter's prediction (:meth:`~fusionloc.reloc.particle_filter.ParticleFilter.step` ``motion=``).
 
-Each scan (camera frame) is voxel downsampled and registered to the previous scan by Open3D's
-point-to-plane ICP (``registration_icp``, Chen & Medioni 1992) from the constant-velocity guess.
+Each scan (camera frame) is voxel downsampled and registered to the previous scan, with its
+normals (Open3D's PCA), by point-to-plane ICP (:func:`~fusionloc.reloc.icp.point_to_plane`, Chen &
+Medioni 1992) from the constant-velocity guess. The ICP is the project's own rather than Open3D's
+``registration_icp``: Open3D sums its normal equations in parallel in an order that changes from
+run to run, and the same two scans registered twice differed by up to 4 cm (simulated demo drive),
+so no evaluation that used the odometry could be repeated.
 The registration maps the current scan into the previous camera frame, p_prev = T_prev_cur p_cur,
 so that T_world_cur = T_world_prev T_prev_cur. A scan's points are measured over a sweep whose
 start varies against the frame's stamp, so each is first moved to the stamp with the camera's
@@ -26,13 +30,14 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from fusionloc.calib.transforms import from_rotvec, to_rotvec
 from fusionloc.errors import FilterError
+from fusionloc.reloc.icp import PlaneTarget, point_to_plane
+from fusionloc.reloc.lidar_map import estimate_normals
 from fusionloc.reloc.map_likelihood import deskew_camera_points, voxel_subsample
 from fusionloc.reloc.particle_filter import Scan
 
@@ -71,7 +76,7 @@ class ScanOdometry:
 
     def __init__(self, config: OdometryConfig | None = None) -> None:
         self.config = config or OdometryConfig()
-        self._previous: Any = None  # the last step's deskewed cloud (open3d.geometry.PointCloud, with normals)
+        self._previous: PlaneTarget | None = None  # the last step's deskewed points, with normals
         self._last_stamp_ns: int | None = None
         self._twist = np.zeros(6)  # [ω, v] of the camera in its own frame (rad/s, m/s), from the last registration
 
@@ -79,25 +84,18 @@ class ScanOdometry:
         """Forget the previous scan: the next one starts a new chain of registrations."""
         self._previous, self._twist = None, np.zeros(6)
 
-    def _deskewed_cloud(self, scan: Scan, twist: Array) -> Any:
-        """The scan's cloud with every point moved to the frame's stamp with ``twist`` [ω, v]."""
-        points = np.asarray(scan[0], dtype=np.float64)
-        return self._cloud(deskew_camera_points(points, scan[1], twist[3:], twist[:3], np.eye(3)))
-
-    def _cloud(self, points_cam: Array) -> Any:
-        import open3d as o3d
-
+    def _deskewed_points(self, scan: Scan, twist: Array) -> Array:
+        """The scan's points, voxel downsampled, each moved to the frame's stamp with ``twist`` [ω, v]."""
         c = self.config
-        keep = voxel_subsample(points_cam, c.voxel_m, c.max_points, np.random.default_rng(0))
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_cam[keep]))
-        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=c.normal_radius_m, max_nn=20))
-        return cloud
+        points = deskew_camera_points(np.asarray(scan[0], dtype=np.float64), scan[1], twist[3:], twist[:3], np.eye(3))
+        return points[voxel_subsample(points, c.voxel_m, c.max_points, np.random.default_rng(0))]
+
+    def _target(self, points_cam: Array) -> PlaneTarget:
+        return PlaneTarget(points_cam, estimate_normals(points_cam, self.config.normal_radius_m))
 
     def step(self, scan: Scan | None, stamp_ns: int) -> Array | None:
         """T_prev_cur (4,4) from the previous frame's camera to this one's, or None (first frame, no
         scan, or a registration the gates refuse; the next frame is then registered to this one)."""
-        import open3d as o3d
-
         c = self.config
         stamp_ns = int(stamp_ns)
         previous, previous_stamp = self._previous, self._last_stamp_ns  # a cloud is always the last step's
@@ -109,29 +107,27 @@ class ScanOdometry:
             return None
         twist = self._twist
         if previous is None or previous_stamp is None:
-            self._previous = self._deskewed_cloud(scan, twist)
+            self._previous = self._target(self._deskewed_points(scan, twist))
             return None
         dt_s = (stamp_ns - previous_stamp) * 1e-9
 
-        def register(cloud: Any, guess: Array) -> Any:
-            return o3d.pipelines.registration.registration_icp(
-                cloud, previous, c.max_correspondence_m, guess,
-                o3d.pipelines.registration.TransformationEstimationPointToPlane(),
-                o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=c.iterations))
+        def register(points: Array, guess: Array) -> tuple[Array, float]:
+            T, fitness, _ = point_to_plane(points, previous, guess, c.iterations, c.max_correspondence_m)
+            return T, fitness
 
         T = from_rotvec(twist[:3] * dt_s, twist[3:] * dt_s)  # the constant-velocity guess
         for k in range(c.passes):
-            cloud = self._deskewed_cloud(scan, twist)
-            result = register(cloud, T)
-            if k == 0 and result.fitness < c.min_fitness:  # restart from the guess turned about the vertical
-                turned = [register(cloud, from_rotvec([0.0, math.radians(yaw), 0.0]) @ T)
+            points = self._deskewed_points(scan, twist)
+            guess = T
+            T, fitness = register(points, guess)
+            if k == 0 and fitness < c.min_fitness:  # restart from the guess turned about the vertical
+                turned = [register(points, from_rotvec([0.0, math.radians(yaw), 0.0]) @ guess)
                           for yaw in c.yaw_hypotheses_deg]
-                result = max([result, *turned], key=lambda r: r.fitness)
-            T = np.asarray(result.transformation)
+                T, fitness = max([(T, fitness), *turned], key=lambda r: r[1])
             twist = np.concatenate(to_rotvec(T)) / dt_s
-        self._previous = cloud
+        self._previous = self._target(points)
         speed, turn = np.linalg.norm(twist[3:]), math.degrees(np.linalg.norm(twist[:3]))
-        if result.fitness < c.min_fitness or speed > c.max_speed_m_s or turn > c.max_turn_deg_s:
+        if fitness < c.min_fitness or speed > c.max_speed_m_s or turn > c.max_turn_deg_s:
             self._twist = np.zeros(6)
             return None
         self._twist = twist

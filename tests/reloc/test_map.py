@@ -18,7 +18,7 @@ from fusionloc.reloc.lidar_map import (
     MapOptions,
     accumulate_map,
     check_map_frame,
-    estimate_normals,
+    map_normals,
     read_map,
     write_map,
 )
@@ -40,7 +40,7 @@ def bad_cnn(T_true: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def world() -> dict[str, object]:
     rng = np.random.default_rng(0)
     pts = box_road(rng)
-    normals = estimate_normals(pts, 0.15)
+    normals = map_normals(pts, 0.15)
     config = MapConfig(seed_position_std_m=(4.0, 1.0, 0.3))
     return {"points": pts, "normals": normals, "tree": cKDTree(pts), "model": MapModel(pts, config),
             "icp": IcpRefiner(pts, normals)}

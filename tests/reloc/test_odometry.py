@@ -47,6 +47,17 @@ def test_odometry_recovers_the_motion_between_scans(road: tuple[np.ndarray, cKDT
     assert np.median(rot_deg) < 0.06 and rot_deg.max() < 0.2
 
 
+
+def test_odometry_gives_the_same_motions_every_time(road: tuple[np.ndarray, cKDTree]) -> None:
+    """Bit for bit, so that an evaluation that uses the odometry can be repeated (Open3D's
+    registration_icp gave motions up to 4 cm apart on the same two scans)."""
+    T_true = drive(12)
+    scans = scans_at(*road, T_true, np.random.default_rng(4), points=SCAN_POINTS)
+    stamps = np.arange(12, dtype=np.int64) * STEP_NS
+    first, second = scan_odometry(scans, stamps), scan_odometry(scans, stamps)
+    assert np.isfinite(first[1:]).all()
+    assert np.array_equal(first, second, equal_nan=True)
+
 def skewed_scans(road: tuple[np.ndarray, cKDTree], T_true: np.ndarray, offsets_s: np.ndarray,
                  rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
     """Scans measured over a 0.1 s sweep that starts ``offsets_s`` after each frame's stamp: each point

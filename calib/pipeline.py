@@ -28,11 +28,13 @@ from fusionloc.calib.lidar_edges import edge_boundary_points
 from fusionloc.calib.observability import Observability, ObservabilityConfig, check_observability
 from fusionloc.calib.static_segments import StaticConfig, static_segments
 from fusionloc.calib.target import DEFAULT_TARGET, TargetBoard
-from fusionloc.calib.transforms import validate_transform
+from fusionloc.calib.transforms import invert, validate_transform
 from fusionloc.errors import CalibrationError, InputError
 from fusionloc.rng import RngLike, as_generator
 
 log = logging.getLogger(__name__)
+
+BOARD_MARGIN_M = 0.1  # LiDAR edge points this close to the board's plane and outline are the board's own
 
 
 @dataclass(frozen=True)
@@ -56,9 +58,17 @@ class CalibConfig:
     max_targetless_frames: int = 40
     max_pair_gap_s: float = 0.06
     board_edges_only: bool = False
+    board_model_edges: bool = True
+    board_model_weight: float = 3.0
+    board_model_spacing_m: float = 0.005
     target_search_deg: float = 0.5
     target_search_cm: float = 2.0
     workers: int = 2
+
+    def __post_init__(self) -> None:
+        if not (self.board_model_weight > 0 and self.board_model_spacing_m > 0):
+            raise InputError(f"calib config: expected board_model_weight > 0 and board_model_spacing_m > 0, got "
+                             f"{self.board_model_weight} and {self.board_model_spacing_m}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain Python values (YAML-safe)."""
@@ -78,13 +88,16 @@ def _plain(value: Any) -> Any:
 @dataclass(frozen=True)
 class EdgeView:
     """What the fine stage saw in one frame: its name, image and scan indices, and in target mode
-    the board centre (LiDAR frame) and reach: only LiDAR edges on and around the board count."""
+    the board centre (LiDAR frame) and reach (with ``board_edges_only``: only LiDAR edges on and
+    around the board count) and the board's pose ``T_lidar_board`` as the cloud detection fitted it
+    (with ``board_model_edges``: the board's own ring edges are replaced by its outline)."""
 
     name: str
     image: int
     scans: tuple[int, ...]
     board_centre_lidar: tuple[float, float, float] | None = None
     board_reach_m: float = 0.0
+    T_lidar_board: NDArray[np.float64] | None = None
 
 
 @dataclass
@@ -139,10 +152,28 @@ def _edge_frames(recording: Recording, views: list[EdgeView], config: CalibConfi
         if view.board_centre_lidar is not None:
             near = np.linalg.norm(points - np.asarray(view.board_centre_lidar), axis=1) < view.board_reach_m
             points, weights = points[near], weights[near]
+        if view.T_lidar_board is not None:
+            points, weights = _with_board_outline(points, weights, view.T_lidar_board, config)
         D = edge_distance_image(recording.images[view.image].image_rgb, config.edge_alpha, config.edge_gamma)
         frames.append(make_edge_frame(points, weights, D, recording.camera, min_weight=config.min_edge_weight,
                                       centre=config.centre_distance, centre_window_px=config.centre_window_px))
     return frames
+
+
+def _with_board_outline(points_lidar: NDArray[np.float64], weights: NDArray[np.float64],
+                        T_lidar_board: NDArray[np.float64], config: CalibConfig
+                        ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The scene's LiDAR edge points without the board's own, plus the board's outline and hole rims
+    at its fitted pose, each with ``board_model_weight``. A ring edge says where the board ends only
+    to within one azimuth step (0.2°: 1 cm at 3 m); the pose fitted to all the board's points and
+    rims places the whole outline, the top and bottom sides included, to about a millimetre."""
+    T_board_lidar = invert(T_lidar_board)
+    on_board = config.target.near_board(points_lidar @ T_board_lidar[:3, :3].T + T_board_lidar[:3, 3],
+                                        BOARD_MARGIN_M)
+    outline = config.target.boundary_points_board(config.board_model_spacing_m)
+    outline_lidar = outline @ T_lidar_board[:3, :3].T + T_lidar_board[:3, 3]
+    return (np.concatenate([points_lidar[~on_board], outline_lidar]),
+            np.concatenate([weights[~on_board], np.full(len(outline), config.board_model_weight)]))
 
 
 def _targetless_views(recording: Recording, config: CalibConfig) -> list[EdgeView]:
@@ -205,7 +236,8 @@ def _detect_poses(recording: Recording, config: CalibConfig, progress: bool, rng
         picked = tuple(range(seg.start, seg.stop, step))[: config.fine_scans_per_pose]
         cx, cy, cz = (float(v) for v in cloud.T_lidar_board[:3, 3])
         centre = (cx, cy, cz) if config.board_edges_only else None
-        views.append(EdgeView(name, seg.image, picked, centre, reach))
+        model = cloud.T_lidar_board if config.board_model_edges else None
+        views.append(EdgeView(name, seg.image, picked, centre, reach, model))
     return observations, views, rejected
 
 

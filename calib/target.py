@@ -52,6 +52,25 @@ class TargetBoard:
         in_hole = (d2 < self.hole_radius_m**2).any(axis=1)
         return inside & ~in_hole
 
+    def boundary_points_board(self, spacing_m: float) -> NDArray[np.float64]:
+        """Points (N,3) every ``spacing_m`` along the outline and the four hole rims, board frame (z = 0)."""
+        if not spacing_m > 0:
+            raise InputError(f"boundary spacing: expected > 0 m, got {spacing_m}")
+        w, h, r = self.width_m / 2, self.height_m / 2, self.hole_radius_m
+        xs, ys = np.arange(-w, w, spacing_m), np.arange(-h, h, spacing_m)
+        sides = [np.column_stack([xs, np.full_like(xs, y)]) for y in (-h, h)]
+        sides += [np.column_stack([np.full_like(ys, x), ys]) for x in (-w, w)]
+        angles = np.arange(0.0, 2 * np.pi, spacing_m / r)
+        rims = [c + r * np.column_stack([np.cos(angles), np.sin(angles)]) for c in self.hole_centers_board()[:, :2]]
+        xy = np.concatenate(sides + rims)
+        return np.column_stack([xy, np.zeros(len(xy))])
+
+    def near_board(self, points_board: NDArray[np.float64], margin_m: float) -> NDArray[np.bool_]:
+        """True for points (N,3), board frame, within ``margin_m`` of the board's plane and outline."""
+        P = np.asarray(points_board, dtype=np.float64)
+        return ((np.abs(P[:, 2]) < margin_m) & (np.abs(P[:, 0]) < self.width_m / 2 + margin_m)
+                & (np.abs(P[:, 1]) < self.height_m / 2 + margin_m))
+
     def to_dict(self) -> dict[str, float]:
         return config_to_dict(self)
 

@@ -1,6 +1,7 @@
 """Overlay PNGs of a calibration run: LiDAR points coloured by range over the image for the
 initial, coarse and final extrinsic, and the edge-alignment view (the image's inverse distance
-transform with the LiDAR edge points at the final extrinsic); the final ones carry the per-axis
+transform with the LiDAR edge points at the final extrinsic, in target mode the board's outline
+in place of its own ring edges); the final ones carry the per-axis
 1-sigma uncertainty and name the poorly observed axes and those on the search bound."""
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.edges import edge_distance_image
 from fusionloc.calib.frames import Recording
 from fusionloc.calib.lidar_edges import edge_weights
-from fusionloc.calib.pipeline import CalibConfig, CalibrationRun
+from fusionloc.calib.pipeline import CalibConfig, CalibrationRun, with_board_outline
 from fusionloc.calib.projection import project_points
 from fusionloc.calib.transforms import transform_points
 from fusionloc.errors import InputError
@@ -92,8 +93,11 @@ def write_overlays(out_dir: Path, recording: Recording, run: CalibrationRun, con
                                      cv2.COLORMAP_BONE)
             X = edge_weights(scan.points_lidar, scan.rings, origins=scan.origins_lidar)
             edge = X > config.min_edge_weight
+            points, weights = scan.points_lidar[edge], X[edge]
+            if view.T_lidar_board is not None:  # what the fine stage scored: the board's outline
+                points, weights = with_board_outline(points, weights, view.T_lidar_board, config)
             name = f"frame{k:02d}_edges_final.png"
-            _png(_caption(_draw_points(heat, scan.points_lidar[edge], X[edge], run.T_cam_lidar, recording.camera,
-                                       float(X[edge].max(initial=1.0))), report), tmp / name)
+            _png(_caption(_draw_points(heat, points, weights, run.T_cam_lidar, recording.camera,
+                                       float(weights.max(initial=1.0))), report), tmp / name)
             written.append(out_dir / name)
     return written

@@ -153,14 +153,14 @@ def _edge_frames(recording: Recording, views: list[EdgeView], config: CalibConfi
             near = np.linalg.norm(points - np.asarray(view.board_centre_lidar), axis=1) < view.board_reach_m
             points, weights = points[near], weights[near]
         if view.T_lidar_board is not None:
-            points, weights = _with_board_outline(points, weights, view.T_lidar_board, config)
+            points, weights = with_board_outline(points, weights, view.T_lidar_board, config)
         D = edge_distance_image(recording.images[view.image].image_rgb, config.edge_alpha, config.edge_gamma)
         frames.append(make_edge_frame(points, weights, D, recording.camera, min_weight=config.min_edge_weight,
                                       centre=config.centre_distance, centre_window_px=config.centre_window_px))
     return frames
 
 
-def _with_board_outline(points_lidar: NDArray[np.float64], weights: NDArray[np.float64],
+def with_board_outline(points_lidar: NDArray[np.float64], weights: NDArray[np.float64],
                         T_lidar_board: NDArray[np.float64], config: CalibConfig
                         ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The scene's LiDAR edge points without the board's own, plus the board's outline and hole rims

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fusionloc.calib.pipeline import BOARD_MARGIN_M, CalibConfig, _with_board_outline, calibrate
+from fusionloc.calib.pipeline import BOARD_MARGIN_M, CalibConfig, with_board_outline, calibrate
 from fusionloc.calib.target import DEFAULT_TARGET, TargetBoard
 from fusionloc.calib.transforms import from_rotvec, to_rotvec
 from fusionloc.errors import InputError
@@ -44,7 +44,7 @@ def test_the_boards_ring_edges_give_way_to_its_outline() -> None:
     points_lidar = points_board @ T_lidar_board[:3, :3].T + T_lidar_board[:3, 3]
     weights = rng.uniform(0.5, 2.0, len(points_lidar))
     config = CalibConfig(board_model_weight=2.5, board_model_spacing_m=0.02)
-    out_points, out_weights = _with_board_outline(points_lidar, weights, T_lidar_board, config)
+    out_points, out_weights = with_board_outline(points_lidar, weights, T_lidar_board, config)
     kept = ~board.near_board(points_board, BOARD_MARGIN_M)
     assert kept[:50].sum() == 0 and kept[50:].sum() > 30  # the scene's points beyond the margin stay
     n_scene = int(kept.sum())

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fusionloc.calib.pipeline import BOARD_MARGIN_M, CalibConfig, with_board_outline, calibrate
+from fusionloc.calib.pipeline import BOARD_MARGIN_M, CalibConfig, calibrate, with_board_outline
 from fusionloc.calib.target import DEFAULT_TARGET, TargetBoard
 from fusionloc.calib.transforms import from_rotvec, to_rotvec
 from fusionloc.errors import InputError

@@ -58,7 +58,7 @@ class CalibConfig:
     max_targetless_frames: int = 40
     max_pair_gap_s: float = 0.06
     board_edges_only: bool = False
-    board_model_edges: bool = True
+    board_model_edges: bool = False
     board_model_weight: float = 3.0
     board_model_spacing_m: float = 0.005
     target_search_deg: float = 0.5

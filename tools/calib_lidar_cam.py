@@ -50,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="targetless: searches from this many random points of the box, to leave lower optima "
                         "(default 5; 0 is faster)")
     parser.add_argument("--gamma", type=positive_float, default=None, help="IDT decay per pixel (default 0.98)")
+    parser.add_argument("--board-outline", action="store_true",
+                        help="target mode: score the board's outline at its fitted pose instead of its ring edges")
     parser.add_argument("--pose-topic", help="targetless on a moving rig: the pose topic (Odometry, PoseStamped, "
                         "...) with which each scan is moved to its image's time (default: the bag's only one)")
     parser.add_argument("--no-deskew", action="store_true",
@@ -101,6 +103,8 @@ def _config(args: argparse.Namespace) -> CalibConfig:
     config = replace(config, fine=FineConfig(**vars(fine)))
     if args.gamma:
         config = replace(config, edge_gamma=args.gamma)
+    if args.board_outline:
+        config = replace(config, board_model_edges=True)
     return config
 
 

@@ -60,7 +60,7 @@ def test_the_boards_ring_edges_give_way_to_its_outline() -> None:
 def test_a_sweep_calibrated_on_the_outline_is_accurate_and_says_so(sweep) -> None:
     """Random rig (extrinsic seed 3) -> rendered sweep -> target calibration -> the truth, each
     axis within 3 sigma and none of them reported as poorly observed."""
-    run = calibrate(sweep.recording, progress=False)
+    run = calibrate(sweep.recording, CalibConfig(board_model_edges=True), progress=False)
     assert all(v.T_lidar_board is not None for v in run.views)
     rotvec, t = to_rotvec(sweep.T_cam_lidar @ np.linalg.inv(run.T_cam_lidar))
     error = np.concatenate([np.degrees(rotvec), t * 100])

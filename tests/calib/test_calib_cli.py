@@ -40,6 +40,17 @@ def test_cli_calibrates_a_sweep(sweep_bag, tmp_path):
     assert main([str(bag), "-o", str(out), "--no-progress"]) == 1  # exists without --overwrite
 
 
+def test_cli_board_outline_is_recorded_in_the_yaml(sweep_bag, tmp_path):
+    bag, truth = sweep_bag
+    out = tmp_path / "calib.yaml"
+    assert main([str(bag), "-o", str(out), "--board-outline", "--overlay", str(tmp_path / "overlay"),
+                 "--no-progress"]) == 0
+    data = yaml.safe_load(out.read_text())
+    assert data["config"]["board_model_edges"] is True
+    rot_deg, trans_m = transform_error(np.array(data["T_cam_lidar"]), truth)
+    assert rot_deg < 1.5 and trans_m < 0.05
+
+
 def test_cli_wrong_topic_lists_those_present(sweep_bag, tmp_path, capsys):
     bag, _ = sweep_bag
     out = tmp_path / "calib.yaml"

@@ -28,7 +28,7 @@ from fusionloc.calib.lidar_edges import edge_boundary_points
 from fusionloc.calib.observability import Observability, ObservabilityConfig, check_observability
 from fusionloc.calib.static_segments import StaticConfig, static_segments
 from fusionloc.calib.target import DEFAULT_TARGET, TargetBoard
-from fusionloc.calib.transforms import invert, validate_transform
+from fusionloc.calib.transforms import invert, transform_points, validate_transform
 from fusionloc.errors import CalibrationError, InputError
 from fusionloc.rng import RngLike, as_generator
 
@@ -167,12 +167,9 @@ def with_board_outline(points_lidar: NDArray[np.float64], weights: NDArray[np.fl
     at its fitted pose, each with ``board_model_weight``. A ring edge says where the board ends only
     to within one azimuth step (0.2°: 1 cm at 3 m); the pose fitted to all the board's points and
     rims places the whole outline, the top and bottom sides included, to about a millimetre."""
-    T_board_lidar = invert(T_lidar_board)
-    on_board = config.target.near_board(points_lidar @ T_board_lidar[:3, :3].T + T_board_lidar[:3, 3],
-                                        BOARD_MARGIN_M)
+    on_board = config.target.near_board(transform_points(invert(T_lidar_board), points_lidar), BOARD_MARGIN_M)
     outline = config.target.boundary_points_board(config.board_model_spacing_m)
-    outline_lidar = outline @ T_lidar_board[:3, :3].T + T_lidar_board[:3, 3]
-    return (np.concatenate([points_lidar[~on_board], outline_lidar]),
+    return (np.concatenate([points_lidar[~on_board], transform_points(T_lidar_board, outline)]),
             np.concatenate([weights[~on_board], np.full(len(outline), config.board_model_weight)]))
 
 

@@ -8,7 +8,7 @@ import pytest
 
 from fusionloc.calib.pipeline import BOARD_MARGIN_M, CalibConfig, calibrate, with_board_outline
 from fusionloc.calib.target import DEFAULT_TARGET, TargetBoard
-from fusionloc.calib.transforms import from_rotvec, to_rotvec
+from fusionloc.calib.transforms import from_rotvec, to_rotvec, transform_points
 from fusionloc.errors import InputError
 
 
@@ -41,7 +41,7 @@ def test_the_boards_ring_edges_give_way_to_its_outline() -> None:
     on_board = np.column_stack([rng.uniform(-0.7, 0.7, 50), rng.uniform(-0.6, 0.6, 50), rng.normal(0, 0.02, 50)])
     scene = np.column_stack([rng.uniform(-3, 3, 40), rng.uniform(-3, 3, 40), rng.uniform(0.5, 4, 40)])
     points_board = np.concatenate([on_board, scene])
-    points_lidar = points_board @ T_lidar_board[:3, :3].T + T_lidar_board[:3, 3]
+    points_lidar = transform_points(T_lidar_board, points_board)
     weights = rng.uniform(0.5, 2.0, len(points_lidar))
     config = CalibConfig(board_model_weight=2.5, board_model_spacing_m=0.02)
     out_points, out_weights = with_board_outline(points_lidar, weights, T_lidar_board, config)
@@ -51,7 +51,7 @@ def test_the_boards_ring_edges_give_way_to_its_outline() -> None:
     np.testing.assert_allclose(out_points[:n_scene], points_lidar[kept])
     np.testing.assert_allclose(out_weights[:n_scene], weights[kept])
     outline = board.boundary_points_board(0.02)
-    np.testing.assert_allclose(out_points[n_scene:], outline @ T_lidar_board[:3, :3].T + T_lidar_board[:3, 3])
+    np.testing.assert_allclose(out_points[n_scene:], transform_points(T_lidar_board, outline))
     assert np.all(out_weights[n_scene:] == 2.5)
     with pytest.raises(InputError, match="board_model_weight"):
         CalibConfig(board_model_weight=0.0)

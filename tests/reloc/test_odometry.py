@@ -47,7 +47,6 @@ def test_odometry_recovers_the_motion_between_scans(road: tuple[np.ndarray, cKDT
     assert np.median(rot_deg) < 0.06 and rot_deg.max() < 0.2
 
 
-
 def test_odometry_gives_the_same_motions_every_time(road: tuple[np.ndarray, cKDTree]) -> None:
     """Bit for bit, so that an evaluation that uses the odometry can be repeated (Open3D's
     registration_icp gave motions up to 4 cm apart on the same two scans)."""
@@ -57,6 +56,7 @@ def test_odometry_gives_the_same_motions_every_time(road: tuple[np.ndarray, cKDT
     first, second = scan_odometry(scans, stamps), scan_odometry(scans, stamps)
     assert np.isfinite(first[1:]).all()
     assert np.array_equal(first, second, equal_nan=True)
+
 
 def skewed_scans(road: tuple[np.ndarray, cKDTree], T_true: np.ndarray, offsets_s: np.ndarray,
                  rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -1,9 +1,10 @@
 """Write an :class:`~fusionloc.reloc.evaluate.Evaluation` to a folder, atomically, and read back the
 filter settings it used.
 
-``OUT/pred.tum``, ``OUT/pf.tum`` (with the filter), ``OUT/odom.tum`` (the filter with LiDAR odometry),
-``OUT/map.tum`` and ``OUT/icp.tum`` (with the map), ``OUT/gt.tum``, ``OUT/errors.csv`` (one row per frame),
-``OUT/metrics.yaml`` (sections ``raw``, ``pf``, ``odom``, ``map``, ``icp``, the filter and map settings and
+``OUT/pred.tum``, ``OUT/pf.tum`` (with the filter), ``OUT/odom.tum`` (the filter with LiDAR odometry) and
+``OUT/cons.tum`` (the odometry consensus), ``OUT/map.tum`` and ``OUT/icp.tum`` (with the map), ``OUT/gt.tum``,
+``OUT/errors.csv`` (one row per frame), ``OUT/metrics.yaml`` (sections ``raw``, ``pf``, ``odom``, ``cons``,
+``map``, ``icp``, the filter, consensus and map settings and
 what they did), ``OUT/trajectory.png``,
 ``OUT/error_cdf.png`` and, with the map, ``OUT/error_time.png``.
 """
@@ -38,6 +39,8 @@ def format_errors_csv(ev: Evaluation) -> str:
     stages = ev.stage_errors()
     if ev.odometry is not None:
         head += ["odom_translation_m", "odom_rotation_deg", "odom_event"]
+    if ev.consensus is not None:
+        head += ["cons_translation_m", "cons_rotation_deg", "cons_support"]
     if ev.mapped is not None:
         head += ["map_translation_m", "map_rotation_deg", "map_event", "icp_translation_m", "icp_rotation_deg",
                  "icp_accepted"]
@@ -50,6 +53,9 @@ def format_errors_csv(ev: Evaluation) -> str:
         if ev.odometry is not None:
             odom_t, odom_r = stages["odom"]
             row += [f"{odom_t[i]:.6f}", f"{odom_r[i]:.6f}", ev.odometry.events[i]]
+        if ev.consensus is not None:
+            cons_t, cons_r = stages["cons"]
+            row += [f"{cons_t[i]:.6f}", f"{cons_r[i]:.6f}", str(int(ev.consensus.support[i]))]
         if ev.mapped is not None:
             (map_t, map_r), (icp_t, icp_r) = stages["map"], stages["icp"]
             row += [f"{map_t[i]:.6f}", f"{map_r[i]:.6f}", ev.mapped.filtered.events[i], f"{icp_t[i]:.6f}",
@@ -66,6 +72,9 @@ def metrics_document(ev: Evaluation, info: Mapping[str, object] | None = None) -
     if ev.odometry is not None and ev.motions is not None:
         doc["odometry_filter"] = {"events": ev.odometry.event_counts(),
                                   "motions": int(registered(ev.motions).sum())}
+    if ev.consensus is not None and ev.consensus_config is not None:
+        doc["consensus"] = {"config": ev.consensus_config.to_dict(), "radius_m": ev.consensus.radius_m,
+                            "support_median": float(np.median(ev.consensus.support))}
     if ev.mapped is not None:
         doc["map_filter"] = {"map": ev.mapped.map_source, "config": ev.mapped.map_config.to_dict(),
                              "events": ev.mapped.filtered.event_counts(), "icp": ev.mapped.icp_config.to_dict(),
@@ -121,6 +130,10 @@ def write_evaluation(out_dir: str | os.PathLike[str], ev: Evaluation, *, train_p
             write_tum(tmp / "odom.tum", ev.stamps_ns, ev.odometry.T_world_cam,
                       "particle filter with LiDAR odometry, T_world_cam")
             extra["PF + odometry"] = ev.odometry.T_world_cam[:, :3, 3]
+        if ev.consensus is not None:
+            write_tum(tmp / "cons.tum", ev.stamps_ns, ev.consensus.T_world_cam,
+                      "odometry consensus of the regressed poses, T_world_cam")
+            extra["odometry consensus"] = ev.consensus.T_world_cam[:, :3, 3]
         if ev.mapped is not None:
             write_tum(tmp / "map.tum", ev.stamps_ns, ev.mapped.filtered.T_world_cam,
                       "particle filter with the LiDAR map, T_world_cam")
@@ -138,7 +151,8 @@ def write_evaluation(out_dir: str | os.PathLike[str], ev: Evaluation, *, train_p
         if ev.pf_translation_m is not None and ev.pf_rotation_deg is not None:
             trans[f"{raw_label} + PF"] = ev.pf_translation_m
             rot[f"{raw_label} + PF"] = ev.pf_rotation_deg
-        for name, label in (("odom", f"{raw_label} + PF + odometry"), ("map", f"{raw_label} + PF + map"),
+        for name, label in (("odom", f"{raw_label} + PF + odometry"), ("cons", f"{raw_label} + consensus"),
+                            ("map", f"{raw_label} + PF + map"),
                             ("icp", "+ ICP")):
             if name in (errors := ev.stage_errors()):
                 trans[label], rot[label] = errors[name]

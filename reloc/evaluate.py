@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fusionloc.errors import FilterError
+from fusionloc.reloc.consensus import ConsensusConfig, ConsensusSequence, consensus_sequence
 from fusionloc.reloc.icp import IcpConfig, IcpRefiner
 from fusionloc.reloc.map_likelihood import MapConfig, MapModel, deskew_camera_points
 from fusionloc.reloc.metrics import check_poses, check_stamps, pose_errors, summarize
@@ -43,7 +44,8 @@ class MapRun:
 @dataclass(frozen=True)
 class Evaluation:
     """Poses (N,4,4) of one sequence, their per-frame errors and, with the filter, its output; with
-    odometry (each frame's T_prev_cur (N,4,4), NaN where none) the filter's output driven by it."""
+    odometry (each frame's T_prev_cur (N,4,4), NaN where none) the filter's output driven by it and
+    the odometry consensus of the poses (:mod:`fusionloc.reloc.consensus`)."""
 
     stamps_ns: NDArray[np.int64]
     T_world_cam_gt: Array
@@ -57,13 +59,18 @@ class Evaluation:
     mapped: MapRun | None = None
     motions: Array | None = None
     odometry: FilteredSequence | None = None
+    consensus: ConsensusSequence | None = None
+    consensus_config: ConsensusConfig | None = None
 
     def stage_errors(self) -> dict[str, tuple[Array, Array]]:
-        """``{'odom': (translation m, rotation deg), 'map': ..., 'icp': ...}`` per frame: the filter with
-        odometry (when it ran) and with the map (when it ran)."""
+        """``{'odom': (translation m, rotation deg), 'cons': ..., 'map': ..., 'icp': ...}`` per frame: the
+        filter with odometry and the odometry consensus (when they ran) and with the map (when it ran)."""
         stages = {}
         if self.odometry is not None:
             stages["odom"] = pose_errors(self.odometry.T_world_cam, self.T_world_cam_gt, "odometry-filtered poses",
+                                         "ground-truth poses")
+        if self.consensus is not None:
+            stages["cons"] = pose_errors(self.consensus.T_world_cam, self.T_world_cam_gt, "consensus poses",
                                          "ground-truth poses")
         if self.mapped is not None:
             stages["map"] = pose_errors(self.mapped.filtered.T_world_cam, self.T_world_cam_gt, "map-filtered poses",
@@ -74,7 +81,7 @@ class Evaluation:
 
     def metrics(self) -> dict[str, dict[str, float | int]]:
         """``{'raw': summary, 'pf': ..., 'odom': ..., 'map': ..., 'icp': ...}`` (``pf`` only with the filter,
-        ``odom`` only with odometry, ``map`` and ``icp`` only with the map); see :func:`summarize`."""
+        ``odom`` and ``cons`` only with odometry, ``map`` and ``icp`` only with the map); see :func:`summarize`."""
         out = {"raw": summarize(self.raw_translation_m, self.raw_rotation_deg)}
         if self.pf_translation_m is not None and self.pf_rotation_deg is not None:
             out["pf"] = summarize(self.pf_translation_m, self.pf_rotation_deg)
@@ -83,7 +90,7 @@ class Evaluation:
         return out
 
     def medians(self, name: str) -> tuple[float, float]:
-        """(translation median (m), rotation median (deg)) of a section: 'raw', 'pf', 'odom', 'map' or 'icp'."""
+        """(translation median (m), rotation median (deg)) of a section: 'raw', 'pf', 'odom', 'cons', 'map' or 'icp'."""
         section = self.metrics()[name]
         return float(section["translation_median_m"]), float(section["rotation_median_deg"])
 
@@ -116,10 +123,16 @@ def evaluation_of(stamps_ns: NDArray[np.int64], T_world_cam_pred: Array, T_world
     return Evaluation(stamps_ns, T_world_cam_gt, T_world_cam_pred, raw_t, raw_r, filtered, pf_t, pf_r, pf_config)
 
 
-def odometry_filter(ev: Evaluation, motions: Array, config: FilterConfig, rng: RngLike = 0) -> Evaluation:
-    """``ev`` with its predictions also filtered with each frame's measured motion T_prev_cur (N,4,4)."""
+def odometry_filter(ev: Evaluation, motions: Array, config: FilterConfig, rng: RngLike = 0,
+                    consensus: ConsensusConfig | None = None) -> Evaluation:
+    """``ev`` with its predictions also filtered with each frame's measured motion T_prev_cur (N,4,4), and
+    their odometry consensus within ``consensus.radius_sigmas`` of the filter's position sigma."""
     filtered = filter_sequence(ev.stamps_ns, ev.T_world_cam_raw, config, rng, motions)
-    return replace(ev, motions=np.asarray(motions), odometry=filtered)
+    cons_config = consensus or ConsensusConfig()
+    agreed = consensus_sequence(ev.stamps_ns, ev.T_world_cam_raw, motions,
+                                cons_config.radius_sigmas * config.sigma_p, cons_config)
+    return replace(ev, motions=np.asarray(motions), odometry=filtered, consensus=agreed,
+                   consensus_config=cons_config)
 
 
 def map_step(pf: ParticleFilter, icp: IcpRefiner, T_world_cam_meas: Array | None, stamp_ns: int,

@@ -1,5 +1,6 @@
-"""A synthetic road for the map stage's tests and benchmarks: a map of surface points, a drive with
-known camera poses and scans taken from the map (no occlusion), all with ground truth."""
+"""A synthetic road for the map stage's tests and benchmarks: a map of surface points, drives with
+known camera poses (straight, or out, a U-turn and back) and scans taken from the map (no
+occlusion), all with ground truth."""
 
 from __future__ import annotations
 
@@ -60,3 +61,28 @@ def scans_at(map_points: NDArray[np.float64], tree: cKDTree, T_world_cam: NDArra
     return out
 
 
+
+
+def u_turn_drive(frames: int) -> NDArray[np.float64]:
+    """True camera poses (N,4,4) at 10 Hz: 5 m/s along x for 40 m, a U-turn of radius 8 m, and back."""
+    T = np.tile(np.eye(4), (frames, 1, 1))
+    straight, radius = 40.0, 8.0
+    arc = np.pi * radius
+    for i, d in enumerate(0.5 * np.arange(frames)):  # arc length (m)
+        if d < straight:
+            x, y, yaw = d, 0.0, 0.0
+        elif d < straight + arc:
+            phi = (d - straight) / radius
+            x, y, yaw = straight + radius * np.sin(phi), radius - radius * np.cos(phi), phi
+        else:
+            x, y, yaw = straight - (d - straight - arc), 2.0 * radius, np.pi
+        T[i, :3, :3] = from_rotvec([0.0, 0.0, yaw])[:3, :3] @ R_WORLD_CAM
+        T[i, :3, 3] = [x, y, 1.9]
+    return T
+
+
+def relative_motions(T_world_cam: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Each frame's true motion T_prev_cur (N,4,4) of poses (N,4,4); NaN for the first frame, as odometry has none."""
+    motions = np.full(T_world_cam.shape, np.nan)
+    motions[1:] = np.einsum("nij,njk->nik", np.linalg.inv(T_world_cam[:-1]), T_world_cam[1:])
+    return motions

@@ -1,6 +1,7 @@
 """Table 2 of Jo et al. 2019: median pose errors of the four systems on each test split; beside them
 the rgbd network queried on its range channel alone (``--range-only``), the filters driven by LiDAR
-odometry (``--odometry``) and, with a LiDAR map, the rows "Proposed + map" and "+ ICP"."""
+odometry and the odometry consensus of the CNN poses (``--odometry``) and, with a LiDAR map, the rows
+"Proposed + map" and "+ ICP"."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from fusionloc.errors import FilterError
 @dataclass(frozen=True)
 class System:
     """One row of Table 2: the network's input channels, whether the particle filter runs, the
-    evaluation section its errors come from ('raw', 'pf', 'odom', or with a map 'map' and 'icp') and whether
+    evaluation section its errors come from ('raw', 'pf', 'odom', 'cons', or with a map 'map' and 'icp') and whether
     the rgbd network is queried on range alone."""
 
     name: str
@@ -54,21 +55,28 @@ ODOMETRY_SYSTEMS = (
     System("Proposed + odometry", "rgbd", True, "odom"),
 )
 RANGE_ODOMETRY_SYSTEMS = (System("Proposed, range only + odometry", "rgbd", True, "odom", range_only=True),)
+# the odometry consensus of the CNN poses instead of the filter (fusionloc.reloc.consensus)
+CONSENSUS_SYSTEMS = (
+    System("PoseNet + consensus", "rgb", False, "cons"),
+    System("PoseNet+Depth + consensus", "rgbd", False, "cons"),
+)
+RANGE_CONSENSUS_SYSTEMS = (System("PoseNet+Depth, range only + consensus", "rgbd", False, "cons", range_only=True),)
 MAP_ODOMETRY_NOTE = "The filter of the map rows predicts with LiDAR odometry (--odometry)."
 # and with a LiDAR map of the training split (eval-reloc --table ... --map MAP)
 MAP_SYSTEMS = (
     System("Proposed + map", "rgbd", True, "map"),
     System("+ ICP", "rgbd", True, "icp"),
 )
-OPTIONAL_SYSTEMS = RANGE_SYSTEMS + ODOMETRY_SYSTEMS + RANGE_ODOMETRY_SYSTEMS + MAP_SYSTEMS
+OPTIONAL_SYSTEMS = (RANGE_SYSTEMS + ODOMETRY_SYSTEMS + RANGE_ODOMETRY_SYSTEMS + CONSENSUS_SYSTEMS
+                    + RANGE_CONSENSUS_SYSTEMS + MAP_SYSTEMS)
 
 
 def table_systems(*, range_only: bool, odometry: bool, mapped: bool) -> tuple[System, ...]:
     """The rows of a table with these options, in the order they are printed."""
     chosen = set(SYSTEMS)
     chosen |= set(RANGE_SYSTEMS) if range_only else set()
-    chosen |= set(ODOMETRY_SYSTEMS) if odometry else set()
-    chosen |= set(RANGE_ODOMETRY_SYSTEMS) if range_only and odometry else set()
+    chosen |= set(ODOMETRY_SYSTEMS + CONSENSUS_SYSTEMS) if odometry else set()
+    chosen |= set(RANGE_ODOMETRY_SYSTEMS + RANGE_CONSENSUS_SYSTEMS) if range_only and odometry else set()
     chosen |= set(MAP_SYSTEMS) if mapped else set()
     return tuple(s for s in SYSTEMS + OPTIONAL_SYSTEMS if s in chosen)
 

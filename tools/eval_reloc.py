@@ -52,8 +52,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--map", type=Path, metavar="MAPDIR", help="LiDAR map of the training split (build-map): "
                         "also run the filter with the map and ICP (with RUN or --table)")
     parser.add_argument("--odometry", action="store_true", help="also filter with the camera's motion from LiDAR "
-                        "odometry over the split's scans (RUN: the 'odom' section; --table: the '+ odometry' rows); "
-                        "with --map the map stage predicts with it too")
+                        "odometry over the split's scans, and take the odometry consensus of the CNN poses (RUN: the "
+                        "'odom' and 'cons' sections; --table: the '+ odometry' and '+ consensus' rows); with --map "
+                        "the map stage predicts with it too")
+    parser.add_argument("--consensus-window", type=positive_float, default=12.0, metavar="S",
+                        help="with --odometry: the consensus looks at the CNN poses of the last S seconds (default 12)")
+    parser.add_argument("--consensus-radius", type=positive_float, default=2.0, metavar="K",
+                        help="with --odometry: carried CNN poses within K position sigmas of each other agree "
+                        "(default 2)")
     parser.add_argument("--range-only", action="store_true", help="query the rgbd network on its range channel "
                         "alone (RUN: every output; --table: two more rows); for a season other than the training one")
     parser.add_argument("--device", default="cpu", help="torch device for the network (default cpu)")
@@ -112,6 +118,13 @@ def run_filter_config(predictor: Any, dataset: Path, args: argparse.Namespace) -
     return config, map_config
 
 
+def consensus_config(args: argparse.Namespace) -> Any:
+    """The ConsensusConfig of --consensus-window and --consensus-radius."""
+    from fusionloc.reloc.consensus import ConsensusConfig
+
+    return ConsensusConfig(window_s=args.consensus_window, radius_sigmas=args.consensus_radius)
+
+
 def load_map(args: argparse.Namespace, map_config: Any) -> tuple[Any, Any, Any]:
     """(the map, its likelihood model, the ICP refiner) of ``--map``."""
     from fusionloc.reloc.lidar_map import read_map
@@ -151,7 +164,8 @@ def _run_mode(args: argparse.Namespace) -> int:
                       batch_size=args.batch_size, seed=args.seed)
     if args.odometry:
         assert config is not None   # run_filter_config ran: --odometry was given
-        ev = odometry_filter(ev, split_motions(dataset, args.split, ev.stamps_ns), config, args.seed)
+        ev = odometry_filter(ev, split_motions(dataset, args.split, ev.stamps_ns), config, args.seed,
+                             consensus_config(args))
     if args.map is not None:
         assert config is not None   # run_filter_config ran: --map was given
         ev = evaluate_map(ev, dataset, args.split, config, load_map(args, map_config), args.seed)
@@ -226,7 +240,7 @@ def _table_mode(args: argparse.Namespace) -> int:
                 if args.odometry:
                     if (dataset, split) not in motions:
                         motions[dataset, split] = split_motions(dataset, split, ev.stamps_ns)
-                    ev = odometry_filter(ev, motions[dataset, split], config, args.seed)
+                    ev = odometry_filter(ev, motions[dataset, split], config, args.seed, consensus_config(args))
                 if mapping is not None:
                     ev = evaluate_map(ev, dataset, split, config, mapping, args.seed)
                 for system in systems:

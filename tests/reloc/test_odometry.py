@@ -11,7 +11,15 @@ from scipy.spatial import cKDTree
 from fusionloc.calib.transforms import from_rotvec, invert, transform_error
 from fusionloc.errors import FilterError, InputError
 from fusionloc.reloc.evaluate import evaluate_sequence, odometry_filter
-from fusionloc.reloc.map_synthetic import R_WORLD_CAM, STEP_NS, box_road, drive, scans_at
+from fusionloc.reloc.map_synthetic import (
+    R_WORLD_CAM,
+    STEP_NS,
+    box_road,
+    drive,
+    relative_motions,
+    scans_at,
+    u_turn_drive,
+)
 from fusionloc.reloc.odometry import OdometryConfig, ScanOdometry, scan_odometry
 from fusionloc.reloc.particle_filter import FilterConfig, ParticleFilter
 
@@ -24,14 +32,9 @@ def road() -> tuple[np.ndarray, cKDTree]:
     return points, cKDTree(points)
 
 
-def relative(T: np.ndarray) -> np.ndarray:
-    """True T_prev_cur (N-1,4,4) of poses (N,4,4)."""
-    return np.einsum("nij,njk->nik", np.linalg.inv(T[:-1]), T[1:])
-
-
 def motion_errors(estimated: np.ndarray, T_true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(rotation deg, translation m) of each estimated motion (N,4,4; row 0 unused) against the truth."""
-    pairs = [transform_error(est, true) for est, true in zip(estimated[1:], relative(T_true), strict=True)]
+    pairs = [transform_error(est, true) for est, true in zip(estimated[1:], relative_motions(T_true)[1:], strict=True)]
     rot, trans = zip(*pairs, strict=True)
     return np.asarray(rot), np.asarray(trans)
 
@@ -118,37 +121,18 @@ def test_odometry_refuses_what_it_cannot_register(road: tuple[np.ndarray, cKDTre
         scan_odometry(scans[:2], np.arange(3, dtype=np.int64) * STEP_NS)
 
 
-def u_turn(frames: int) -> np.ndarray:
-    """True camera poses (N,4,4) at 10 Hz: 5 m/s along x, a U-turn of radius 8 m, and back."""
-    T = np.tile(np.eye(4), (frames, 1, 1))
-    s = 0.5 * np.arange(frames)  # arc length (m)
-    straight, arc = 40.0, np.pi * 8.0
-    for i, d in enumerate(s):
-        if d < straight:
-            x, y, yaw = d, 0.0, 0.0
-        elif d < straight + arc:
-            phi = (d - straight) / 8.0
-            x, y, yaw = straight + 8.0 * np.sin(phi), 8.0 - 8.0 * np.cos(phi), phi
-        else:
-            x, y, yaw = straight - (d - straight - arc), 16.0, np.pi
-        T[i, :3, :3] = from_rotvec([0.0, 0.0, yaw])[:3, :3] @ R_WORLD_CAM
-        T[i, :3, 3] = [x, y, 1.9]
-    return T
-
-
 def test_filter_with_odometry_beats_constant_velocity_through_a_u_turn() -> None:
     """A CNN stand-in whose error is a 3 m bias that changes every second plus 1 m noise, and 10 % of
     frames 30 m off: constant velocity follows each bias; with odometry the filter averages them."""
     rng = np.random.default_rng(6)
-    T_true = u_turn(240)
+    T_true = u_turn_drive(240)
     n = len(T_true)
     bias = np.repeat(rng.normal(0.0, 3.0, (n // 10 + 1, 3)) * [1, 1, 0.1], 10, axis=0)[:n]
     T_cnn = T_true.copy()
     T_cnn[:, :3, 3] += bias + rng.normal(0.0, 1.0, (n, 3)) * [1, 1, 0.1]
     outliers = rng.random(n) < 0.1
     T_cnn[outliers, :3, 3] += [30.0, 0.0, 0.0]
-    motions = np.full((n, 4, 4), np.nan)
-    motions[1:] = relative(T_true)
+    motions = relative_motions(T_true)
     motions[1:, :3, 3] *= 1.0 + rng.normal(0.0, 0.02, (n - 1, 1))  # 2 % scale noise
     stamps = np.arange(n, dtype=np.int64) * STEP_NS
     config = FilterConfig(particles=500, sigma_position_m=4.0, sigma_orientation=0.02, gate_position_m=20.0,

@@ -29,13 +29,16 @@ def test_tiny_demo_runs_the_whole_pipeline(tmp_path):
         assert len(read_manifest(out / "dataset", split)) > 5
     table2 = (out / "table2" / "table2.md").read_text()
     for row in ("PoseNet", "PoseNet+Depth", "PoseNet+PF", "Proposed", "Proposed, range only", "PoseNet+PF + odometry",
-                "Proposed + odometry", "Proposed, range only + odometry", "Proposed + map", "+ ICP"):
+                "Proposed + odometry", "Proposed, range only + odometry", "PoseNet + consensus",
+                "PoseNet+Depth + consensus", "PoseNet+Depth, range only + consensus", "Proposed + map", "+ ICP"):
         assert re.search(rf"^\| {re.escape(row)} \|", table2, re.MULTILINE), table2
     assert "predicts with LiDAR odometry" in table2
     # the odometry registered the test drive's scans: its filter ran on them, and so did the map's
     rgbd = yaml.safe_load((out / "table2" / "test1_rgbd" / "metrics.yaml").read_text())
     assert rgbd["odometry_filter"]["motions"] >= 0.8 * rgbd["raw"]["frames"]
     assert rgbd["odom"]["frames"] == rgbd["raw"]["frames"] and rgbd["source"]["odometry"] is True
+    assert rgbd["cons"]["frames"] == rgbd["raw"]["frames"] and rgbd["consensus"]["radius_m"] > 0
+    assert "cons_support" in (out / "table2" / "test1_rgbd" / "errors.csv").read_text().splitlines()[0]
     assert rgbd["icp"]["translation_median_m"] < 0.5
     stamps, T = read_tum(out / "relocalize" / "test1_pf.tum")
     assert len(stamps) > 5 and np.all(np.diff(stamps) > 0)

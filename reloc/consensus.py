@@ -1,0 +1,141 @@
+"""Odometry consensus: the CNN poses of the last few seconds, carried to the current frame by the LiDAR
+odometry, and the largest set of them that agree, averaged.
+
+In a season other than the training one the CNN is often wrong for tens of frames in a row (a
+look-alike stretch of the avenue, a flipped heading). A recursive filter that trusts its motion
+then follows such a run, or ignores the good poses after it. The consensus instead looks at a
+window of past measurements at every frame. With the odometry's chain A_i (camera pose of frame i
+in the odometry's own frame, A_i = A_{i-1} · T_prev_cur), the measurement Z_i of frame i predicts
+the current frame t at
+
+    C_i = Z_i · A_i⁻¹ · A_t
+
+(world-from-camera, 4x4). The estimate is the mean position and Markley average orientation of the
+largest set of C_i that lie within ``radius_m`` of one C_j and within ``gate_orientation_deg`` of its
+orientation (ties: the latest j). A run of wrong poses shorter than the good ones in the window
+is outvoted, whatever its length before the window's start. The support (the set's size) says how
+many measurements agree. A refused registration (NaN motion) breaks the chain: the window starts
+again at that frame.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from fusionloc.calib.transforms import check_shape
+from fusionloc.config import config_from_dict, config_to_dict
+from fusionloc.errors import FilterError
+from fusionloc.reloc import quaternion as quat
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ConsensusConfig:
+    """Window length (s of stamps), the agreement radius in units of the CNN's position sigma (σ_p of
+    ``eval-reloc --sigma-from``) and the orientation gate (deg)."""
+
+    window_s: float = 12.0
+    radius_sigmas: float = 2.0
+    gate_orientation_deg: float = 30.0
+
+    def __post_init__(self) -> None:
+        for name in ("window_s", "radius_sigmas", "gate_orientation_deg"):
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise FilterError(f"consensus {name}: expected a finite value > 0, got {value}")
+
+    def to_dict(self) -> dict[str, object]:
+        return config_to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: object, source: str = "consensus config") -> ConsensusConfig:
+        return config_from_dict(cls, data, source, FilterError)
+
+
+@dataclass(frozen=True)
+class ConsensusSequence:
+    """Output of :func:`consensus_sequence`: estimates (N,4,4), NaN before the first measurement, each
+    frame's support (N,): how many measurements of the window agreed, and the agreement radius (m)."""
+
+    T_world_cam: Array
+    support: NDArray[np.int64]
+    radius_m: float
+
+
+class OdometryConsensus:
+    """Streaming consensus: call :meth:`step` with each frame's measured pose (or None), stamp and motion."""
+
+    def __init__(self, radius_m: float, config: ConsensusConfig | None = None) -> None:
+        if not (radius_m > 0 and math.isfinite(radius_m)):
+            raise FilterError(f"consensus radius_m: expected a finite value > 0, got {radius_m}")
+        self.config = config or ConsensusConfig()
+        self.radius_m = float(radius_m)
+        self._gate_dot = math.cos(math.radians(min(self.config.gate_orientation_deg, 180.0)) / 2.0)
+        # the window: (stamp_ns, Z_i · A_i⁻¹), each measurement moved into the odometry's frame
+        self._window: deque[tuple[int, Array]] = deque()
+        self._A = np.eye(4)  # the current frame's pose in the odometry's frame
+        self._last_stamp_ns: int | None = None
+
+    def step(self, T_world_cam_meas: ArrayLike | None, stamp_ns: int,
+             motion: ArrayLike | None = None) -> tuple[Array, int]:
+        """Advance to ``stamp_ns`` by ``motion`` (T_prev_cur, 4x4; None or NaN breaks the chain) and add the
+        measurement (4x4; None or NaN adds none). Returns the estimate (4,4; NaN while the window holds
+        no measurement) and its support."""
+        stamp_ns = int(stamp_ns)
+        if self._last_stamp_ns is not None:
+            if stamp_ns <= self._last_stamp_ns:
+                raise FilterError(f"stamp_ns: stamps must increase, got {stamp_ns} after {self._last_stamp_ns}")
+            T_prev_cur = None if motion is None else check_shape(motion, (4, 4), "motion")
+            if T_prev_cur is not None and np.all(np.isfinite(T_prev_cur)):
+                self._A = self._A @ T_prev_cur
+            else:
+                self._window.clear()
+                self._A = np.eye(4)
+        self._last_stamp_ns = stamp_ns
+        if T_world_cam_meas is not None:
+            Z = check_shape(T_world_cam_meas, (4, 4), "T_world_cam_meas")
+            if np.all(np.isfinite(Z[:3])):
+                self._window.append((stamp_ns, Z @ np.linalg.inv(self._A)))
+        horizon = stamp_ns - int(round(self.config.window_s * 1e9))
+        while self._window and self._window[0][0] <= horizon:
+            self._window.popleft()
+        if not self._window:
+            return np.full((4, 4), np.nan), 0
+        return self._estimate(np.array([G for _, G in self._window]) @ self._A)
+
+    def _estimate(self, C: Array) -> tuple[Array, int]:
+        """Mean of the largest agreeing set among the carried poses C (K,4,4)."""
+        p = C[:, :3, 3]
+        q = np.array([quat.from_matrix(R) for R in C[:, :3, :3]])
+        d2 = np.sum((p[:, None, :] - p[None, :, :]) ** 2, axis=2)
+        agree = (d2 <= self.radius_m**2) & (np.abs(q @ q.T) >= self._gate_dot)
+        counts = agree.sum(axis=1)
+        j = int(np.flatnonzero(counts == counts.max())[-1])
+        members = agree[j]
+        T = np.eye(4)
+        T[:3, 3] = p[members].mean(axis=0)
+        T[:3, :3] = quat.to_matrix(quat.average(q[members]))
+        return T, int(counts[j])
+
+
+def consensus_sequence(stamps_ns: ArrayLike, T_world_cam_meas: ArrayLike, motions: ArrayLike, radius_m: float,
+                       config: ConsensusConfig | None = None) -> ConsensusSequence:
+    """The consensus over measured poses (N,4,4; NaN rows: none) at increasing ``stamps_ns`` (N,) with
+    each frame's odometry T_prev_cur (N,4,4; NaN where refused and for the first frame)."""
+    T_meas = check_shape(T_world_cam_meas, (None, 4, 4), "T_world_cam_meas")
+    stamps = np.asarray(stamps_ns)
+    if stamps.shape != (len(T_meas),):
+        raise FilterError(f"stamps_ns: expected shape ({len(T_meas)},), got {stamps.shape}")
+    moves = check_shape(motions, (len(T_meas), 4, 4), "motions")
+    cons = OdometryConsensus(radius_m, config)
+    out = np.empty_like(T_meas)
+    support = np.zeros(len(T_meas), dtype=np.int64)
+    for i, (stamp, Z, motion) in enumerate(zip(stamps, T_meas, moves, strict=True)):
+        out[i], support[i] = cons.step(Z, int(stamp), motion)
+    return ConsensusSequence(out, support, cons.radius_m)

@@ -91,6 +91,7 @@ class FrameResult:
     ess: float = float("nan")
     T_world_cam_filter: Array | None = None  # with a map: the filter's estimate before ICP
     icp_accepted: bool = False
+    motion: Array | None = None  # with odometry: the camera's motion T_prev_cur since the last frame, if registered
 
 
 class Relocalizer:
@@ -168,9 +169,9 @@ class Relocalizer:
         if self.icp is None:
             result = self.filter.step(T_raw, int(stamp_ns), motion=motion)
             self.last = FrameResult(int(stamp_ns), result.T_world_cam, result.covariance, T_raw, result.events,
-                                    result.ess)
+                                    result.ess, motion=motion)
             return result.T_world_cam, result.covariance
         result, T_out, accepted = map_step(self.filter, self.icp, T_raw, int(stamp_ns), scan, motion)
         self.last = FrameResult(int(stamp_ns), T_out, result.covariance, T_raw, result.events, result.ess,
-                                result.T_world_cam, accepted)
+                                result.T_world_cam, accepted, motion)
         return T_out, result.covariance

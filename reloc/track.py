@@ -27,8 +27,8 @@ log = logging.getLogger(__name__)
 @dataclass
 class RelocalizedTrack:
     """Per frame (N): the output pose, the network's, the filter's estimate (the output without a map),
-    the filter's covariance (N,6,6) and effective sample size (NaN without a filter), its events, and
-    whether ICP's gates passed."""
+    the filter's covariance (N,6,6) and effective sample size (NaN without a filter), its events,
+    whether ICP's gates passed, and with odometry each frame's motion T_prev_cur (N,4,4; NaN where none)."""
 
     T_world_cam: Array
     T_world_cam_raw: Array
@@ -37,6 +37,7 @@ class RelocalizedTrack:
     ess: Array
     events: list[str] = field(default_factory=list)
     icp_accepted: NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    motions: Array = field(default_factory=lambda: np.zeros((0, 4, 4)))
 
     def filtered(self, T_world_cam: Array | None = None) -> FilteredSequence:
         """The filter's sequence with ``T_world_cam`` (default: the output poses)."""
@@ -53,7 +54,8 @@ def relocalize_frames(reloc: Relocalizer, frames: Iterable[tuple[int, NDArray[np
     motion-compensated by the map stage."""
     n = len(stamps_ns)
     track = RelocalizedTrack(np.empty((n, 4, 4)), np.empty((n, 4, 4)), np.empty((n, 4, 4)),
-                             np.full((n, 6, 6), np.nan), np.full(n, np.nan), [], np.zeros(n, dtype=bool))
+                             np.full((n, 6, 6), np.nan), np.full(n, np.nan), [], np.zeros(n, dtype=bool),
+                             np.full((n, 4, 4), np.nan))
     for frame, rgb, points in tqdm(frames, total=n, unit="frame", disable=not progress, desc="relocalize"):
         stamp = int(stamps_ns[frame])
         times = None if point_times_ns is None else next(point_times_ns)
@@ -63,6 +65,8 @@ def relocalize_frames(reloc: Relocalizer, frames: Iterable[tuple[int, NDArray[np
         track.T_world_cam[frame], track.T_world_cam_raw[frame] = T, last.T_world_cam_raw
         track.T_world_cam_filter[frame] = T if last.T_world_cam_filter is None else last.T_world_cam_filter
         track.icp_accepted[frame] = last.icp_accepted
+        if last.motion is not None:
+            track.motions[frame] = last.motion
         if cov is not None:
             track.covariance[frame], track.ess[frame] = cov, last.ess
         track.events.append("+".join(last.events) or "raw")

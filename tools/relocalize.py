@@ -9,7 +9,8 @@ the map, the CNN seeds it, and the trajectory is the ICP refinement of its estim
 where ICP's gates fail); ``--filter-from`` then also takes the map settings of that evaluation (the
 spread of the particles drawn around a CNN pose, matched on a held-out split). With ``--odometry``
 the filter predicts each frame with the camera's motion registered from consecutive scans (LiDAR
-odometry) instead of constant velocity.
+odometry) instead of constant velocity; with ``--consensus`` as well, the trajectory is the odometry
+consensus of the network's poses (``fusionloc.reloc.consensus``) instead of the filter's.
 """
 
 from __future__ import annotations
@@ -54,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_filter_arguments(parser, from_file=True)
     parser.add_argument("--odometry", action="store_true", help="predict the filter with LiDAR odometry "
                         "(scan-to-scan ICP) instead of constant velocity; needs the bag's PointCloud2 topic")
+    parser.add_argument("--consensus", action="store_true", help="with --odometry: write the odometry consensus "
+                        "of the network's poses (those of the last 12 s carried to each frame by the odometry, the "
+                        "largest set within 2 position sigmas averaged) instead of the filter's estimate")
     parser.add_argument("--range-only", action="store_true", help="query the rgbd network on its range channel "
                         "alone (the colour replaced by the training mean); for a season other than the training one")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
@@ -104,6 +108,9 @@ def run(args: argparse.Namespace) -> int:
     for flag, given in (("--map", args.map is not None), ("--odometry", args.odometry)):
         if given and args.no_pf:
             raise UsageError(f"{flag} needs the particle filter (leave out --no-pf)")
+    if args.consensus and (not args.odometry or args.map is not None):
+        raise UsageError("--consensus needs --odometry and replaces the filter's output: give --odometry, "
+                         "leave out --map")
     eval_dir = args.eval_dir or args.output.with_name(args.output.stem + "_eval")
     refuse_existing(args.output, *((eval_dir,) if args.gt else ()), overwrite=args.overwrite)
     calib = read_calibration(args.calib)
@@ -137,6 +144,12 @@ def run(args: argparse.Namespace) -> int:
         track = relocalize_frames(reloc, frames, stamps_ns, times, progress=not args.no_progress)
     n = len(stamps_ns)
     T_out, T_raw, accepted = track.T_world_cam, track.T_world_cam_raw, track.icp_accepted
+    agreed = None
+    if args.consensus:
+        from fusionloc.reloc.consensus import ConsensusConfig, consensus_sequence
+
+        agreed = consensus_sequence(stamps_ns, T_raw, track.motions, ConsensusConfig().radius_sigmas * config.sigma_p)
+        T_out = agreed.T_world_cam
     mapped = None
     if map_model is not None and icp is not None:
         from fusionloc.reloc.evaluate import MapRun, map_warning
@@ -152,17 +165,17 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_pf and warning:
         log.warning("%s", warning)
     source = "network poses" if args.no_pf else "particle filter" if mapped is None else "particle filter + map + ICP"
-    source += " with LiDAR odometry" if args.odometry else ""
+    source = "odometry consensus" if agreed is not None else source + (" with LiDAR odometry" if args.odometry else "")
     write_tum(args.output, stamps_ns, T_out, f"relocalize {args.bag} with {args.run} ({source}), T_world_cam")
     print(f"wrote {args.output}: {n} frames ({reloc.channels}, {source})")
     if args.gt:
         _evaluate(args, eval_dir, stamps_ns, T_raw, None if args.no_pf or mapped is not None else track.filtered(),
-                  config, reloc, mapped)
+                  config, reloc, mapped, agreed)
     return 0
 
 
 def _evaluate(args: argparse.Namespace, eval_dir: Path, stamps_ns: Any, T_raw: Any, filtered: Any, config: Any,
-              reloc: Any, mapped: Any = None) -> None:
+              reloc: Any, mapped: Any = None, agreed: Any = None) -> None:
     from fusionloc.reloc.eval_io import write_evaluation
     from fusionloc.reloc.evaluate import evaluation_of
     from fusionloc.reloc.particle_filter import FilteredSequence
@@ -173,8 +186,6 @@ def _evaluate(args: argparse.Namespace, eval_dir: Path, stamps_ns: Any, T_raw: A
                                     [filtered.events[i] for i in index])
     ev = evaluation_of(stamps_ns[index], T_raw[index], T_gt, filtered, None if filtered is None else config)
     if mapped is not None:
-        import dataclasses
-
         from fusionloc.reloc.evaluate import MapRun
 
         f = mapped.filtered
@@ -182,8 +193,13 @@ def _evaluate(args: argparse.Namespace, eval_dir: Path, stamps_ns: Any, T_raw: A
             FilteredSequence(f.T_world_cam[index], f.covariance[index], f.ess[index], [f.events[i] for i in index]),
             mapped.T_world_cam_icp[index], mapped.icp_accepted[index], mapped.map_config, mapped.icp_config,
             mapped.map_source))
+    if agreed is not None:
+        from fusionloc.reloc.consensus import ConsensusConfig, ConsensusSequence
+
+        ev = dataclasses.replace(ev, consensus=ConsensusSequence(agreed.T_world_cam[index], agreed.support[index],
+                                                                 agreed.radius_m), consensus_config=ConsensusConfig())
     info = {"source": {"bag": str(args.bag), "run": str(args.run), "gt": str(args.gt), "channels": reloc.channels,
-                       "range_only": args.range_only, "odometry": args.odometry,
+                       "range_only": args.range_only, "odometry": args.odometry, "consensus": args.consensus,
                        "frames_relocalized": int(len(stamps_ns)),
                        "frames_with_ground_truth": int(len(index))}}
     write_evaluation(eval_dir, ev, train_positions_m=reloc.predictor.train_positions_m, info=info,

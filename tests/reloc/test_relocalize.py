@@ -96,6 +96,25 @@ def test_relocalize_with_ground_truth_topic(drive: dict[str, Path], tmp_path: Pa
     np.testing.assert_array_equal(read_tum(again)[1], T)  # same settings and seed: the same trajectory
 
 
+def test_relocalize_writes_the_odometry_consensus(drive: dict[str, Path], tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    traj = tmp_path / "cons.tum"
+    assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]), "-o", str(traj),
+                       "--gt", "/odom", "--particles", "200", "--odometry", "--consensus", "--no-progress"]) == 0
+    metrics = yaml.safe_load((tmp_path / "cons_eval" / "metrics.yaml").read_text())
+    assert metrics["source"]["consensus"] is True and metrics["cons"]["frames"] == metrics["raw"]["frames"]
+    assert metrics["consensus"]["radius_m"] == pytest.approx(2.0 * metrics["filter"]["config"]["sigma"])
+    # the trajectory is the consensus, the evaluation also holds the filter's
+    np.testing.assert_allclose(read_tum(traj)[1], read_tum(tmp_path / "cons_eval" / "cons.tum")[1], atol=1e-6)
+    assert (tmp_path / "cons_eval" / "pf.tum").is_file()
+    for extra in ([], ["--map", str(tmp_path)]):
+        assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]),
+                           "-o", str(tmp_path / "no.tum"), "--consensus", *(["--odometry"] if extra else []),
+                           *extra]) == 2
+        assert "--consensus needs --odometry" in capsys.readouterr().err
+    assert not (tmp_path / "no.tum").exists()
+
+
 def test_streaming_api_and_bad_frames(drive: dict[str, Path]) -> None:
     calib = read_calibration(drive["calib"])
     reloc = Relocalizer(drive["rgbd"], calib, FilterConfig(particles=50), rng=1)

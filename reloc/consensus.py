@@ -10,9 +10,12 @@ the current frame t at
 
     C_i = Z_i · A_i⁻¹ · A_t
 
-(world-from-camera, 4x4). The estimate is the mean position and Markley average orientation of the
-largest set of C_i that lie within ``radius_m`` of one C_j and within ``gate_orientation_deg`` of its
-orientation (ties: the latest j). A run of wrong poses shorter than the good ones in the window
+(world-from-camera, 4x4). The largest set of C_i that lie within ``radius_m`` of one C_j and within
+``gate_orientation_deg`` of its orientation (ties: the latest j) gives the estimate: the set's mean
+position in the world's x and y, and the height (world z, up) and orientation of its newest member.
+Scan-to-scan odometry drifts in pitch (about 0.15° per metre on the simulated drives,
+docs/method.md), which tilts a pose carried over tens of metres by degrees and moves its height by
+metres; the newest member is carried the least. A run of wrong poses shorter than the good ones in the window
 is outvoted, whatever its length before the window's start. The support (the set's size) says how
 many measurements agree. A refused registration (NaN motion) breaks the chain: the window starts
 again at that frame.
@@ -110,7 +113,8 @@ class OdometryConsensus:
         return self._estimate(np.array([G for _, G in self._window]) @ self._A)
 
     def _estimate(self, C: Array) -> tuple[Array, int]:
-        """Mean of the largest agreeing set among the carried poses C (K,4,4)."""
+        """The largest agreeing set among the carried poses C (K,4,4, oldest first): its mean horizontal
+        position; height and orientation of its newest member."""
         p = C[:, :3, 3]
         q = np.array([quat.from_matrix(R) for R in C[:, :3, :3]])
         d2 = np.sum((p[:, None, :] - p[None, :, :]) ** 2, axis=2)
@@ -118,9 +122,11 @@ class OdometryConsensus:
         counts = agree.sum(axis=1)
         j = int(np.flatnonzero(counts == counts.max())[-1])
         members = agree[j]
+        newest = int(np.flatnonzero(members)[-1])  # carried over the fewest frames
         T = np.eye(4)
         T[:3, 3] = p[members].mean(axis=0)
-        T[:3, :3] = quat.to_matrix(quat.average(q[members]))
+        T[2, 3] = p[newest, 2]
+        T[:3, :3] = C[newest, :3, :3]
         return T, int(counts[j])
 
 

@@ -6,7 +6,7 @@ filter settings it used.
 ``OUT/errors.csv`` (one row per frame), ``OUT/metrics.yaml`` (sections ``raw``, ``pf``, ``odom``, ``cons``,
 ``map``, ``icp``, the filter, consensus and map settings and
 what they did), ``OUT/trajectory.png``,
-``OUT/error_cdf.png`` and, with the map, ``OUT/error_time.png``.
+``OUT/error_cdf.png`` and, with the map or the consensus, ``OUT/error_time.png``.
 """
 
 from __future__ import annotations
@@ -157,6 +157,6 @@ def write_evaluation(out_dir: str | os.PathLike[str], ev: Evaluation, *, train_p
             if name in (errors := ev.stage_errors()):
                 trans[label], rot[label] = errors[name]
         plot_error_cdf(tmp / "error_cdf.png", trans, rot)
-        if ev.mapped is not None:
+        if ev.mapped is not None or ev.consensus is not None:
             plot_error_time(tmp / "error_time.png", (ev.stamps_ns - ev.stamps_ns[0]) * 1e-9, trans, rot)
     return Path(out_dir)

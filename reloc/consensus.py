@@ -31,7 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from fusionloc.calib.transforms import check_shape
-from fusionloc.config import config_from_dict, config_to_dict
+from fusionloc.config import config_to_dict
 from fusionloc.errors import FilterError
 from fusionloc.reloc import quaternion as quat
 
@@ -55,10 +55,6 @@ class ConsensusConfig:
 
     def to_dict(self) -> dict[str, object]:
         return config_to_dict(self)
-
-    @classmethod
-    def from_dict(cls, data: object, source: str = "consensus config") -> ConsensusConfig:
-        return config_from_dict(cls, data, source, FilterError)
 
 
 @dataclass(frozen=True)

@@ -148,7 +148,11 @@ def run(args: argparse.Namespace) -> int:
     if args.consensus:
         from fusionloc.reloc.consensus import ConsensusConfig, consensus_sequence
 
-        agreed = consensus_sequence(stamps_ns, T_raw, track.motions, ConsensusConfig().radius_sigmas * config.sigma_p)
+        radius_m = ConsensusConfig().radius_sigmas * config.sigma_p
+        if args.filter_from is None and args.sigma_position is None:
+            log.warning("--consensus: poses within %g m (2 position sigmas) agree; set the sigma from held-out errors "
+                        "with --filter-from METRICS.yaml of eval-reloc --sigma-from, or --sigma-position", radius_m)
+        agreed = consensus_sequence(stamps_ns, T_raw, track.motions, radius_m)
         T_out = agreed.T_world_cam
     mapped = None
     if map_model is not None and icp is not None:

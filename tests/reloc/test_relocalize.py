@@ -97,10 +97,12 @@ def test_relocalize_with_ground_truth_topic(drive: dict[str, Path], tmp_path: Pa
 
 
 def test_relocalize_writes_the_odometry_consensus(drive: dict[str, Path], tmp_path: Path,
-                                                  capsys: pytest.CaptureFixture[str]) -> None:
+                                                  capsys: pytest.CaptureFixture[str],
+                                                  caplog: pytest.LogCaptureFixture) -> None:
     traj = tmp_path / "cons.tum"
     assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]), "-o", str(traj),
                        "--gt", "/odom", "--particles", "200", "--odometry", "--consensus", "--no-progress"]) == 0
+    assert "--consensus: poses within 0.2 m" in caplog.text  # the default sigma: a warning
     metrics = yaml.safe_load((tmp_path / "cons_eval" / "metrics.yaml").read_text())
     assert metrics["source"]["consensus"] is True and metrics["cons"]["frames"] == metrics["raw"]["frames"]
     assert metrics["consensus"]["radius_m"] == pytest.approx(2.0 * metrics["filter"]["config"]["sigma"])

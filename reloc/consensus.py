@@ -34,6 +34,7 @@ from fusionloc.calib.transforms import check_shape
 from fusionloc.config import config_to_dict
 from fusionloc.errors import FilterError
 from fusionloc.reloc import quaternion as quat
+from fusionloc.reloc.particle_filter import sequence_inputs
 
 Array = NDArray[np.float64]
 
@@ -53,6 +54,10 @@ class ConsensusConfig:
             if not (value > 0 and math.isfinite(value)):
                 raise FilterError(f"consensus {name}: expected a finite value > 0, got {value}")
 
+    def radius_m(self, sigma_position_m: float) -> float:
+        """The agreement radius (m) for a CNN whose position sigma is ``sigma_position_m``."""
+        return self.radius_sigmas * sigma_position_m
+
     def to_dict(self) -> dict[str, object]:
         return config_to_dict(self)
 
@@ -60,11 +65,13 @@ class ConsensusConfig:
 @dataclass(frozen=True)
 class ConsensusSequence:
     """Output of :func:`consensus_sequence`: estimates (N,4,4), NaN before the first measurement, each
-    frame's support (N,): how many measurements of the window agreed, and the agreement radius (m)."""
+    frame's support (N,): how many measurements of the window agreed, the agreement radius (m) and the
+    settings."""
 
     T_world_cam: Array
     support: NDArray[np.int64]
     radius_m: float
+    config: ConsensusConfig
 
 
 class OdometryConsensus:
@@ -75,7 +82,7 @@ class OdometryConsensus:
             raise FilterError(f"consensus radius_m: expected a finite value > 0, got {radius_m}")
         self.config = config or ConsensusConfig()
         self.radius_m = float(radius_m)
-        self._gate_dot = math.cos(math.radians(min(self.config.gate_orientation_deg, 180.0)) / 2.0)
+        self._gate_dot = quat.min_abs_dot(self.config.gate_orientation_deg)
         # the window: (stamp_ns, Z_i · A_i⁻¹), each measurement moved into the odometry's frame
         self._window: deque[tuple[int, Array]] = deque()
         self._A = np.eye(4)  # the current frame's pose in the odometry's frame
@@ -130,14 +137,11 @@ def consensus_sequence(stamps_ns: ArrayLike, T_world_cam_meas: ArrayLike, motion
                        config: ConsensusConfig | None = None) -> ConsensusSequence:
     """The consensus over measured poses (N,4,4; NaN rows: none) at increasing ``stamps_ns`` (N,) with
     each frame's odometry T_prev_cur (N,4,4; NaN where refused and for the first frame)."""
-    T_meas = check_shape(T_world_cam_meas, (None, 4, 4), "T_world_cam_meas")
-    stamps = np.asarray(stamps_ns)
-    if stamps.shape != (len(T_meas),):
-        raise FilterError(f"stamps_ns: expected shape ({len(T_meas)},), got {stamps.shape}")
-    moves = check_shape(motions, (len(T_meas), 4, 4), "motions")
+    stamps, T_meas, moves = sequence_inputs(stamps_ns, T_world_cam_meas, motions)
+    assert moves is not None  # motions were given
     cons = OdometryConsensus(radius_m, config)
     out = np.empty_like(T_meas)
     support = np.zeros(len(T_meas), dtype=np.int64)
     for i, (stamp, Z, motion) in enumerate(zip(stamps, T_meas, moves, strict=True)):
         out[i], support[i] = cons.step(Z, int(stamp), motion)
-    return ConsensusSequence(out, support, cons.radius_m)
+    return ConsensusSequence(out, support, cons.radius_m, cons.config)

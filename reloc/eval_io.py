@@ -72,8 +72,8 @@ def metrics_document(ev: Evaluation, info: Mapping[str, object] | None = None) -
     if ev.odometry is not None and ev.motions is not None:
         doc["odometry_filter"] = {"events": ev.odometry.event_counts(),
                                   "motions": int(registered(ev.motions).sum())}
-    if ev.consensus is not None and ev.consensus_config is not None:
-        doc["consensus"] = {"config": ev.consensus_config.to_dict(), "radius_m": ev.consensus.radius_m,
+    if ev.consensus is not None:
+        doc["consensus"] = {"config": ev.consensus.config.to_dict(), "radius_m": ev.consensus.radius_m,
                             "support_median": float(np.median(ev.consensus.support))}
     if ev.mapped is not None:
         doc["map_filter"] = {"map": ev.mapped.map_source, "config": ev.mapped.map_config.to_dict(),
@@ -151,10 +151,10 @@ def write_evaluation(out_dir: str | os.PathLike[str], ev: Evaluation, *, train_p
         if ev.pf_translation_m is not None and ev.pf_rotation_deg is not None:
             trans[f"{raw_label} + PF"] = ev.pf_translation_m
             rot[f"{raw_label} + PF"] = ev.pf_rotation_deg
+        errors = ev.stage_errors()
         for name, label in (("odom", f"{raw_label} + PF + odometry"), ("cons", f"{raw_label} + consensus"),
-                            ("map", f"{raw_label} + PF + map"),
-                            ("icp", "+ ICP")):
-            if name in (errors := ev.stage_errors()):
+                            ("map", f"{raw_label} + PF + map"), ("icp", "+ ICP")):
+            if name in errors:
                 trans[label], rot[label] = errors[name]
         plot_error_cdf(tmp / "error_cdf.png", trans, rot)
         if ev.mapped is not None or ev.consensus is not None:

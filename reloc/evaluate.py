@@ -60,7 +60,6 @@ class Evaluation:
     motions: Array | None = None
     odometry: FilteredSequence | None = None
     consensus: ConsensusSequence | None = None
-    consensus_config: ConsensusConfig | None = None
 
     def stage_errors(self) -> dict[str, tuple[Array, Array]]:
         """``{'odom': (translation m, rotation deg), 'cons': ..., 'map': ..., 'icp': ...}`` per frame: the
@@ -129,10 +128,9 @@ def odometry_filter(ev: Evaluation, motions: Array, config: FilterConfig, rng: R
     their odometry consensus within ``consensus.radius_sigmas`` of the filter's position sigma."""
     filtered = filter_sequence(ev.stamps_ns, ev.T_world_cam_raw, config, rng, motions)
     cons_config = consensus or ConsensusConfig()
-    agreed = consensus_sequence(ev.stamps_ns, ev.T_world_cam_raw, motions,
-                                cons_config.radius_sigmas * config.sigma_p, cons_config)
-    return replace(ev, motions=np.asarray(motions), odometry=filtered, consensus=agreed,
-                   consensus_config=cons_config)
+    agreed = consensus_sequence(ev.stamps_ns, ev.T_world_cam_raw, motions, cons_config.radius_m(config.sigma_p),
+                                cons_config)
+    return replace(ev, motions=np.asarray(motions), odometry=filtered, consensus=agreed)
 
 
 def map_step(pf: ParticleFilter, icp: IcpRefiner, T_world_cam_meas: Array | None, stamp_ns: int,

@@ -202,7 +202,7 @@ class ParticleFilter:
         self._inv_2sp2 = 1.0 / (2.0 * c.sigma_p**2)
         self._inv_2sq2 = 1.0 / (2.0 * c.sigma_q**2)
         self._gate_p2 = c.gate_position_m**2
-        self._gate_dot = math.cos(math.radians(min(c.gate_orientation_deg, 180.0)) / 2.0)
+        self._gate_dot = quat.min_abs_dot(c.gate_orientation_deg)
         self._position_noise = c.position_noise_m if map_model is None else map_model.config.position_noise_m
         seed_std = None if map_model is None else map_model.config.seed_position_std_m
         if seed_std is not None:
@@ -565,15 +565,22 @@ class FilteredSequence:
         return {e: n for e, n in counts.items() if n}
 
 
-def filter_sequence(stamps_ns: ArrayLike, T_world_cam_meas: ArrayLike, config: FilterConfig | None = None,
-                    rng: RngLike = None, motions: ArrayLike | None = None) -> FilteredSequence:
-    """Run the filter over measured poses (N,4,4) at increasing ``stamps_ns`` (N,); NaN rows predict only.
-    ``motions`` (N,4,4): each frame's T_prev_cur from odometry, NaN where there is none."""
+def sequence_inputs(stamps_ns: ArrayLike, T_world_cam_meas: ArrayLike, motions: ArrayLike | None
+                    ) -> tuple[NDArray[np.int64], Array, Array | None]:
+    """Checked (stamps (N,), measured poses (N,4,4), motions (N,4,4) or None) of a sequence."""
     T_meas = check_shape(T_world_cam_meas, (None, 4, 4), "T_world_cam_meas")
     stamps = np.asarray(stamps_ns)
     if stamps.shape != (len(T_meas),):
         raise FilterError(f"stamps_ns: expected shape ({len(T_meas)},), got {stamps.shape}")
     moves = None if motions is None else check_shape(motions, (len(T_meas), 4, 4), "motions")
+    return stamps, T_meas, moves
+
+
+def filter_sequence(stamps_ns: ArrayLike, T_world_cam_meas: ArrayLike, config: FilterConfig | None = None,
+                    rng: RngLike = None, motions: ArrayLike | None = None) -> FilteredSequence:
+    """Run the filter over measured poses (N,4,4) at increasing ``stamps_ns`` (N,); NaN rows predict only.
+    ``motions`` (N,4,4): each frame's T_prev_cur from odometry, NaN where there is none."""
+    stamps, T_meas, moves = sequence_inputs(stamps_ns, T_world_cam_meas, motions)
     pf = ParticleFilter(config, rng)
     out_T = np.empty_like(T_meas)
     out_cov = np.empty((len(T_meas), 6, 6))

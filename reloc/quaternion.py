@@ -7,6 +7,8 @@ single poses. Rotation vectors are axis * angle in radians.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -138,6 +140,12 @@ def average(quat_xyzw: Array, weights: Array | None = None) -> Array:
     _, vecs = np.linalg.eigh(M)
     mean = vecs[:, -1]
     return -mean if mean[3] < 0 else mean
+
+
+def min_abs_dot(angle_deg: float) -> float:
+    """cos(θ/2) of θ = ``angle_deg`` (capped at 180°): two unit quaternions are within θ of each other
+    exactly when |⟨q₁, q₂⟩| is at least this."""
+    return math.cos(math.radians(min(angle_deg, 180.0)) / 2.0)
 
 
 def angle_error_deg(q_est_xyzw: ArrayLike, q_true_xyzw: ArrayLike) -> Array:

@@ -148,11 +148,12 @@ def run(args: argparse.Namespace) -> int:
     if args.consensus:
         from fusionloc.reloc.consensus import ConsensusConfig, consensus_sequence
 
-        radius_m = ConsensusConfig().radius_sigmas * config.sigma_p
+        consensus = ConsensusConfig()
+        radius_m = consensus.radius_m(config.sigma_p)
         if args.filter_from is None and args.sigma_position is None:
             log.warning("--consensus: poses within %g m (2 position sigmas) agree; set the sigma from held-out errors "
                         "with --filter-from METRICS.yaml of eval-reloc --sigma-from, or --sigma-position", radius_m)
-        agreed = consensus_sequence(stamps_ns, T_raw, track.motions, radius_m)
+        agreed = consensus_sequence(stamps_ns, T_raw, track.motions, radius_m, consensus)
         T_out = agreed.T_world_cam
     mapped = None
     if map_model is not None and icp is not None:
@@ -198,10 +199,10 @@ def _evaluate(args: argparse.Namespace, eval_dir: Path, stamps_ns: Any, T_raw: A
             mapped.T_world_cam_icp[index], mapped.icp_accepted[index], mapped.map_config, mapped.icp_config,
             mapped.map_source))
     if agreed is not None:
-        from fusionloc.reloc.consensus import ConsensusConfig, ConsensusSequence
+        from fusionloc.reloc.consensus import ConsensusSequence
 
         ev = dataclasses.replace(ev, consensus=ConsensusSequence(agreed.T_world_cam[index], agreed.support[index],
-                                                                 agreed.radius_m), consensus_config=ConsensusConfig())
+                                                                 agreed.radius_m, agreed.config))
     info = {"source": {"bag": str(args.bag), "run": str(args.run), "gt": str(args.gt), "channels": reloc.channels,
                        "range_only": args.range_only, "odometry": args.odometry, "consensus": args.consensus,
                        "frames_relocalized": int(len(stamps_ns)),

@@ -2,7 +2,8 @@
 
 For every point (training frames, input size, seed) it trains the demo preset's recipe (rgb and
 rgbd, ``tools/demo.py``) on that many frames spread evenly over DATASET's train split, writes
-Table 2 on val and the test splits (``eval-reloc --table --sigma-from val --range-only``) and keeps
+Table 2 on val and the test splits (``eval-reloc --table --sigma-from val --range-only --odometry``:
+the raw, filter, odometry and consensus rows, on colour and on range alone) and keeps
 the CPU minutes the two trainings took. A point already trained in OUT is not retrained and one
 already evaluated is read back, so an interrupted curve continues where it stopped. Writes
 ``OUT/curve.csv`` (one row per point, channels and split), ``OUT/curve.md`` (medians over seeds)
@@ -20,11 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
-from fusionloc.reloc.table2 import RANGE_SYSTEMS, SYSTEMS
+from fusionloc.reloc.table2 import table_systems
 from fusionloc.tools.cli import add_verbose, non_negative_int, run_main, size_wxh
 from fusionloc.tools.demo import PRESETS, Demo, train_argv
 
-ROWS = SYSTEMS + RANGE_SYSTEMS  # the rows of Table 2 each point reports
+ROWS = table_systems(range_only=True, odometry=True, mapped=False)  # the rows of Table 2 each point reports
+PLOTTED = ("PoseNet", "Proposed", "Proposed, range only + odometry", "PoseNet+Depth, range only + consensus")
 FIELDS = ["frames", "input", "seed", "method", "split", "translation_median_m", "rotation_median_deg",
           "train_cpu_min", "train_wall_min"]
 
@@ -78,7 +80,8 @@ def evaluate_point(demo: Demo, dataset: str, frames: int, size: InputSize, seed:
     if not all((table / f"{split}_{system.query}" / "metrics.yaml").is_file() for split in splits for system in ROWS):
         demo.run(f"{point}: Table 2", [
             "eval-reloc", "--table", demo.path(point, "run_rgb"), demo.path(point, "run_rgbd"), "--splits", *splits,
-            "--sigma-from", "val", "--particles", str(demo.config.particles), "--range-only", "-o", str(table),
+            "--sigma-from", "val", "--particles", str(demo.config.particles), "--range-only", "--odometry",
+            "-o", str(table),
             "--overwrite"])
     cpu_min, wall_min = (float(v) for v in timing_file.read_text(encoding="utf-8").splitlines()[1].split(","))
     rows = []
@@ -127,7 +130,7 @@ def write_outputs(out: Path, rows: list[dict[str, object]], splits: list[str]) -
         mine = [r for r in rows if r["input"] == size]
         frames = np.array(sorted({int(r["frames"]) for r in mine}), dtype=np.float64)  # type: ignore[call-overload]
         curves = {}
-        for method in ("PoseNet", "Proposed", "Proposed, range only"):
+        for method in PLOTTED:
             for split in splits:
                 curves[f"{method} {split}"] = np.array([np.median([
                     float(r["translation_median_m"]) for r in mine  # type: ignore[arg-type]

@@ -6,8 +6,9 @@ Table 2 on val and the test splits (``eval-reloc --table --sigma-from val --rang
 the raw, filter, odometry and consensus rows, on colour and on range alone) and keeps
 the CPU minutes the two trainings took. A point already trained in OUT is not retrained and one
 already evaluated is read back, so an interrupted curve continues where it stopped. Writes
-``OUT/curve.csv`` (one row per point, channels and split), ``OUT/curve.md`` (medians over seeds)
-and ``OUT/curve_<input>.png``.
+``OUT/curve.csv`` (one row per point, channels and split), ``OUT/curve.md`` (medians over seeds,
+and where a power law through the largest sizes would reach the preset's target for Proposed) and
+``OUT/curve_<input>.png``.
 """
 
 from __future__ import annotations
@@ -20,12 +21,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from fusionloc.reloc.table2 import table_systems
 from fusionloc.tools.cli import add_verbose, non_negative_int, run_main, size_wxh
 from fusionloc.tools.demo import PRESETS, Demo, train_argv
 
 ROWS = table_systems(range_only=True, odometry=True, mapped=False)  # the rows of Table 2 each point reports
+CROSSING_FIT_POINTS = 3  # the largest sizes the power law of the crossing is fitted through
 PLOTTED = ("PoseNet", "Proposed", "Proposed, range only + odometry", "PoseNet+Depth, range only + consensus")
 FIELDS = ["frames", "input", "seed", "method", "split", "translation_median_m", "rotation_median_deg",
           "train_cpu_min", "train_wall_min"]
@@ -116,7 +119,51 @@ def summary_lines(rows: list[dict[str, object]], splits: list[str]) -> list[str]
     return lines
 
 
-def write_outputs(out: Path, rows: list[dict[str, object]], splits: list[str]) -> None:
+def power_law_crossing(frames: NDArray[np.float64], median_m: NDArray[np.float64],
+                       target_m: float) -> tuple[float, float]:
+    """Least-squares power law ``e = a * N^b`` through (frames, median error) in log-log; returns (the
+    factor per doubling of the frames ``2^b``, the frames ``N = (target / a)^(1/b)`` where it reaches
+    ``target_m``; inf when the error does not fall)."""
+    b, log_a = np.polyfit(np.log(frames), np.log(median_m), 1)
+    crossing = float(np.exp((np.log(target_m) - log_a) / b)) if b < 0 else float("inf")
+    return float(2.0 ** b), crossing
+
+
+def crossing_lines(rows: list[dict[str, object]], splits: list[str], target_m: float,
+                   fit_points: int = CROSSING_FIT_POINTS) -> list[str]:
+    """Markdown table: for each input size, plotted method and split, the power law through the
+    ``fit_points`` largest training sizes (median over seeds) and where it would reach ``target_m``,
+    in frames and in training CPU hours (CPU minutes per frame of the largest point, times the frames:
+    the recipe's epochs are fixed, so a training's cost grows with its frames)."""
+    lines = [f"Where the median error would reach {target_m:g} m: a power law through the {fit_points} largest "
+             "sizes (median over seeds), extrapolated.", "",
+             "| input | method | split | error at the largest size (m) | factor per doubling | frames | "
+             "train CPU hours |", "|---|---|---|---:|---:|---:|---:|"]
+    for size in sorted({str(r["input"]) for r in rows}):
+        mine = [r for r in rows if r["input"] == size]
+        frames = np.array(sorted({int(r["frames"]) for r in mine}), dtype=np.float64)[-fit_points:]  # type: ignore[call-overload]
+        if len(frames) < 2:
+            continue
+        largest = [r for r in mine if int(r["frames"]) == int(frames[-1])]  # type: ignore[call-overload]
+        cpu_h_per_frame = float(np.mean([float(r["train_cpu_min"]) for r in largest])) / 60.0 / frames[-1]  # type: ignore[arg-type]
+        for method in PLOTTED:
+            for split in splits:
+                median = np.array([np.median([float(r["translation_median_m"]) for r in mine  # type: ignore[arg-type]
+                                              if (r["method"], r["split"], r["frames"]) == (method, split, f)])
+                                   for f in frames])
+                factor, crossing = power_law_crossing(frames, median, target_m)
+                if median[-1] <= target_m:
+                    where = f"reached ({median[-1]:.2f} m)", "–"
+                elif np.isfinite(crossing):
+                    where = f"{crossing:,.0f}", f"{crossing * cpu_h_per_frame:,.1f}"
+                else:
+                    where = "not falling", "–"
+                lines.append(f"| {size} | {method} | {split} | {median[-1]:.2f} | {factor:.2f} | {where[0]} "
+                             f"| {where[1]} |")
+    return lines
+
+
+def write_outputs(out: Path, rows: list[dict[str, object]], splits: list[str], target_m: float) -> None:
     from fusionloc.atomic import write_text_atomic
     from fusionloc.reloc.plots import plot_learning_curve
 
@@ -125,7 +172,8 @@ def write_outputs(out: Path, rows: list[dict[str, object]], splits: list[str]) -
     writer.writeheader()
     writer.writerows(rows)
     write_text_atomic(out / "curve.csv", table.getvalue())
-    write_text_atomic(out / "curve.md", "\n".join(summary_lines(rows, splits)) + "\n")
+    write_text_atomic(out / "curve.md", "\n".join(summary_lines(rows, splits) + [""]
+                                                 + crossing_lines(rows, splits, target_m)) + "\n")
     for size in sorted({str(r["input"]) for r in rows}):
         mine = [r for r in rows if r["input"] == size]
         frames = np.array(sorted({int(r["frames"]) for r in mine}), dtype=np.float64)  # type: ignore[call-overload]
@@ -171,8 +219,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"\n## point {k} of {len(points)}: {frames or 'all'} frames, input {size.name}, seed {seed}",
               flush=True)
         rows += evaluate_point(demo, str(args.dataset), frames, size, seed, args.splits)
-        write_outputs(args.out, rows, args.splits)
-    print("\n".join(summary_lines(rows, args.splits)))
+        write_outputs(args.out, rows, args.splits, config.proposed_target_m)
+    print("\n".join(summary_lines(rows, args.splits) + [""]
+                     + crossing_lines(rows, args.splits, config.proposed_target_m)))
     print(f"wrote {args.out / 'curve.md'}, curve.csv and the curves (png)")
     return 0
 

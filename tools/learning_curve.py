@@ -64,6 +64,19 @@ def int_list(text: str) -> list[int]:
     return [non_negative_int(v) for v in text.split(",")]
 
 
+def table_complete(table: Path, splits: list[str]) -> bool:
+    """Whether ``table`` (an ``eval-reloc --table`` output) holds every row of ROWS on every split; a
+    table written without the odometry lacks its sections and is evaluated again."""
+    from fusionloc.config import read_yaml_mapping
+
+    for query in {system.query for system in ROWS}:
+        for split in splits:
+            path = table / f"{split}_{query}" / "metrics.yaml"
+            if not path.is_file() or not {s.source for s in ROWS if s.query == query} <= set(read_yaml_mapping(path)):
+                return False
+    return True
+
+
 def evaluate_point(demo: Demo, dataset: str, frames: int, size: InputSize, seed: int,
                    splits: list[str]) -> list[dict[str, object]]:
     """Train rgb and rgbd for one point (unless OUT holds its Table 2 already) and return its rows."""
@@ -80,7 +93,7 @@ def evaluate_point(demo: Demo, dataset: str, frames: int, size: InputSize, seed:
         cpu_s = sum(step.cpu_seconds for step in trainings)
         wall_s = max(step.seconds for step in trainings)  # the two trained at the same time
         write_text_atomic(timing_file, f"cpu_min,wall_min\n{cpu_s / 60:.3f},{wall_s / 60:.3f}\n")
-    if not all((table / f"{split}_{system.query}" / "metrics.yaml").is_file() for split in splits for system in ROWS):
+    if not table_complete(table, splits):
         demo.run(f"{point}: Table 2", [
             "eval-reloc", "--table", demo.path(point, "run_rgb"), demo.path(point, "run_rgbd"), "--splits", *splits,
             "--sigma-from", "val", "--particles", str(demo.config.particles), "--range-only", "--odometry",

@@ -71,6 +71,14 @@ def test_tiny_demo_runs_the_whole_pipeline(tmp_path):
     partial = subprocess.run(argv, capture_output=True, text=True, timeout=600)
     assert partial.returncode == 0 and "train-reloc" not in partial.stdout and "eval-reloc" in partial.stdout
     assert (curve / "curve.csv").read_text().splitlines() == rows
+    # so is a Table 2 written without the odometry (no consensus section)
+    metrics = curve / "f12_114x64-c64_s0" / "table2" / "val_rgbd" / "metrics.yaml"
+    older = yaml.safe_load(metrics.read_text())
+    del older["cons"]
+    metrics.write_text(yaml.safe_dump(older))
+    older_run = subprocess.run(argv, capture_output=True, text=True, timeout=600)
+    assert older_run.returncode == 0 and "train-reloc" not in older_run.stdout and "eval-reloc" in older_run.stdout
+    assert (curve / "curve.csv").read_text().splitlines() == rows
 
 
 def test_learning_curve_bad_input(tmp_path):

@@ -17,8 +17,8 @@ import numpy as np
 from fusionloc.bench.bench_calib import CalibCase, starts_around, targetless_cases, targetless_rows
 from fusionloc.bench.common import BenchRow, check
 
-TUNING_SEEDS = (0, 1, 2)
-REPORTING_SEEDS = (3, 4, 5, 6, 7, 8)
+TUNING_SEEDS = (0, 1, 2, 5, 6, 8)  # 5, 6 and 8 read run by run when the restarts were chosen
+REPORTING_SEEDS = (9, 10, 11, 12, 13, 14)
 RESOLUTION = (1280, 720)  # the rig camera's own size: at 640x360 a pixel is 2.9 cm at 10 m
 FRAMES = 60
 
@@ -81,7 +81,8 @@ def targetless_time_row(frames: int = 100, resolution: tuple[int, int] = (1280, 
 def rows(quick: bool) -> list[BenchRow]:
     starts = 1 if quick else 3
     out = []
-    for name, seeds in (("tune", TUNING_SEEDS), ("report", REPORTING_SEEDS[:2] if quick else REPORTING_SEEDS)):
+    for name, seeds in (("tune", TUNING_SEEDS[:3] if quick else TUNING_SEEDS),
+                        ("report", REPORTING_SEEDS[:2] if quick else REPORTING_SEEDS)):
         results = [drive_cases(seed, starts) for seed in seeds]
         out += targetless_rows(f"calib-drive-{name}", results, (0.05, 1.0), "from-truth-moves-cm", 0.5)
     out.append(targetless_time_row(30 if quick else 100))

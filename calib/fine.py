@@ -7,9 +7,11 @@ shrink around the best point, then a local optimiser (Powell) finishes. While a 
 score by more than ``round_gain``, the search runs again centred on its result (at most
 ``rounds`` rounds), still inside the same absolute box: from a start far off along several axes
 at once, one round can stop on a ridge of the score that the next one leaves. Then ``restarts``
-more searches, each from a point drawn uniformly in the box, on at most ``restart_frames``
-evenly spaced frames (a basin is found on a few frames at a fraction of the cost); the best of
-them by the full score is searched again on every frame, and the highest score wins. The
+more searches, each from a point drawn uniformly in the box, and ``near_restarts`` from points
+drawn around the start's optimum (within ``near_scale`` of the box's half-widths: the next valley
+is often a few centimetres away), each on at most ``restart_frames`` evenly spaced frames (a basin
+is found on a few frames at a fraction of the cost); the best of them by the full score is
+searched again on every frame, and the highest score wins. The
 score has other local optima in the box, chiefly along the valleys where a rotation and a
 translation move the image alike (pitch with a vertical shift, yaw with a lateral one), and a
 search from a start beyond such a valley can end in it. An optimum on the box's bound is a
@@ -76,7 +78,9 @@ class FineConfig:
     rounds: int = 3
     round_gain: float = 1e-3
     restarts: int = 5
-    restart_frames: int = 10
+    restart_frames: int = 20
+    near_restarts: int = 5
+    near_scale: float = 0.25
     tiles: int = 4
     curvature_px: float = 2.0
     uncertainty_drop: float = 0.05
@@ -88,10 +92,10 @@ class FineConfig:
     def __post_init__(self) -> None:
         if self.rounds < 1:
             raise InputError(f"fine config rounds: expected >= 1, got {self.rounds}")
-        if self.restarts < 0 or self.restart_frames < 1:
-            raise InputError(f"fine config: expected restarts >= 0 and restart_frames >= 1, got {self.restarts} "
-                             f"and {self.restart_frames}")
-        for name in ("search_deg", "search_cm", "shrink", "curvature_px", "uncertainty_drop", "flat_tol",
+        if self.restarts < 0 or self.near_restarts < 0 or self.restart_frames < 1:
+            raise InputError(f"fine config: expected restarts, near_restarts >= 0 and restart_frames >= 1, got "
+                             f"{self.restarts}, {self.near_restarts} and {self.restart_frames}")
+        for name in ("search_deg", "search_cm", "near_scale", "shrink", "curvature_px", "uncertainty_drop", "flat_tol",
                      "poor_deg", "poor_cm"):
             if not getattr(self, name) > 0:
                 raise InputError(f"fine config {name}: expected > 0, got {getattr(self, name)}")
@@ -219,10 +223,11 @@ def _search(objective: _Objective, config: FineConfig, half: NDArray[np.float64]
 def _search_with_restarts(objective: _Objective, config: FineConfig, half: NDArray[np.float64],
                           rng: np.random.Generator) -> tuple[NDArray[np.float64], float]:
     """:func:`_search` from the start; then ``config.restarts`` searches on a few frames from points
-    drawn uniformly in the box, the best of them (full score) searched again on every frame; the
-    highest score."""
+    drawn uniformly in the box and ``config.near_restarts`` from points drawn within ``near_scale`` of
+    the box around the start's optimum; the best of them (full score) searched again on every frame;
+    the highest score."""
     best, best_score = _search(objective, config, half)
-    if config.restarts == 0:
+    if config.restarts + config.near_restarts == 0:
         return best, best_score
     scorer = objective.scorer
     pick = np.unique(np.linspace(0, len(scorer.frames) - 1, min(config.restart_frames, len(scorer.frames)))
@@ -230,6 +235,9 @@ def _search_with_restarts(objective: _Objective, config: FineConfig, half: NDArr
     few = objective if len(pick) == len(scorer.frames) else \
         _Objective(EdgeScorer([scorer.frames[i] for i in pick], scorer.camera), objective.T_start)
     found = [_search(few, config, half, rng.uniform(-half, half))[0] for _ in range(config.restarts)]
+    near = config.near_scale * half  # around the start's optimum: the valleys beside it
+    found += [_search(few, config, half, np.clip(best + rng.uniform(-near, near), -half, half))[0]
+              for _ in range(config.near_restarts)]
     full = [objective(x) for x in found]
     k = int(np.argmax(full))
     if full[k] > best_score:

@@ -271,7 +271,8 @@ def calibrate(recording: Recording, config: CalibConfig | None = None, *, target
         frames = _edge_frames(recording, views, cfg, progress)
     # after the target stage the start is close: one round in a small box
     fine_cfg = cfg.fine if targetless else replace(cfg.fine, search_deg=cfg.target_search_deg,
-                                                      search_cm=cfg.target_search_cm, rounds=1, restarts=0)
+                                                      search_cm=cfg.target_search_cm, rounds=1, restarts=0,
+                                                      near_restarts=0)
     scorer = EdgeScorer(frames, recording.camera)
     observability = check_observability(scorer, T_start, cfg.observability)
     for warning in observability.warnings:

@@ -47,8 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--bootstrap", type=positive_int, default=None,
                         help="also re-search this many frame resamples; the larger sigma is reported")
     parser.add_argument("--restarts", type=non_negative_int, default=None,
-                        help="targetless: searches from this many random points of the box, to leave lower optima "
-                        "(default 5; 0 is faster)")
+                        help="targetless: searches from this many random points of the box and as many around "
+                        "the first optimum, to leave lower optima (default 5; 0 is faster)")
     parser.add_argument("--gamma", type=positive_float, default=None, help="IDT decay per pixel (default 0.98)")
     parser.add_argument("--board-outline", action="store_true",
                         help="target mode: score the board's outline at its fitted pose instead of its ring edges")
@@ -99,7 +99,7 @@ def _config(args: argparse.Namespace) -> CalibConfig:
     if args.bootstrap:
         fine = replace(fine, bootstrap=args.bootstrap)
     if args.restarts is not None:
-        fine = replace(fine, restarts=args.restarts)
+        fine = replace(fine, restarts=args.restarts, near_restarts=args.restarts)
     config = replace(config, fine=FineConfig(**vars(fine)))
     if args.gamma:
         config = replace(config, edge_gamma=args.gamma)

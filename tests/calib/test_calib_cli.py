@@ -106,7 +106,7 @@ def test_cli_restarts_reach_the_fine_config(tmp_path, capsys):
     from fusionloc.tools.calib_lidar_cam import _config, build_parser
 
     args = build_parser().parse_args(["in", "-o", str(tmp_path / "c.yaml"), "--targetless", "--restarts", "0"])
-    assert _config(args).fine.restarts == 0
+    assert _config(args).fine.restarts == 0 and _config(args).fine.near_restarts == 0
     with pytest.raises(SystemExit) as usage:
         main(["in", "-o", str(tmp_path / "c.yaml"), "--restarts", "-1"])
     assert usage.value.code == 2 and "--restarts: expected an integer >= 0" in capsys.readouterr().err

@@ -139,10 +139,40 @@ def test_restarts_leave_a_lower_optimum_for_the_highest():
     from fusionloc.calib.fine import _search_with_restarts
 
     half = np.array([2.0] * 3 + [10.0] * 3)
-    alone, alone_score = _search_with_restarts(_TwoPeaks(), FineConfig(restarts=0), half, np.random.default_rng(0))
+    alone, alone_score = _search_with_restarts(_TwoPeaks(), FineConfig(restarts=0, near_restarts=0), half,
+                                               np.random.default_rng(0))
     np.testing.assert_allclose(alone, 0.0, atol=0.05)  # the start's own search stays on its peak
-    best, best_score = _search_with_restarts(_TwoPeaks(), FineConfig(restarts=5), half, np.random.default_rng(0))
+    best, best_score = _search_with_restarts(_TwoPeaks(), FineConfig(restarts=5, near_restarts=0), half,
+                                             np.random.default_rng(0))
     np.testing.assert_allclose(best, [0, 0, 0, 6.0, -6.0, 0], atol=0.05)
     assert best_score > alone_score
     with pytest.raises(InputError, match="restarts"):
         FineConfig(restarts=-1)
+    with pytest.raises(InputError, match="near_restarts"):
+        FineConfig(near_restarts=-1)
+
+
+class _NearPeak(_TwoPeaks):
+    """A low broad peak at the start and a higher narrow one beside it, off two axes at once."""
+
+    def __call__(self, delta: np.ndarray) -> float:
+        self.evaluations += 1
+        scaled = np.asarray(delta) / np.array([2.0] * 3 + [10.0] * 3)
+        high = np.array([0.0, 0.0, 0.0, 0.2, 0.2, 0.0])
+        return float(0.5 * np.exp(-np.sum(scaled ** 2) / (2 * 0.15 ** 2))
+                     + np.exp(-np.sum((scaled - high) ** 2) / (2 * 0.06 ** 2)))
+
+
+def test_restarts_around_the_first_optimum_find_a_higher_peak_beside_it():
+    from fusionloc.calib.fine import _search_with_restarts
+
+    half = np.array([2.0] * 3 + [10.0] * 3)
+    config = FineConfig(restarts=0, near_restarts=5)
+    _, alone_score = _search_with_restarts(_NearPeak(), FineConfig(restarts=0, near_restarts=0), half,
+                                           np.random.default_rng(0))
+    found = [_search_with_restarts(_NearPeak(), config, half, np.random.default_rng(seed)) for seed in range(8)]
+    assert all(score >= alone_score for _, score in found)  # never lower than the start's own search
+    higher = [delta for delta, score in found if score > 1.0]
+    assert len(higher) >= 2
+    for delta in higher:
+        np.testing.assert_allclose(delta, [0, 0, 0, 2.0, 2.0, 0], atol=0.1)

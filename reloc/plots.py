@@ -101,19 +101,26 @@ def plot_error_time(path: str | os.PathLike[str], time_s: Array, translation_m: 
     _save(plt, fig, path)
 
 
-def plot_learning_curve(path: str | os.PathLike[str], frames: Array, median_m: Mapping[str, Array],
-                        title: str) -> None:
+def plot_learning_curve(path: str | os.PathLike[str], frames: Array, median_m: Mapping[tuple[str, str], Array],
+                        title: str, target_m: float | None = None) -> None:
     """Median translation error (m, log scale) against training frames (log 2 scale), one line per
-    label (e.g. ``rgbd test1``); NaN points are left out."""
-    plt, fig, (ax,) = _figure(size=(6.4, 4.6))
-    for label, values in median_m.items():
+    (method, split): a colour per method, a line style per split; NaN points are left out; a grey
+    line at ``target_m``."""
+    plt, fig, (ax,) = _figure(size=(8.8, 4.6))
+    methods = list(dict.fromkeys(method for method, _ in median_m))
+    splits = list(dict.fromkeys(split for _, split in median_m))
+    styles = ("-", "--", ":", "-.")
+    for (method, split), values in median_m.items():
         ok = np.isfinite(values)
-        ax.plot(frames[ok], values[ok], marker="o", label=label)
+        ax.plot(frames[ok], values[ok], marker="o", color=f"C{methods.index(method) % 10}",
+                linestyle=styles[splits.index(split) % len(styles)], label=f"{method}, {split}")
+    if target_m is not None:
+        ax.axhline(target_m, color="grey", linewidth=1.0, label=f"target {target_m:g} m")
     ax.set_xscale("log", base=2)
     ax.set_yscale("log")
     ax.set_xlabel("training frames")
     ax.set_ylabel("median translation error (m)")
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     _save(plt, fig, path)

@@ -193,10 +193,10 @@ def write_outputs(out: Path, rows: list[dict[str, object]], splits: list[str], t
         curves = {}
         for method in PLOTTED:
             for split in splits:
-                curves[f"{method} {split}"] = np.array([np.median([
+                curves[(method, split)] = np.array([np.median([
                     float(r["translation_median_m"]) for r in mine  # type: ignore[arg-type]
                     if (r["method"], r["split"], r["frames"]) == (method, split, f)] or [np.nan]) for f in frames])
-        plot_learning_curve(out / f"curve_{size}.png", frames, curves, f"input {size}, median over seeds")
+        plot_learning_curve(out / f"curve_{size}.png", frames, curves, f"input {size}, median over seeds", target_m)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -29,6 +29,7 @@ from fusionloc.tools.demo import PRESETS, Demo, train_argv
 
 ROWS = table_systems(range_only=True, odometry=True, mapped=False)  # the rows of Table 2 each point reports
 CROSSING_FIT_POINTS = 3  # the largest sizes the power law of the crossing is fitted through
+CROSSING_MAX_FACTOR = 100  # a crossing beyond this many times the largest size is not extrapolated
 PLOTTED = ("PoseNet", "Proposed", "Proposed, range only + odometry", "PoseNet+Depth, range only + consensus")
 FIELDS = ["frames", "input", "seed", "method", "split", "translation_median_m", "rotation_median_deg",
           "train_cpu_min", "train_wall_min"]
@@ -167,10 +168,14 @@ def crossing_lines(rows: list[dict[str, object]], splits: list[str], target_m: f
                 factor, crossing = power_law_crossing(frames, median, target_m)
                 if median[-1] <= target_m:
                     where = f"reached ({median[-1]:.2f} m)", "–"
-                elif np.isfinite(crossing):
-                    where = f"{crossing:,.0f}", f"{crossing * cpu_h_per_frame:,.1f}"
-                else:
+                elif not np.isfinite(crossing):
                     where = "not falling", "–"
+                elif crossing <= frames[-1]:  # the points scatter about the law
+                    where = f"not at the largest size (the law: {crossing:,.0f})", "–"
+                elif crossing > CROSSING_MAX_FACTOR * frames[-1]:
+                    where = f"> {CROSSING_MAX_FACTOR}× the largest size", "–"
+                else:
+                    where = f"{crossing:,.0f}", f"{crossing * cpu_h_per_frame:,.1f}"
                 lines.append(f"| {size} | {method} | {split} | {median[-1]:.2f} | {factor:.2f} | {where[0]} "
                              f"| {where[1]} |")
     return lines

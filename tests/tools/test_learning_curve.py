@@ -29,3 +29,4 @@ def test_crossing_lines_in_frames_and_cpu_hours():
     posenet = next(line for line in lines if "| PoseNet | test1 |" in line)
     assert "not falling" in posenet
     assert "reached (10.00 m)" in "\n".join(crossing_lines(rows, ["test1"], 12.0))
+    assert "> 100× the largest size" in "\n".join(crossing_lines(rows, ["test1"], 0.01))

@@ -143,6 +143,21 @@ def power_law_crossing(frames: NDArray[np.float64], median_m: NDArray[np.float64
     return float(2.0 ** b), crossing
 
 
+def size_frames(rows: list[dict[str, object]], size: str) -> NDArray[np.float64]:
+    """The training sizes (frames, ascending) of input size ``size``."""
+    return np.array(sorted({int(r["frames"]) for r in rows if r["input"] == size}),  # type: ignore[call-overload]
+                    dtype=np.float64)
+
+
+def median_curve(rows: list[dict[str, object]], size: str, method: str, split: str,
+                 frames: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The median over seeds of ``method``'s median translation error (m) on ``split`` at each of
+    ``frames`` (NaN where a size has no row)."""
+    return np.array([np.median([float(r["translation_median_m"]) for r in rows  # type: ignore[arg-type]
+                                if (r["input"], r["method"], r["split"], r["frames"]) == (size, method, split, f)]
+                               or [np.nan]) for f in frames])
+
+
 def crossing_lines(rows: list[dict[str, object]], splits: list[str], target_m: float,
                    fit_points: int = CROSSING_FIT_POINTS) -> list[str]:
     """Markdown table: for each input size, plotted method and split, the power law through the
@@ -154,17 +169,14 @@ def crossing_lines(rows: list[dict[str, object]], splits: list[str], target_m: f
              "| input | method | split | error at the largest size (m) | factor per doubling | frames | "
              "train CPU hours |", "|---|---|---|---:|---:|---:|---:|"]
     for size in sorted({str(r["input"]) for r in rows}):
-        mine = [r for r in rows if r["input"] == size]
-        frames = np.array(sorted({int(r["frames"]) for r in mine}), dtype=np.float64)[-fit_points:]  # type: ignore[call-overload]
+        frames = size_frames(rows, size)[-fit_points:]
         if len(frames) < 2:
             continue
-        largest = [r for r in mine if int(r["frames"]) == int(frames[-1])]  # type: ignore[call-overload]
+        largest = [r for r in rows if r["input"] == size and int(r["frames"]) == int(frames[-1])]  # type: ignore[call-overload]
         cpu_h_per_frame = float(np.mean([float(r["train_cpu_min"]) for r in largest])) / 60.0 / frames[-1]  # type: ignore[arg-type]
         for method in PLOTTED:
             for split in splits:
-                median = np.array([np.median([float(r["translation_median_m"]) for r in mine  # type: ignore[arg-type]
-                                              if (r["method"], r["split"], r["frames"]) == (method, split, f)])
-                                   for f in frames])
+                median = median_curve(rows, size, method, split, frames)
                 factor, crossing = power_law_crossing(frames, median, target_m)
                 if median[-1] <= target_m:
                     where = f"reached ({median[-1]:.2f} m)", "–"
@@ -181,6 +193,11 @@ def crossing_lines(rows: list[dict[str, object]], splits: list[str], target_m: f
     return lines
 
 
+def curve_markdown(rows: list[dict[str, object]], splits: list[str], target_m: float) -> str:
+    """``curve.md``: the medians over seeds, then where the target would be reached."""
+    return "\n".join(summary_lines(rows, splits) + [""] + crossing_lines(rows, splits, target_m)) + "\n"
+
+
 def write_outputs(out: Path, rows: list[dict[str, object]], splits: list[str], target_m: float) -> None:
     from fusionloc.atomic import write_text_atomic
     from fusionloc.reloc.plots import plot_learning_curve
@@ -190,17 +207,11 @@ def write_outputs(out: Path, rows: list[dict[str, object]], splits: list[str], t
     writer.writeheader()
     writer.writerows(rows)
     write_text_atomic(out / "curve.csv", table.getvalue())
-    write_text_atomic(out / "curve.md", "\n".join(summary_lines(rows, splits) + [""]
-                                                 + crossing_lines(rows, splits, target_m)) + "\n")
+    write_text_atomic(out / "curve.md", curve_markdown(rows, splits, target_m))
     for size in sorted({str(r["input"]) for r in rows}):
-        mine = [r for r in rows if r["input"] == size]
-        frames = np.array(sorted({int(r["frames"]) for r in mine}), dtype=np.float64)  # type: ignore[call-overload]
-        curves = {}
-        for method in PLOTTED:
-            for split in splits:
-                curves[(method, split)] = np.array([np.median([
-                    float(r["translation_median_m"]) for r in mine  # type: ignore[arg-type]
-                    if (r["method"], r["split"], r["frames"]) == (method, split, f)] or [np.nan]) for f in frames])
+        frames = size_frames(rows, size)
+        curves = {(method, split): median_curve(rows, size, method, split, frames)
+                  for method in PLOTTED for split in splits}
         plot_learning_curve(out / f"curve_{size}.png", frames, curves, f"input {size}, median over seeds", target_m)
 
 
@@ -238,8 +249,7 @@ def run(args: argparse.Namespace) -> int:
               flush=True)
         rows += evaluate_point(demo, str(args.dataset), frames, size, seed, args.splits)
         write_outputs(args.out, rows, args.splits, config.proposed_target_m)
-    print("\n".join(summary_lines(rows, args.splits) + [""]
-                     + crossing_lines(rows, args.splits, config.proposed_target_m)))
+    print(curve_markdown(rows, args.splits, config.proposed_target_m), end="")
     print(f"wrote {args.out / 'curve.md'}, curve.csv and the curves (png)")
     return 0
 

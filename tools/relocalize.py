@@ -151,8 +151,9 @@ def run(args: argparse.Namespace) -> int:
         consensus = ConsensusConfig()
         radius_m = consensus.radius_m(config.sigma_p)
         if args.filter_from is None and args.sigma_position is None:
-            log.warning("--consensus: poses within %g m (2 position sigmas) agree; set the sigma from held-out errors "
-                        "with --filter-from METRICS.yaml of eval-reloc --sigma-from, or --sigma-position", radius_m)
+            log.warning("--consensus: poses within %g m (%g position sigmas) agree; set the sigma from held-out "
+                        "errors with --filter-from METRICS.yaml of eval-reloc --sigma-from, or --sigma-position",
+                        radius_m, consensus.radius_sigmas)
         agreed = consensus_sequence(stamps_ns, T_raw, track.motions, radius_m, consensus)
         T_out = agreed.T_world_cam
     mapped = None

@@ -120,19 +120,21 @@ def test_bootstrap_uncertainty_over_frames():
 
 
 class _TwoPeaks:
-    """A score with a low peak at the start and a higher one elsewhere in the box (search units)."""
+    """A score with a low peak (0.5, width 0.15) at the start and a higher one (1.0, width ``width``) at
+    ``high``, in units of the box's half-widths."""
 
-    def __init__(self) -> None:
+    def __init__(self, high: tuple[float, ...] = (0.0, 0.0, 0.0, 0.6, -0.6, 0.0), width: float = 0.25) -> None:
         self.scorer = type("OneFrame", (), {"frames": [None]})()
         self.T_start = np.eye(4)
         self.evaluations = 0
+        self.high = np.array(high)
+        self.width = width
 
     def __call__(self, delta: np.ndarray) -> float:
         self.evaluations += 1
         scaled = np.asarray(delta) / np.array([2.0] * 3 + [10.0] * 3)
-        high = np.array([0.0, 0.0, 0.0, 0.6, -0.6, 0.0])
         return float(0.5 * np.exp(-np.sum(scaled ** 2) / (2 * 0.15 ** 2))
-                     + np.exp(-np.sum((scaled - high) ** 2) / (2 * 0.25 ** 2)))
+                     + np.exp(-np.sum((scaled - self.high) ** 2) / (2 * self.width ** 2)))
 
 
 def test_restarts_leave_a_lower_optimum_for_the_highest():
@@ -152,15 +154,10 @@ def test_restarts_leave_a_lower_optimum_for_the_highest():
         FineConfig(near_restarts=-1)
 
 
-class _NearPeak(_TwoPeaks):
-    """A low broad peak at the start and a higher narrow one beside it, off two axes at once."""
 
-    def __call__(self, delta: np.ndarray) -> float:
-        self.evaluations += 1
-        scaled = np.asarray(delta) / np.array([2.0] * 3 + [10.0] * 3)
-        high = np.array([0.0, 0.0, 0.0, 0.2, 0.2, 0.0])
-        return float(0.5 * np.exp(-np.sum(scaled ** 2) / (2 * 0.15 ** 2))
-                     + np.exp(-np.sum((scaled - high) ** 2) / (2 * 0.06 ** 2)))
+def _near_peak() -> _TwoPeaks:
+    """The higher peak narrow and beside the start's, off two axes at once."""
+    return _TwoPeaks(high=(0.0, 0.0, 0.0, 0.2, 0.2, 0.0), width=0.06)
 
 
 def test_restarts_around_the_first_optimum_find_a_higher_peak_beside_it():
@@ -168,9 +165,9 @@ def test_restarts_around_the_first_optimum_find_a_higher_peak_beside_it():
 
     half = np.array([2.0] * 3 + [10.0] * 3)
     config = FineConfig(restarts=0, near_restarts=5)
-    _, alone_score = _search_with_restarts(_NearPeak(), FineConfig(restarts=0, near_restarts=0), half,
+    _, alone_score = _search_with_restarts(_near_peak(), FineConfig(restarts=0, near_restarts=0), half,
                                            np.random.default_rng(0))
-    found = [_search_with_restarts(_NearPeak(), config, half, np.random.default_rng(seed)) for seed in range(8)]
+    found = [_search_with_restarts(_near_peak(), config, half, np.random.default_rng(seed)) for seed in range(8)]
     assert all(score >= alone_score for _, score in found)  # never lower than the start's own search
     higher = [delta for delta, score in found if score > 1.0]
     assert len(higher) >= 2

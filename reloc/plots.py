@@ -101,24 +101,24 @@ def plot_error_time(path: str | os.PathLike[str], time_s: Array, translation_m: 
     _save(plt, fig, path)
 
 
-def plot_learning_curve(path: str | os.PathLike[str], frames: Array, median_m: Mapping[tuple[str, str], Array],
-                        title: str, target_m: float | None = None) -> None:
-    """Median translation error (m, log scale) against training frames (log 2 scale), one line per
-    (method, split): a colour per method, a line style per split; NaN points are left out; a grey
-    line at ``target_m``."""
+def plot_learning_curve(path: str | os.PathLike[str], curves: Mapping[tuple[str, str], tuple[Array, Array]],
+                        title: str, xlabel: str = "training frames", target_m: float | None = None) -> None:
+    """Median translation error (m, log scale) against ``xlabel`` (training frames or CPU minutes, log 2
+    scale), one line (x, error) per (key, split): a colour per key (a method, or a method and an input
+    size), a line style per split; NaN points are left out; a grey line at ``target_m``."""
     plt, fig, (ax,) = _figure(size=(8.8, 4.6))
-    methods = list(dict.fromkeys(method for method, _ in median_m))
-    splits = list(dict.fromkeys(split for _, split in median_m))
+    keys = list(dict.fromkeys(key for key, _ in curves))
+    splits = list(dict.fromkeys(split for _, split in curves))
     styles = ("-", "--", ":", "-.")
-    for (method, split), values in median_m.items():
+    for (key, split), (x, values) in curves.items():
         ok = np.isfinite(values)
-        ax.plot(frames[ok], values[ok], marker="o", color=f"C{methods.index(method) % 10}",
-                linestyle=styles[splits.index(split) % len(styles)], label=f"{method}, {split}")
+        ax.plot(x[ok], values[ok], marker="o", color=f"C{keys.index(key) % 10}",
+                linestyle=styles[splits.index(split) % len(styles)], label=f"{key}, {split}")
     if target_m is not None:
         ax.axhline(target_m, color="grey", linewidth=1.0, label=f"target {target_m:g} m")
     ax.set_xscale("log", base=2)
     ax.set_yscale("log")
-    ax.set_xlabel("training frames")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("median translation error (m)")
     ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)

@@ -8,7 +8,9 @@ the CPU minutes the two trainings took. A point already trained in OUT is not re
 already evaluated is read back, so an interrupted curve continues where it stopped. Writes
 ``OUT/curve.csv`` (one row per point, channels and split), ``OUT/curve.md`` (medians over seeds,
 and where a power law through the largest sizes would reach the preset's target for Proposed) and
-``OUT/curve_<input>.png``.
+``OUT/curve_<input>.png``; with several input sizes also ``OUT/curve_inputs.png`` (the errors
+against the training CPU minutes, a line per input size). With ``--merge`` the rows of an earlier
+run in OUT (another input size, from a dataset stored at that size) join this run's.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ ROWS = table_systems(range_only=True, odometry=True, mapped=False)  # the rows o
 CROSSING_FIT_POINTS = 3  # the largest sizes the power law of the crossing is fitted through
 CROSSING_MAX_FACTOR = 100  # a crossing beyond this many times the largest size is not extrapolated
 PLOTTED = ("PoseNet", "Proposed", "Proposed, range only + odometry", "PoseNet+Depth, range only + consensus")
+COMPARED = ("Proposed", "PoseNet+Depth, range only + consensus")  # across input sizes, against CPU minutes
 FIELDS = ["frames", "input", "seed", "method", "split", "translation_median_m", "rotation_median_deg",
           "train_cpu_min", "train_wall_min"]
 
@@ -208,11 +211,39 @@ def write_outputs(out: Path, rows: list[dict[str, object]], splits: list[str], t
     writer.writerows(rows)
     write_text_atomic(out / "curve.csv", table.getvalue())
     write_text_atomic(out / "curve.md", curve_markdown(rows, splits, target_m))
-    for size in sorted({str(r["input"]) for r in rows}):
+    sizes = sorted({str(r["input"]) for r in rows})
+    for size in sizes:
         frames = size_frames(rows, size)
-        curves = {(method, split): median_curve(rows, size, method, split, frames)
+        curves = {(method, split): (frames, median_curve(rows, size, method, split, frames))
                   for method in PLOTTED for split in splits}
-        plot_learning_curve(out / f"curve_{size}.png", frames, curves, f"input {size}, median over seeds", target_m)
+        plot_learning_curve(out / f"curve_{size}.png", curves, f"input {size}, median over seeds", target_m=target_m)
+    if len(sizes) > 1:
+        by_cost = {}
+        for size in sizes:
+            frames = size_frames(rows, size)
+            cpu_min = np.array([np.mean([float(r["train_cpu_min"]) for r in rows  # type: ignore[arg-type]
+                                         if r["input"] == size and r["frames"] == f]) for f in frames])
+            by_cost.update({(f"{method}, {size}", split): (cpu_min, median_curve(rows, size, method, split, frames))
+                            for method in COMPARED for split in splits})
+        plot_learning_curve(out / "curve_inputs.png", by_cost, "by input size, against the training cost "
+                            "(median over seeds)", "training CPU minutes (two trainings)", target_m)
+
+
+def merged_rows(out: Path, points: list[tuple[int, InputSize, int]]) -> list[dict[str, object]]:
+    """The rows of ``OUT/curve.csv`` (an earlier run: another input size, or another dataset) whose
+    points are not among ``points``, typed as :func:`evaluate_point` returns them."""
+    path = out / "curve.csv"
+    if not path.is_file():
+        return []
+    ours = {(frames, size.name, seed) for frames, size, seed in points}
+    kept = []
+    with path.open(newline="", encoding="utf-8") as stream:
+        for row in csv.DictReader(stream):
+            typed: dict[str, object] = {**row, "frames": int(row["frames"]), "seed": int(row["seed"])}
+            typed.update({k: float(row[k]) for k in FIELDS[5:]})
+            if (typed["frames"], row["input"], typed["seed"]) not in ours:
+                kept.append(typed)
+    return kept
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -227,6 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--splits", nargs="+", default=["val", "test1", "test2"],
                         help="splits of Table 2; val sets the filter (default val test1 test2)")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="demo", help="recipe (default demo)")
+    parser.add_argument("--merge", action="store_true", help="keep the rows of OUT/curve.csv of other points "
+                        "(an earlier run's input sizes, stored as another dataset) in the table and the plots")
     add_verbose(parser)
     return parser
 
@@ -242,8 +275,8 @@ def run(args: argparse.Namespace) -> int:
     sizes = args.inputs or [InputSize(config.dataset_size, config.crop)]
     args.out.mkdir(parents=True, exist_ok=True)
     demo = Demo(args.out, config)
-    rows: list[dict[str, object]] = []
     points = [(f, s, seed) for s in sizes for f in args.frames for seed in args.seeds]
+    rows = merged_rows(args.out, points) if args.merge else []
     for k, (frames, size, seed) in enumerate(points, 1):
         print(f"\n## point {k} of {len(points)}: {frames or 'all'} frames, input {size.name}, seed {seed}",
               flush=True)

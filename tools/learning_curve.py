@@ -34,8 +34,8 @@ CROSSING_FIT_POINTS = 3  # the largest sizes the power law of the crossing is fi
 CROSSING_MAX_FACTOR = 100  # a crossing beyond this many times the largest size is not extrapolated
 PLOTTED = ("PoseNet", "Proposed", "Proposed, range only + odometry", "PoseNet+Depth, range only + consensus")
 COMPARED = ("Proposed", "PoseNet+Depth, range only + consensus")  # across input sizes, against CPU minutes
-FIELDS = ["frames", "input", "seed", "method", "split", "translation_median_m", "rotation_median_deg",
-          "train_cpu_min", "train_wall_min"]
+MEASURED = ["translation_median_m", "rotation_median_deg", "train_cpu_min", "train_wall_min"]  # floats of a row
+FIELDS = ["frames", "input", "seed", "method", "split", *MEASURED]
 
 
 @dataclass(frozen=True)
@@ -152,6 +152,12 @@ def size_frames(rows: list[dict[str, object]], size: str) -> NDArray[np.float64]
                     dtype=np.float64)
 
 
+def cpu_minutes(rows: list[dict[str, object]], size: str, frames: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The mean over seeds of a point's training CPU minutes (two trainings) at each of ``frames``."""
+    return np.array([np.mean([float(r["train_cpu_min"]) for r in rows  # type: ignore[arg-type]
+                              if r["input"] == size and r["frames"] == f]) for f in frames])
+
+
 def median_curve(rows: list[dict[str, object]], size: str, method: str, split: str,
                  frames: NDArray[np.float64]) -> NDArray[np.float64]:
     """The median over seeds of ``method``'s median translation error (m) on ``split`` at each of
@@ -175,8 +181,7 @@ def crossing_lines(rows: list[dict[str, object]], splits: list[str], target_m: f
         frames = size_frames(rows, size)[-fit_points:]
         if len(frames) < 2:
             continue
-        largest = [r for r in rows if r["input"] == size and int(r["frames"]) == int(frames[-1])]  # type: ignore[call-overload]
-        cpu_h_per_frame = float(np.mean([float(r["train_cpu_min"]) for r in largest])) / 60.0 / frames[-1]  # type: ignore[arg-type]
+        cpu_h_per_frame = float(cpu_minutes(rows, size, frames[-1:])[0]) / 60.0 / frames[-1]
         for method in PLOTTED:
             for split in splits:
                 median = median_curve(rows, size, method, split, frames)
@@ -212,19 +217,16 @@ def write_outputs(out: Path, rows: list[dict[str, object]], splits: list[str], t
     write_text_atomic(out / "curve.csv", table.getvalue())
     write_text_atomic(out / "curve.md", curve_markdown(rows, splits, target_m))
     sizes = sorted({str(r["input"]) for r in rows})
+    by_cost = {}
     for size in sizes:
         frames = size_frames(rows, size)
         curves = {(method, split): (frames, median_curve(rows, size, method, split, frames))
                   for method in PLOTTED for split in splits}
         plot_learning_curve(out / f"curve_{size}.png", curves, f"input {size}, median over seeds", target_m=target_m)
+        cpu_min = cpu_minutes(rows, size, frames)
+        by_cost.update({(f"{method}, {size}", split): (cpu_min, curves[method, split][1])
+                        for method in COMPARED for split in splits})
     if len(sizes) > 1:
-        by_cost = {}
-        for size in sizes:
-            frames = size_frames(rows, size)
-            cpu_min = np.array([np.mean([float(r["train_cpu_min"]) for r in rows  # type: ignore[arg-type]
-                                         if r["input"] == size and r["frames"] == f]) for f in frames])
-            by_cost.update({(f"{method}, {size}", split): (cpu_min, median_curve(rows, size, method, split, frames))
-                            for method in COMPARED for split in splits})
         plot_learning_curve(out / "curve_inputs.png", by_cost, "by input size, against the training cost "
                             "(median over seeds)", "training CPU minutes (two trainings)", target_m)
 
@@ -240,7 +242,7 @@ def merged_rows(out: Path, points: list[tuple[int, InputSize, int]]) -> list[dic
     with path.open(newline="", encoding="utf-8") as stream:
         for row in csv.DictReader(stream):
             typed: dict[str, object] = {**row, "frames": int(row["frames"]), "seed": int(row["seed"])}
-            typed.update({k: float(row[k]) for k in FIELDS[5:]})
+            typed.update({k: float(row[k]) for k in MEASURED})
             if (typed["frames"], row["input"], typed["seed"]) not in ours:
                 kept.append(typed)
     return kept

@@ -154,7 +154,6 @@ def test_restarts_leave_a_lower_optimum_for_the_highest():
         FineConfig(near_restarts=-1)
 
 
-
 def _near_peak() -> _TwoPeaks:
     """The higher peak narrow and beside the start's, off two axes at once."""
     return _TwoPeaks(high=(0.0, 0.0, 0.0, 0.2, 0.2, 0.0), width=0.06)

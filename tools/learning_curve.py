@@ -237,12 +237,18 @@ def merged_rows(out: Path, points: list[tuple[int, InputSize, int]]) -> list[dic
     path = out / "curve.csv"
     if not path.is_file():
         return []
+    from fusionloc.errors import InputError
+
     ours = {(frames, size.name, seed) for frames, size, seed in points}
     kept = []
     with path.open(newline="", encoding="utf-8") as stream:
-        for row in csv.DictReader(stream):
-            typed: dict[str, object] = {**row, "frames": int(row["frames"]), "seed": int(row["seed"])}
-            typed.update({k: float(row[k]) for k in MEASURED})
+        for line, row in enumerate(csv.DictReader(stream), 2):
+            try:
+                typed: dict[str, object] = {**row, "frames": int(row["frames"]), "seed": int(row["seed"])}
+                typed.update({k: float(row[k]) for k in MEASURED})
+            except (KeyError, TypeError, ValueError) as err:
+                raise InputError(f"{path} line {line}: expected the columns {', '.join(FIELDS)} (frames and seed "
+                                 f"integers, {', '.join(MEASURED)} numbers), got {err!r}") from err
             if (typed["frames"], row["input"], typed["seed"]) not in ours:
                 kept.append(typed)
     return kept
@@ -275,10 +281,10 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"{args.dataset}: not a dataset folder (no dataset.yaml)")
     config = PRESETS[args.preset]
     sizes = args.inputs or [InputSize(config.dataset_size, config.crop)]
-    args.out.mkdir(parents=True, exist_ok=True)
-    demo = Demo(args.out, config)
     points = [(f, s, seed) for s in sizes for f in args.frames for seed in args.seeds]
     rows = merged_rows(args.out, points) if args.merge else []
+    args.out.mkdir(parents=True, exist_ok=True)
+    demo = Demo(args.out, config)
     for k, (frames, size, seed) in enumerate(points, 1):
         print(f"\n## point {k} of {len(points)}: {frames or 'all'} frames, input {size.name}, seed {seed}",
               flush=True)

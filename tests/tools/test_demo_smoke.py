@@ -81,10 +81,20 @@ def test_tiny_demo_runs_the_whole_pipeline(tmp_path):
     assert (curve / "curve.csv").read_text().splitlines() == rows
 
 
-def test_learning_curve_bad_input(tmp_path):
+def test_learning_curve_bad_input(tmp_path, capsys):
     from fusionloc.tools.learning_curve import main
 
     assert main([str(tmp_path), "-o", str(tmp_path / "c"), "--frames", "10"]) == 1
     assert not (tmp_path / "c").exists()
     with pytest.raises(SystemExit):
         main([str(tmp_path), "-o", str(tmp_path / "c"), "--frames", "10", "--inputs", "114x64:200"])
+    # --merge with an earlier curve.csv that is not one: a one-line error naming the file, nothing trained or written
+    (tmp_path / "dataset.yaml").write_text("fusionloc_dataset: 1\n")
+    broken = tmp_path / "c" / "curve.csv"
+    broken.parent.mkdir()
+    broken.write_text("frames,input,seed\nten,114x64-c64,0\n")
+    capsys.readouterr()
+    assert main([str(tmp_path), "-o", str(tmp_path / "c"), "--frames", "10", "--merge"]) == 1
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and f"{broken} line 2: expected the columns frames, input" in error
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == ["curve.csv"]

@@ -14,10 +14,13 @@ import torch
 from numpy.typing import NDArray
 from torch.utils.data import DataLoader
 
+from fusionloc.dataset.layout import read_manifest
 from fusionloc.errors import TrainingError
+from fusionloc.reloc.appearance import AppearanceModel, colour_features
 from fusionloc.reloc.augment import blank_colour
 from fusionloc.reloc.checkpoint import CHECKPOINTS, load_checkpoint
 from fusionloc.reloc.data import (
+    FrameReader,
     Normalization,
     PoseDataset,
     channel_count,
@@ -56,16 +59,27 @@ class Predictor:
     """A trained PoseNet with the normalisation and label frame of its training split. ``range_only``
     (rgbd models): every query's colour is replaced by the training mean colour, as RGB dropout did in
     training, so the network localises from the range channel alone, which another season's light
-    and foliage change less than the colours."""
+    and foliage change less than the colours. ``gated`` (rgbd models): only the colour of queries
+    unlike every training frame is replaced (:mod:`fusionloc.reloc.appearance`)."""
 
     def __init__(self, checkpoint: dict, device: str = "cpu", source: str = "checkpoint",
-                 range_only: bool = False) -> None:
+                 range_only: bool = False, gated: bool = False) -> None:
         cfg = checkpoint["config"]
         self.source = source
         self.channels: str = cfg["channels"]
-        if range_only and self.channels != "rgbd":
-            raise TrainingError(f"{source}: range-only queries need an rgbd model, this one is {self.channels}")
+        for flag, given in (("range-only", range_only), ("gated", gated)):
+            if given and self.channels != "rgbd":
+                raise TrainingError(f"{source}: {flag} queries need an rgbd model, this one is {self.channels}")
+        if range_only and gated:
+            raise TrainingError(f"{source}: a query is either range-only or gated, not both")
         self.range_only = range_only
+        self.gated = gated
+        self.train_dataset = Path(str(cfg.get("dataset") or ""))
+        self.train_split: str = str(cfg.get("train_split", "train"))
+        self.train_frames = int(cfg.get("train_frames", 0))
+        self._appearance: AppearanceModel | None = None
+        # familiar (N,) of the last gated predict_split: True where the colour was used
+        self.last_familiar: NDArray[np.bool_] | None = None
         self.resize_wh: tuple[int, int] = (int(cfg["resize"][0]), int(cfg["resize"][1]))
         self.crop: int = int(cfg["crop"])
         # runs from before the field: metres
@@ -84,12 +98,48 @@ class Predictor:
             raise TrainingError(f"{self.source}: model expects rgbd input but {Path(dataset_dir) / split} has no "
                                 "range/ folder (train with --channels rgb or build the dataset with range)")
 
+    def centre_crop(self, image_hwc: NDArray[np.float32]) -> NDArray[np.float32]:
+        row, col = crop_offsets(image_hwc.shape[:2], self.crop, None)
+        return image_hwc[row:row + self.crop, col:col + self.crop]
+
+    def split_colour_features(self, dataset_dir: str | os.PathLike[str], split: str,
+                              frames: int = 0) -> NDArray[np.float64]:
+        """(N,15) colour statistics of the centre crop of each frame of ``split`` (``frames`` evenly
+        spaced ones, 0 = all) at the network's input size."""
+        reader = FrameReader(dataset_dir, read_manifest(dataset_dir, split).evenly_spaced(frames), "rgb",
+                             self.resize_wh)
+        return np.stack([colour_features(self.centre_crop(reader.load(i))) for i in range(len(reader))])
+
+    def appearance(self, dataset_dir: str | os.PathLike[str] | None = None) -> AppearanceModel:
+        """The appearance model of the frames the network was trained on, read from ``dataset_dir``
+        (default: the run's own dataset) once."""
+        if self._appearance is None:
+            root = Path(dataset_dir) if dataset_dir is not None else self.train_dataset
+            if not (root / self.train_split).is_dir():
+                raise TrainingError(f"{self.source}: gated queries need the training split {self.train_split!r} "
+                                    f"of the run's dataset, not found under {root} (give the dataset folder)")
+            self._appearance = AppearanceModel.fit(self.split_colour_features(root, self.train_split,
+                                                                              self.train_frames),
+                                                   f"{root / self.train_split}")
+        return self._appearance
+
     def predict_split(self, dataset_dir: str | os.PathLike[str], split: str,
                       batch_size: int = 32, workers: int = 0) -> NDArray[np.float64]:
-        """T_world_cam (N,4,4) float64 for every frame of ``split``, in manifest order."""
-        data = PoseDataset(dataset_dir, split, self.channels, self.resize_wh, self.crop, self.norm, train=False,
-                           range_only=self.range_only, range_encoding=self.range_encoding)
+        """T_world_cam (N,4,4) float64 for every frame of ``split``, in manifest order; gated: the
+        colour query where the frame is familiar, the range-only one elsewhere (``last_familiar``)."""
         self.check_dataset(dataset_dir, split)
+        if not self.gated:
+            return self._predict_split(dataset_dir, split, self.range_only, batch_size, workers)
+        familiar = self.appearance(dataset_dir).familiar(self.split_colour_features(dataset_dir, split))
+        T_colour = self._predict_split(dataset_dir, split, False, batch_size, workers)
+        T_range = self._predict_split(dataset_dir, split, True, batch_size, workers)
+        self.last_familiar = familiar
+        return np.where(familiar[:, None, None], T_colour, T_range)
+
+    def _predict_split(self, dataset_dir: str | os.PathLike[str], split: str, range_only: bool,
+                       batch_size: int, workers: int) -> NDArray[np.float64]:
+        data = PoseDataset(dataset_dir, split, self.channels, self.resize_wh, self.crop, self.norm, train=False,
+                           range_only=range_only, range_encoding=self.range_encoding)
         loader = make_loader(data, batch_size, workers, self.device.type == "cuda")
         xyz, q, _, _ = predict_labels(self.net, loader, self.device)
         return poses_from_labels(xyz, q, self.norm.position_mean_m)
@@ -110,10 +160,8 @@ class Predictor:
                                     f"got {range_mm.dtype} {range_mm.shape}")
         else:
             range_mm = None
-        image = stack_channels(rgb, range_mm, self.resize_wh, "frame", self.range_encoding)
-        row, col = crop_offsets(image.shape[:2], self.crop, None)
-        image = image[row:row + self.crop, col:col + self.crop]
-        if self.range_only:
+        image = self.centre_crop(stack_channels(rgb, range_mm, self.resize_wh, "frame", self.range_encoding))
+        if self.range_only or (self.gated and not self.appearance().familiar(colour_features(image))[0]):
             blank_colour(image, self.norm.mean)
         batch = to_tensor(image, self.norm)[None].to(self.device)
         xyz, q = self.net(batch)
@@ -121,9 +169,9 @@ class Predictor:
 
 
 def load_run(run_dir: str | os.PathLike[str], device: str = "cpu", which: str = "best",
-             range_only: bool = False) -> Predictor:
+             range_only: bool = False, gated: bool = False) -> Predictor:
     """Predictor from ``run_dir/checkpoint_<which>.pt`` (``which``: 'best', 'last' or 'swa')."""
     if which not in CHECKPOINTS:
         raise TrainingError(f"which: expected one of {sorted(CHECKPOINTS)}, got {which!r}")
     path = Path(run_dir) / CHECKPOINTS[which]
-    return Predictor(load_checkpoint(path), device=device, source=str(path), range_only=range_only)
+    return Predictor(load_checkpoint(path), device=device, source=str(path), range_only=range_only, gated=gated)

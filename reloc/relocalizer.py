@@ -100,12 +100,14 @@ class Relocalizer:
     def __init__(self, run: str | os.PathLike[str] | Any, calib: Calibration, pf_config: FilterConfig | None = None,
                  *, use_pf: bool = True, settings: RenderSettings | None = None, device: str = "cpu",
                  which: str = "best", rng: RngLike = 0, map_model: MapModel | None = None,
-                 icp: IcpRefiner | None = None, range_only: bool = False,
+                 icp: IcpRefiner | None = None, range_only: bool = False, gated: bool = False,
                  odometry: OdometryConfig | None = None) -> None:
         if isinstance(run, (str, os.PathLike)):
             from fusionloc.reloc.inference import load_run
 
-            self.predictor = load_run(run, device=device, which=which, range_only=range_only)
+            self.predictor = load_run(run, device=device, which=which, range_only=range_only, gated=gated)
+            if gated:
+                self.predictor.appearance()  # read the training frames now, not at the first frame
             self.settings = settings or render_settings(run, self.predictor)
         else:  # an already loaded Predictor
             self.predictor = run

@@ -1,5 +1,6 @@
 """Table 2 of Jo et al. 2019: median pose errors of the four systems on each test split; beside them
-the rgbd network queried on its range channel alone (``--range-only``), the filters driven by LiDAR
+the rgbd network queried on its range channel alone (``--range-only``) or on its range channel where
+the image is unlike the training season (``--gated``), the filters driven by LiDAR
 odometry and the odometry consensus of the CNN poses (``--odometry``) and, with a LiDAR map, the rows
 "Proposed + map" and "+ ICP"."""
 
@@ -16,13 +17,14 @@ from fusionloc.errors import FilterError
 class System:
     """One row of Table 2: the network's input channels, whether the particle filter runs, the
     evaluation section its errors come from ('raw', 'pf', 'odom', 'cons', or with a map 'map' and 'icp') and whether
-    the rgbd network is queried on range alone."""
+    the rgbd network is queried on range alone or gated by appearance."""
 
     name: str
     channels: str
     pf: bool
     section: str = ""
     range_only: bool = False
+    gated: bool = False
 
     @property
     def source(self) -> str:
@@ -30,12 +32,13 @@ class System:
 
     @property
     def query(self) -> str:
-        return query_name(self.channels, self.range_only)
+        return query_name(self.channels, self.range_only, self.gated)
 
 
-def query_name(channels: str, range_only: bool) -> str:
-    """The network and its input: 'rgb', 'rgbd' or 'rgbd-range' (the name of its evaluation folders)."""
-    return f"{channels}-range" if range_only else channels
+def query_name(channels: str, range_only: bool, gated: bool = False) -> str:
+    """The network and its input: 'rgb', 'rgbd', 'rgbd-range' or 'rgbd-gated' (the name of its
+    evaluation folders)."""
+    return f"{channels}-range" if range_only else f"{channels}-gated" if gated else channels
 
 
 SYSTEMS = (
@@ -61,6 +64,14 @@ CONSENSUS_SYSTEMS = (
     System("PoseNet+Depth + consensus", "rgbd", False, "cons"),
 )
 RANGE_CONSENSUS_SYSTEMS = (System("PoseNet+Depth, range only + consensus", "rgbd", False, "cons", range_only=True),)
+# the rgbd network with its colour where the image looks like the training season and on range alone
+# elsewhere (eval-reloc --table ... --gated; fusionloc.reloc.appearance)
+GATED_SYSTEMS = (
+    System("PoseNet+Depth, gated", "rgbd", False, gated=True),
+    System("Proposed, gated", "rgbd", True, gated=True),
+)
+GATED_ODOMETRY_SYSTEMS = (System("Proposed, gated + odometry", "rgbd", True, "odom", gated=True),
+                          System("PoseNet+Depth, gated + consensus", "rgbd", False, "cons", gated=True))
 MAP_ODOMETRY_NOTE = "The filter of the map rows predicts with LiDAR odometry (--odometry)."
 # and with a LiDAR map of the training split (eval-reloc --table ... --map MAP)
 MAP_SYSTEMS = (
@@ -68,15 +79,17 @@ MAP_SYSTEMS = (
     System("+ ICP", "rgbd", True, "icp"),
 )
 OPTIONAL_SYSTEMS = (RANGE_SYSTEMS + ODOMETRY_SYSTEMS + RANGE_ODOMETRY_SYSTEMS + CONSENSUS_SYSTEMS
-                    + RANGE_CONSENSUS_SYSTEMS + MAP_SYSTEMS)
+                    + RANGE_CONSENSUS_SYSTEMS + GATED_SYSTEMS + GATED_ODOMETRY_SYSTEMS + MAP_SYSTEMS)
 
 
-def table_systems(*, range_only: bool, odometry: bool, mapped: bool) -> tuple[System, ...]:
+def table_systems(*, range_only: bool, odometry: bool, mapped: bool, gated: bool = False) -> tuple[System, ...]:
     """The rows of a table with these options, in the order they are printed."""
     chosen = set(SYSTEMS)
     chosen |= set(RANGE_SYSTEMS) if range_only else set()
     chosen |= set(ODOMETRY_SYSTEMS + CONSENSUS_SYSTEMS) if odometry else set()
     chosen |= set(RANGE_ODOMETRY_SYSTEMS + RANGE_CONSENSUS_SYSTEMS) if range_only and odometry else set()
+    chosen |= set(GATED_SYSTEMS) if gated else set()
+    chosen |= set(GATED_ODOMETRY_SYSTEMS) if gated and odometry else set()
     chosen |= set(MAP_SYSTEMS) if mapped else set()
     return tuple(s for s in SYSTEMS + OPTIONAL_SYSTEMS if s in chosen)
 

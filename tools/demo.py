@@ -217,7 +217,8 @@ def ordering_findings(table_dir: Path, splits: list[str], target_m: float) -> li
         variants_text = "".join(
             f"; {name} {t[name]:.2f} m (target: {'met' if t[name] <= target_m else 'not met'})"
             for name in ("Proposed, range only", "Proposed + odometry", "Proposed, range only + odometry",
-                         "PoseNet+Depth + consensus", "PoseNet+Depth, range only + consensus") if name in t)
+                         "PoseNet+Depth + consensus", "PoseNet+Depth, range only + consensus", "Proposed, gated",
+                         "Proposed, gated + odometry", "PoseNet+Depth, gated + consensus") if name in t)
         r_rgb, r_rgbd = m["rgb"]["raw"]["rotation_median_deg"], m["rgbd"]["raw"]["rotation_median_deg"]
         best = min((row.name for row in SYSTEMS), key=t.__getitem__)
         lines.append(
@@ -291,8 +292,8 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     splits = ["val", *(s for s in c.drive_images if s.startswith("test"))]
     table2 = demo.run("Table 2", [
         "eval-reloc", "--table", demo.path("run_rgb"), demo.path("run_rgbd"), "--splits", *splits,
-        "--sigma-from", "val", "--particles", str(c.particles), "--range-only", "--odometry",
-        "--map", demo.path("map"), "-o", demo.path("table2"), "--overwrite"],
+        "--sigma-from", "val", "--particles", str(c.particles), "--range-only", "--gated",
+        "--odometry", "--map", demo.path("map"), "-o", demo.path("table2"), "--overwrite"],
         capture=True)
 
     findings = ordering_findings(out / "table2", splits, c.proposed_target_m)
@@ -377,7 +378,9 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         "(docs/method.md). The rows "
         "\"..., range only\" query the same rgbd network with its colour replaced by the training mean colour "
         "(`--range-only`), as RGB dropout showed it samples in training: another season changes the colours more "
-        "than the range.",
+        "than the range. The rows \"..., gated\" query it with its colour where the image's colour statistics are "
+        "within those of the training frames and on range alone elsewhere (`--gated`), so one command serves every "
+        "season.",
         "",
         "```",
         table2.rstrip(),

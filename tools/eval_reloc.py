@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import argparse
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +62,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default 2)")
     parser.add_argument("--range-only", action="store_true", help="query the rgbd network on its range channel "
                         "alone (RUN: every output; --table: two more rows); for a season other than the training one")
+    parser.add_argument("--gated", action="store_true", help="query the rgbd network on its range channel alone "
+                        "where the image is unlike every training frame's colour statistics, with its colour "
+                        "elsewhere (RUN: every output; --table: more rows)")
     parser.add_argument("--device", default="cpu", help="torch device for the network (default cpu)")
     parser.add_argument("--batch-size", type=positive_int, default=32, help="inference batch size")
     parser.add_argument("--which", choices=("best", "last", "swa"), default="best",
@@ -88,8 +91,11 @@ def _mode(args: argparse.Namespace) -> str:
     for flag, given in (("--map", args.map is not None), ("--odometry", args.odometry)):
         if given and mode == "pred":
             raise UsageError(f"{flag} needs the scans of a dataset split: use it with RUN --split NAME or --table")
-    if args.range_only and mode == "pred":
-        raise UsageError("--range-only queries a network: use it with RUN --split NAME or --table")
+    for flag, given in (("--range-only", args.range_only), ("--gated", args.gated)):
+        if given and mode == "pred":
+            raise UsageError(f"{flag} queries a network: use it with RUN --split NAME or --table")
+    if args.range_only and args.gated and mode == "run":
+        raise UsageError("RUN: give one of --range-only and --gated (--table takes both)")
     if args.sigma_from and mode == "pred":
         raise UsageError("--sigma-from needs a run (RUN or --table); with --pred give --sigma-position and "
                          "--sigma-orientation")
@@ -118,6 +124,26 @@ def run_filter_config(predictor: Any, dataset: Path, args: argparse.Namespace) -
     return config, map_config
 
 
+def split_filter_configs(predictor: Any, run_dir: str, dataset: Path,
+                         args: argparse.Namespace) -> Callable[[str], tuple[Any, Any]]:
+    """split -> the filter and map settings of :func:`run_filter_config`. A gated query has two, matched
+    to the network's errors with its colour and on range alone; a split takes those of the query most
+    of its frames get."""
+    if not predictor.gated:
+        fixed = run_filter_config(predictor, dataset, args)
+        return lambda split: fixed
+    from fusionloc.reloc.inference import load_run
+
+    by_mode = {familiar: run_filter_config(load_run(run_dir, device=args.device, which=args.which,
+                                                    range_only=not familiar), dataset, args)
+               for familiar in (True, False)}
+
+    def for_split(split: str) -> tuple[Any, Any]:
+        familiar = predictor.appearance(dataset).familiar(predictor.split_colour_features(dataset, split))
+        return by_mode[bool(familiar.mean() >= 0.5)]
+    return for_split
+
+
 def consensus_config(args: argparse.Namespace) -> Any:
     """The ConsensusConfig of --consensus-window and --consensus-radius."""
     from fusionloc.reloc.consensus import ConsensusConfig
@@ -134,6 +160,16 @@ def load_map(args: argparse.Namespace, map_config: Any) -> tuple[Any, Any, Any]:
     log.info("map %s: %d points of split %r in frame %r", args.map, len(lidar_map), lidar_map.info.get("split"),
              lidar_map.frame)
     return (lidar_map, *map_stage(lidar_map, map_config, "--sigma-from SPLIT"))
+
+
+def gate_info(predictor: Any) -> dict[str, Any]:
+    """For a gated query: how many frames of the last split were familiar (queried with their colour)."""
+    familiar = predictor.last_familiar if predictor.gated else None
+    if familiar is None:
+        return {}
+    log.info("gated query: %d of %d frames look like the training season (queried with their colour)",
+             int(familiar.sum()), len(familiar))
+    return {"gated": {"familiar_frames": int(familiar.sum()), "frames": len(familiar)}}
 
 
 def _report(ev: Any, out: Path) -> None:
@@ -157,9 +193,12 @@ def _run_mode(args: argparse.Namespace) -> int:
     from fusionloc.reloc.split_eval import evaluate_map, evaluate_run, run_dataset, split_motions
 
     dataset = run_dataset(args.run, args.dataset)
-    predictor = load_run(args.run, device=args.device, which=args.which, range_only=args.range_only)
+    predictor = load_run(args.run, device=args.device, which=args.which, range_only=args.range_only,
+                         gated=args.gated)
     filtering = args.pf or args.map is not None or args.odometry
-    config, map_config = run_filter_config(predictor, dataset, args) if filtering else (None, None)
+    config, map_config = (None, None)
+    if filtering:
+        config, map_config = split_filter_configs(predictor, args.run, dataset, args)(args.split)
     ev = evaluate_run(predictor, args.run, dataset, args.split, config if args.pf else None,
                       batch_size=args.batch_size, seed=args.seed)
     if args.odometry:
@@ -172,7 +211,7 @@ def _run_mode(args: argparse.Namespace) -> int:
     info = {"source": {"run": str(args.run), "dataset": str(dataset), "split": args.split,
                        "channels": predictor.channels, "range_only": args.range_only, "checkpoint": args.which,
                        "sigma_from": args.sigma_from, "map": None if args.map is None else str(args.map),
-                       "odometry": args.odometry}}
+                       "odometry": args.odometry, **gate_info(predictor)}}
     write_evaluation(args.output, ev, train_positions_m=predictor.train_positions_m, info=info,
                      title=f"{args.split} ({predictor.channels})", overwrite=args.overwrite)
     _report(ev, args.output)
@@ -219,22 +258,26 @@ def _table_mode(args: argparse.Namespace) -> int:
     from fusionloc.reloc.split_eval import evaluate_map, evaluate_run, run_dataset, split_motions
     from fusionloc.reloc.table2 import MAP_ODOMETRY_NOTE, format_table2, query_name, table_systems
 
-    systems = table_systems(range_only=args.range_only, odometry=args.odometry, mapped=args.map is not None)
+    systems = table_systems(range_only=args.range_only, odometry=args.odometry, mapped=args.map is not None,
+                            gated=args.gated)
     results: dict[str, dict[str, tuple[float, float]]] = {s.name: {} for s in systems}
-    # (run, channels, range only): each query of a network, named as System.query names it
-    queries = [(args.table[0], "rgb", False), (args.table[1], "rgbd", False)]
-    queries += [(args.table[1], "rgbd", True)] if args.range_only else []
+    # (run, channels, range only, gated): each query of a network, named as System.query names it
+    queries = [(args.table[0], "rgb", False, False), (args.table[1], "rgbd", False, False)]
+    queries += [(args.table[1], "rgbd", True, False)] if args.range_only else []
+    queries += [(args.table[1], "rgbd", False, True)] if args.gated else []
     motions: dict[tuple[Path, str], Any] = {}  # each split's odometry, shared by the queries
     with atomic_dir(args.output, overwrite=args.overwrite) as tmp:
-        for run_dir, channels, range_only in queries:
-            predictor = load_run(run_dir, device=args.device, which=args.which, range_only=range_only)
+        for run_dir, channels, range_only, gated in queries:
+            predictor = load_run(run_dir, device=args.device, which=args.which, range_only=range_only, gated=gated)
             if predictor.channels != channels:
                 raise FilterError(f"{run_dir}: Table 2 needs a {channels} run here, this run is {predictor.channels}")
-            query = query_name(channels, range_only)
+            query = query_name(channels, range_only, gated)
             dataset = run_dataset(run_dir, args.dataset)
-            config, map_config = run_filter_config(predictor, dataset, args)
+            configs = split_filter_configs(predictor, run_dir, dataset, args)
+            config, map_config = configs(args.splits[0])
             mapping = load_map(args, map_config) if args.map is not None and query == "rgbd" else None
             for split in args.splits:
+                config, _ = configs(split)
                 ev = evaluate_run(predictor, run_dir, dataset, split, config, batch_size=args.batch_size,
                                   seed=args.seed)
                 if args.odometry:
@@ -249,7 +292,7 @@ def _table_mode(args: argparse.Namespace) -> int:
                 info = {"source": {"run": str(run_dir), "dataset": str(dataset), "split": split,
                                    "channels": channels, "range_only": range_only, "checkpoint": args.which,
                                    "sigma_from": args.sigma_from, "map": None if mapping is None else str(args.map),
-                                   "odometry": args.odometry}}
+                                   "odometry": args.odometry, **gate_info(predictor)}}
                 write_evaluation(tmp / f"{split}_{query}", ev, train_positions_m=predictor.train_positions_m,
                                  info=info, title=f"{split} ({query})", overwrite=True)
         notes = [MAP_ODOMETRY_NOTE] if args.map is not None and args.odometry else []

@@ -60,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "largest set within 2 position sigmas averaged) instead of the filter's estimate")
     parser.add_argument("--range-only", action="store_true", help="query the rgbd network on its range channel "
                         "alone (the colour replaced by the training mean); for a season other than the training one")
+    parser.add_argument("--gated", action="store_true", help="query the rgbd network on its range channel alone "
+                        "for images unlike every training frame's colour statistics, with their colour otherwise "
+                        "(needs the run's dataset)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--which", choices=("best", "last", "swa"), default="best",
                         help="checkpoint to load (swa: the weight average of train-reloc --swa-epochs)")
@@ -123,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
         map_model, icp = (None, None) if args.map is None else load_map_stage(args.map, args.run, args.filter_from)
         reloc = Relocalizer(args.run, dataclasses.replace(calib, camera=camera), config, use_pf=not args.no_pf,
                             device=args.device, which=args.which, rng=args.seed, map_model=map_model, icp=icp,
-                            range_only=args.range_only, odometry=OdometryConfig() if args.odometry else None)
+                            range_only=args.range_only, gated=args.gated,
+                            odometry=OdometryConfig() if args.odometry else None)
         image = bag.resolve_topic(args.image_topic, IMAGE_TYPES, "image")
         lidar = None
         scans_used = args.map is not None or args.odometry
@@ -205,7 +209,8 @@ def _evaluate(args: argparse.Namespace, eval_dir: Path, stamps_ns: Any, T_raw: A
         ev = dataclasses.replace(ev, consensus=ConsensusSequence(agreed.T_world_cam[index], agreed.support[index],
                                                                  agreed.radius_m, agreed.config))
     info = {"source": {"bag": str(args.bag), "run": str(args.run), "gt": str(args.gt), "channels": reloc.channels,
-                       "range_only": args.range_only, "odometry": args.odometry, "consensus": args.consensus,
+                       "range_only": args.range_only, "gated": args.gated, "odometry": args.odometry,
+                       "consensus": args.consensus,
                        "frames_relocalized": int(len(stamps_ns)),
                        "frames_with_ground_truth": int(len(index))}}
     write_evaluation(eval_dir, ev, train_positions_m=reloc.predictor.train_positions_m, info=info,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import yaml
@@ -198,3 +199,72 @@ def test_table2_range_only_rows(tiny_runs: tuple[Path, Path, Path], tmp_path: Pa
     assert eval_main(["--table", str(run_rgb), str(run_rgb), "--splits", "test1", "--range-only",
                       "-o", str(tmp_path / "x")]) == 1
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+@pytest.fixture(scope="module")
+def seasons_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
+    """A dataset whose test2 is test1 under snow (every colour lifted towards white), and an rgb and
+    an rgbd run trained for one epoch on its 20 training frames."""
+    root = tmp_path_factory.mktemp("seasons")
+    dataset = write_tiny_dataset(root / "data", {"train": 20, "test1": 6, "test2": 6}, size_wh=(80, 64))
+    for path in sorted((dataset / "test2" / "rgb").glob("*.png")):
+        bgr = cv2.imread(str(path))
+        cv2.imwrite(str(path), (0.3 * bgr + 170.0).astype(np.uint8))
+    runs = []
+    for channels in ("rgb", "rgbd"):
+        run = root / f"run_{channels}"
+        assert train_main([str(dataset), "-o", str(run), "--channels", channels, "--epochs", "1", "--batch-size",
+                           "4", "--resize", "80x64", "--crop", "64", "--workers", "0", "--no-progress",
+                           "--threads", "1"]) == 0
+        runs.append(run)
+    return dataset, runs[0], runs[1]
+
+
+def test_gated_queries_use_the_colour_of_the_training_season_only(seasons_run: tuple[Path, Path, Path]) -> None:
+    from fusionloc.errors import TrainingError
+    from fusionloc.reloc.inference import load_run
+
+    dataset, run_rgb, run_rgbd = seasons_run
+    full, ranged, gated = load_run(run_rgbd), load_run(run_rgbd, range_only=True), load_run(run_rgbd, gated=True)
+    # the training season keeps its colour, the snow gets range alone
+    np.testing.assert_array_equal(gated.predict_split(dataset, "test1"), full.predict_split(dataset, "test1"))
+    assert gated.last_familiar is not None and gated.last_familiar.all()
+    np.testing.assert_array_equal(gated.predict_split(dataset, "test2"), ranged.predict_split(dataset, "test2"))
+    assert not gated.last_familiar.any()
+    assert not np.allclose(ranged.predict_split(dataset, "test1"), full.predict_split(dataset, "test1"))
+    # one frame at a time as in a split
+    bgr = cv2.imread(str(sorted((dataset / "test2" / "rgb").glob("*.png"))[0]))
+    range_mm = cv2.imread(str(sorted((dataset / "test2" / "range").glob("*.png"))[0]), cv2.IMREAD_UNCHANGED)
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    np.testing.assert_array_equal(gated.predict(rgb, range_mm), ranged.predict(rgb, range_mm))
+    with pytest.raises(TrainingError, match="gated queries need an rgbd model"):
+        load_run(run_rgb, gated=True)
+    with pytest.raises(TrainingError, match="either range-only or gated"):
+        load_run(run_rgbd, range_only=True, gated=True)
+    with pytest.raises(TrainingError, match="gated queries need the training split 'train'"):
+        load_run(run_rgbd, gated=True).appearance(dataset / "test1")
+
+
+def test_table2_gated_rows(seasons_run: tuple[Path, Path, Path], tmp_path: Path,
+                           capsys: pytest.CaptureFixture[str]) -> None:
+    dataset, run_rgb, run_rgbd = seasons_run
+    out = tmp_path / "table"
+    assert eval_main(["--table", str(run_rgb), str(run_rgbd), "--splits", "test1", "test2", "--particles", "100",
+                      "--sigma-from", "test1", "--range-only", "--gated", "-o", str(out)]) == 0
+    rows = [r.split(" | ")[0] for r in (out / "table2.md").read_text().splitlines()[2:]]
+    assert rows[-2:] == ["| PoseNet+Depth, gated", "| Proposed, gated"]
+    metrics = {name: yaml.safe_load((out / name / "metrics.yaml").read_text())
+               for name in ("test1_rgbd", "test1_rgbd-gated", "test2_rgbd-range", "test2_rgbd-gated")}
+    assert metrics["test1_rgbd-gated"]["source"]["gated"] == {"familiar_frames": 6, "frames": 6}
+    assert metrics["test2_rgbd-gated"]["source"]["gated"] == {"familiar_frames": 0, "frames": 6}
+    # each split is filtered with the sigmas of the query its frames got
+    for colour, gated in (("test1_rgbd", "test1_rgbd-gated"), ("test2_rgbd-range", "test2_rgbd-gated")):
+        assert metrics[gated]["raw"] == metrics[colour]["raw"]
+        assert metrics[gated]["filter"]["config"] == metrics[colour]["filter"]["config"]
+    # the run mode: one kind of query at a time
+    assert eval_main([str(run_rgbd), "--split", "test2", "--range-only", "--gated", "-o", str(tmp_path / "x")]) == 2
+    assert "one of --range-only and --gated" in _one_line_error(capsys)
+    single = tmp_path / "single"
+    assert eval_main([str(run_rgbd), "--split", "test2", "--gated", "--pf", "--particles", "100",
+                      "--sigma-from", "test1", "-o", str(single)]) == 0
+    assert yaml.safe_load((single / "metrics.yaml").read_text())["raw"] == metrics["test2_rgbd-gated"]["raw"]

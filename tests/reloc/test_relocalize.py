@@ -220,3 +220,14 @@ def test_stored_frames_travel_in_the_checkpoint(drive: dict[str, Path], tmp_path
     with caplog.at_level("WARNING"):
         assert render_settings(moved, predictor).source == "network input size"
     assert "training dataset not found" in caplog.text
+
+
+def test_gated_relocalize_needs_enough_training_frames(drive: dict[str, Path], tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    # the drive's 8 training frames are too few for the 15 colour statistics of the appearance model
+    traj = tmp_path / "gated.tum"
+    assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]), "-o", str(traj),
+                       "--gated", "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "more frames than its 15 statistics" in err[0] and str(drive["data"] / "train") in err[0]
+    assert not traj.exists()

@@ -30,7 +30,8 @@ def test_tiny_demo_runs_the_whole_pipeline(tmp_path):
     table2 = (out / "table2" / "table2.md").read_text()
     for row in ("PoseNet", "PoseNet+Depth", "PoseNet+PF", "Proposed", "Proposed, range only", "PoseNet+PF + odometry",
                 "Proposed + odometry", "Proposed, range only + odometry", "PoseNet + consensus",
-                "PoseNet+Depth + consensus", "PoseNet+Depth, range only + consensus", "Proposed + map", "+ ICP"):
+                "PoseNet+Depth + consensus", "PoseNet+Depth, range only + consensus", "Proposed, gated",
+                "Proposed, gated + odometry", "PoseNet+Depth, gated + consensus", "Proposed + map", "+ ICP"):
         assert re.search(rf"^\| {re.escape(row)} \|", table2, re.MULTILINE), table2
     assert "predicts with LiDAR odometry" in table2
     # the odometry registered the test drive's scans: its filter ran on them, and so did the map's
@@ -40,6 +41,11 @@ def test_tiny_demo_runs_the_whole_pipeline(tmp_path):
     assert rgbd["cons"]["frames"] == rgbd["raw"]["frames"] and rgbd["consensus"]["radius_m"] > 0
     assert "cons_support" in (out / "table2" / "test1_rgbd" / "errors.csv").read_text().splitlines()[0]
     assert rgbd["icp"]["translation_median_m"] < 0.5
+    # the gate keeps some of the training season's colour (val; 24 training frames are few for its 15
+    # statistics) and drops all of winter's (test2)
+    gates = {split: yaml.safe_load((out / "table2" / f"{split}_rgbd-gated" / "metrics.yaml").read_text())["source"]
+             ["gated"] for split in ("val", "test2")}
+    assert gates["val"]["familiar_frames"] > gates["test2"]["familiar_frames"] == 0
     stamps, T = read_tum(out / "relocalize" / "test1_pf.tum")
     assert len(stamps) > 5 and np.all(np.diff(stamps) > 0)
     streamed = yaml.safe_load((out / "relocalize_map" / "test1_eval" / "metrics.yaml").read_text())

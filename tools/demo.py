@@ -7,9 +7,9 @@ Runs, as a user would, the console programs of the toolkit: a target sweep → `
 ``relocalize`` (with and without ``--map``) on the test1 recording, and writes
 ``OUT/report.md`` with the tables, pictures and the exact commands. Every split drives whole loops
 of the campus (both lanes and the U-turns). Sizes come from a preset (``demo``, about 15 minutes on
-2 CPU cores, docs/benchmarks.md; ``reproduce``, the same recipe at 4x the training frames with one
-learning-curve point; ``tiny``, the CI smoke test); they are not the paper's setting, and the report
-says so.
+2 CPU cores, docs/benchmarks.md; ``reproduce``, the same recipe on 4 training loops of 3 200 images
+(the demo: 1 loop of 400) with one learning-curve point; ``tiny``, the CI smoke test); they are
+not the paper's setting, and the report says so.
 """
 
 from __future__ import annotations
@@ -74,8 +74,9 @@ class DemoConfig:
 PRESETS = {
     "demo": DemoConfig(),
     # make reproduce: the same recipe at a larger scale, with one learning-curve point (docs/benchmarks.md)
-    "reproduce": DemoConfig(drive_images={"train": 1600, "val": 300, "test1": 300, "test2": 300},
-                            drive_loops={"train": 2.0, "val": 1.0, "test1": 1.0, "test2": 1.0}, epochs=32,
+    # (4 training loops: lower val errors than 2 and about 51 minutes, docs/benchmarks.md)
+    "reproduce": DemoConfig(drive_images={"train": 3200, "val": 300, "test1": 300, "test2": 300},
+                            drive_loops={"train": 4.0, "val": 1.0, "test1": 1.0, "test2": 1.0}, epochs=32,
                             curve_frames=400, proposed_target_m=1.5),
     "tiny": DemoConfig(sweep_poses=4, sweep_resolution="640x360",
                        drive_images={"train": 24, "val": 12, "test1": 12, "test2": 12},

@@ -127,7 +127,6 @@ class Predictor:
                       batch_size: int = 32, workers: int = 0) -> NDArray[np.float64]:
         """T_world_cam (N,4,4) float64 for every frame of ``split``, in manifest order; gated: the
         colour query where the frame is familiar, the range-only one elsewhere (``last_familiar``)."""
-        self.check_dataset(dataset_dir, split)
         if not self.gated:
             return self._predict_split(dataset_dir, split, self.range_only, batch_size, workers)
         familiar = self.appearance(dataset_dir).familiar(self.split_colour_features(dataset_dir, split))
@@ -140,6 +139,7 @@ class Predictor:
                        batch_size: int, workers: int) -> NDArray[np.float64]:
         data = PoseDataset(dataset_dir, split, self.channels, self.resize_wh, self.crop, self.norm, train=False,
                            range_only=range_only, range_encoding=self.range_encoding)
+        self.check_dataset(dataset_dir, split)
         loader = make_loader(data, batch_size, workers, self.device.type == "cuda")
         xyz, q, _, _ = predict_labels(self.net, loader, self.device)
         return poses_from_labels(xyz, q, self.norm.position_mean_m)

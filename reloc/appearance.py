@@ -2,8 +2,8 @@
 
 A query's colour statistics (per channel: the mean of each quarter of the centre crop and the
 standard deviation over the crop, 15 values) are compared with their distribution over the training
-frames by the squared Mahalanobis distance d² = (f - μ)ᵀ Σ⁻¹ (f - μ). An image farther than every
-training frame (another season's foliage, ground or light) is *unfamiliar*: a gated query
+frames by the squared Mahalanobis distance d² = (f - μ)ᵀ Σ⁻¹ (f - μ). An image farther than any
+training frame lies from the others (another season's foliage, ground or light) is *unfamiliar*: a gated query
 (``eval-reloc --gated``, ``relocalize --gated``) gives the rgbd network its range channel alone for
 it, as a range-only query does, and its colour otherwise.
 """

@@ -78,8 +78,7 @@ class Predictor:
         self.train_split: str = str(cfg.get("train_split", "train"))
         self.train_frames = int(cfg.get("train_frames", 0))
         self._appearance: AppearanceModel | None = None
-        # familiar (N,) of the last gated predict_split: True where the colour was used
-        self.last_familiar: NDArray[np.bool_] | None = None
+        self._familiar: dict[tuple[str, str], NDArray[np.bool_]] = {}  # (dataset, split) -> split_familiar
         self.resize_wh: tuple[int, int] = (int(cfg["resize"][0]), int(cfg["resize"][1]))
         self.crop: int = int(cfg["crop"])
         # runs from before the field: metres
@@ -123,16 +122,23 @@ class Predictor:
                                                    f"{root / self.train_split}")
         return self._appearance
 
+    def split_familiar(self, dataset_dir: str | os.PathLike[str], split: str) -> NDArray[np.bool_]:
+        """(N,) True where a frame of ``split`` looks like the training frames (a gated query gives it
+        its colour); read once per split."""
+        key = (str(dataset_dir), split)
+        if key not in self._familiar:
+            self._familiar[key] = self.appearance(dataset_dir).familiar(self.split_colour_features(dataset_dir, split))
+        return self._familiar[key]
+
     def predict_split(self, dataset_dir: str | os.PathLike[str], split: str,
                       batch_size: int = 32, workers: int = 0) -> NDArray[np.float64]:
         """T_world_cam (N,4,4) float64 for every frame of ``split``, in manifest order; gated: the
-        colour query where the frame is familiar, the range-only one elsewhere (``last_familiar``)."""
+        colour query where the frame is familiar (:meth:`split_familiar`), the range-only one elsewhere."""
         if not self.gated:
             return self._predict_split(dataset_dir, split, self.range_only, batch_size, workers)
-        familiar = self.appearance(dataset_dir).familiar(self.split_colour_features(dataset_dir, split))
+        familiar = self.split_familiar(dataset_dir, split)
         T_colour = self._predict_split(dataset_dir, split, False, batch_size, workers)
         T_range = self._predict_split(dataset_dir, split, True, batch_size, workers)
-        self.last_familiar = familiar
         return np.where(familiar[:, None, None], T_colour, T_range)
 
     def _predict_split(self, dataset_dir: str | os.PathLike[str], split: str, range_only: bool,

@@ -74,7 +74,7 @@ class DemoConfig:
 PRESETS = {
     "demo": DemoConfig(),
     # make reproduce: the same recipe at a larger scale, with one learning-curve point (docs/benchmarks.md)
-    # (4 training loops: lower val errors than 2 and about 51 minutes, docs/benchmarks.md)
+    # (4 training loops: lower val errors than 2, 47.7 minutes on world 7, docs/benchmarks.md)
     "reproduce": DemoConfig(drive_images={"train": 3200, "val": 300, "test1": 300, "test2": 300},
                             drive_loops={"train": 4.0, "val": 1.0, "test1": 1.0, "test2": 1.0}, epochs=32,
                             curve_frames=400, proposed_target_m=1.5),

@@ -138,10 +138,7 @@ def split_filter_configs(predictor: Any, run_dir: str, dataset: Path,
                                                     range_only=not familiar), dataset, args)
                for familiar in (True, False)}
 
-    def for_split(split: str) -> tuple[Any, Any]:
-        familiar = predictor.appearance(dataset).familiar(predictor.split_colour_features(dataset, split))
-        return by_mode[bool(familiar.mean() >= 0.5)]
-    return for_split
+    return lambda split: by_mode[bool(predictor.split_familiar(dataset, split).mean() >= 0.5)]
 
 
 def consensus_config(args: argparse.Namespace) -> Any:
@@ -162,11 +159,11 @@ def load_map(args: argparse.Namespace, map_config: Any) -> tuple[Any, Any, Any]:
     return (lidar_map, *map_stage(lidar_map, map_config, "--sigma-from SPLIT"))
 
 
-def gate_info(predictor: Any) -> dict[str, Any]:
-    """For a gated query: how many frames of the last split were familiar (queried with their colour)."""
-    familiar = predictor.last_familiar if predictor.gated else None
-    if familiar is None:
+def gate_info(predictor: Any, dataset: Path, split: str) -> dict[str, Any]:
+    """For a gated query: how many frames of the split were familiar (queried with their colour)."""
+    if not predictor.gated:
         return {}
+    familiar = predictor.split_familiar(dataset, split)
     log.info("gated query: %d of %d frames look like the training season (queried with their colour)",
              int(familiar.sum()), len(familiar))
     return {"gated": {"familiar_frames": int(familiar.sum()), "frames": len(familiar)}}
@@ -211,7 +208,7 @@ def _run_mode(args: argparse.Namespace) -> int:
     info = {"source": {"run": str(args.run), "dataset": str(dataset), "split": args.split,
                        "channels": predictor.channels, "range_only": args.range_only, "checkpoint": args.which,
                        "sigma_from": args.sigma_from, "map": None if args.map is None else str(args.map),
-                       "odometry": args.odometry, **gate_info(predictor)}}
+                       "odometry": args.odometry, **gate_info(predictor, dataset, args.split)}}
     write_evaluation(args.output, ev, train_positions_m=predictor.train_positions_m, info=info,
                      title=f"{args.split} ({predictor.channels})", overwrite=args.overwrite)
     _report(ev, args.output)
@@ -274,8 +271,7 @@ def _table_mode(args: argparse.Namespace) -> int:
             query = query_name(channels, range_only, gated)
             dataset = run_dataset(run_dir, args.dataset)
             configs = split_filter_configs(predictor, run_dir, dataset, args)
-            config, map_config = configs(args.splits[0])
-            mapping = load_map(args, map_config) if args.map is not None and query == "rgbd" else None
+            mapping = load_map(args, configs(args.splits[0])[1]) if args.map is not None and query == "rgbd" else None
             for split in args.splits:
                 config, _ = configs(split)
                 ev = evaluate_run(predictor, run_dir, dataset, split, config, batch_size=args.batch_size,
@@ -292,7 +288,7 @@ def _table_mode(args: argparse.Namespace) -> int:
                 info = {"source": {"run": str(run_dir), "dataset": str(dataset), "split": split,
                                    "channels": channels, "range_only": range_only, "checkpoint": args.which,
                                    "sigma_from": args.sigma_from, "map": None if mapping is None else str(args.map),
-                                   "odometry": args.odometry, **gate_info(predictor)}}
+                                   "odometry": args.odometry, **gate_info(predictor, dataset, split)}}
                 write_evaluation(tmp / f"{split}_{query}", ev, train_positions_m=predictor.train_positions_m,
                                  info=info, title=f"{split} ({query})", overwrite=True)
         notes = [MAP_ODOMETRY_NOTE] if args.map is not None and args.odometry else []

@@ -228,9 +228,9 @@ def test_gated_queries_use_the_colour_of_the_training_season_only(seasons_run: t
     full, ranged, gated = load_run(run_rgbd), load_run(run_rgbd, range_only=True), load_run(run_rgbd, gated=True)
     # the training season keeps its colour, the snow gets range alone
     np.testing.assert_array_equal(gated.predict_split(dataset, "test1"), full.predict_split(dataset, "test1"))
-    assert gated.last_familiar is not None and gated.last_familiar.all()
+    assert gated.split_familiar(dataset, "test1").all()
     np.testing.assert_array_equal(gated.predict_split(dataset, "test2"), ranged.predict_split(dataset, "test2"))
-    assert not gated.last_familiar.any()
+    assert not gated.split_familiar(dataset, "test2").any()
     assert not np.allclose(ranged.predict_split(dataset, "test1"), full.predict_split(dataset, "test1"))
     # one frame at a time as in a split
     bgr = cv2.imread(str(sorted((dataset / "test2" / "rgb").glob("*.png"))[0]))

@@ -2,7 +2,8 @@
 
 A sample is ``(image (C,S,S) float32, xyz (3,) float32, q_wxyz (4,) float32)``: the RGB (and
 range) channels, resized to ``resize_wh`` when stored at another size, cropped to ``S`` (random
-in training, centred in evaluation) and normalised with per-channel statistics of the training
+in training; in evaluation centred, or ``crops`` crops spread across the width, a sample then
+being (K,C,S,S)) and normalised with per-channel statistics of the training
 split; RGB is scaled to [0, 1], range by the run's range encoding to metres (0 = no return) or to
 inverse range (1/m, 0 = no return, as for a return at infinity), either with or without the rows
 between the LiDAR's rings filled (:func:`encode_range`), before normalisation.
@@ -171,6 +172,14 @@ def crop_offsets(shape_hw: tuple[int, int], crop: int, rng: np.random.Generator 
     return int(rng.integers(0, height - crop + 1)), int(rng.integers(0, width - crop + 1))
 
 
+def evaluation_crops(image_hwc: NDArray[np.float32], crop: int, count: int) -> list[NDArray[np.float32]]:
+    """``count`` views of ``crop`` squares of ``image_hwc``, vertically centred, their left columns
+    spread evenly from the left edge to the right one (count 1: the centre crop of crop_offsets)."""
+    row, centre_col = crop_offsets(image_hwc.shape[:2], crop, None)
+    cols = [centre_col] if count == 1 else np.linspace(0, image_hwc.shape[1] - crop, count).round().astype(int)
+    return [image_hwc[row:row + crop, col:col + crop] for col in cols]
+
+
 def to_tensor(image_hwc: NDArray[np.float32], norm: Normalization) -> torch.Tensor:
     """Normalised (C,H,W) float32 tensor."""
     image = (image_hwc - norm.mean) / norm.std
@@ -200,15 +209,19 @@ class FrameReader:
 
 class PoseDataset(Dataset):
     """Samples of one split; ``train`` selects random crops and applies ``augment`` (seeded by seed,
-    epoch and index); ``range_only`` replaces the colour of every RGB-D sample by the training mean."""
+    epoch and index); ``range_only`` replaces the colour of every RGB-D sample by the training mean;
+    in evaluation ``crops`` > 1 gives each sample as a (crops,C,S,S) stack of :func:`evaluation_crops`."""
 
     def __init__(self, root: str | os.PathLike[str], split: str, channels: str, resize_wh: tuple[int, int],
                  crop: int, norm: Normalization, train: bool, seed: int = 0,
                  augment: Augmentation | None = None, frames: int = 0, range_only: bool = False,
-                 range_encoding: str = "metres") -> None:
+                 range_encoding: str = "metres", crops: int = 1) -> None:
         crop_offsets((resize_wh[1], resize_wh[0]), crop, None)
         if range_only and channel_count(channels) != 4:
             raise TrainingError(f"range only: needs rgbd samples, the channels are {channels!r}")
+        if crops < 1 or (train and crops != 1):
+            raise TrainingError(f"crops: expected 1 in training and >= 1 in evaluation, got {crops}")
+        self.crops = crops
         self.range_only = range_only
         self.reader = FrameReader(root, read_manifest(root, split).evenly_spaced(frames), channels, resize_wh,
                                   range_encoding)
@@ -228,14 +241,21 @@ class PoseDataset(Dataset):
 
     def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         image = self.reader.load(index)
-        rng = np.random.default_rng((self.seed, self.epoch, index)) if self.train else None
+        labels = torch.from_numpy(self.xyz[index]), torch.from_numpy(self.q_wxyz[index])
+        if not self.train:
+            views = evaluation_crops(image, self.crop, self.crops)
+            if self.range_only:
+                blank_colour(image, self.norm.mean)  # the views share the image's memory
+            tensors = [to_tensor(view, self.norm) for view in views]
+            return (tensors[0] if self.crops == 1 else torch.stack(tensors)), *labels
+        rng = np.random.default_rng((self.seed, self.epoch, index))
         row, col = crop_offsets(image.shape[:2], self.crop, rng)
         image = image[row:row + self.crop, col:col + self.crop]
-        if self.augment is not None and rng is not None:
+        if self.augment is not None:
             image = self.augment.apply(image, rng, self.norm.mean)
         if self.range_only:
             blank_colour(image, self.norm.mean)
-        return to_tensor(image, self.norm), torch.from_numpy(self.xyz[index]), torch.from_numpy(self.q_wxyz[index])
+        return to_tensor(image, self.norm), *labels
 
 
 def compute_normalization(root: str | os.PathLike[str], split: str, channels: str,

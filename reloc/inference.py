@@ -26,6 +26,7 @@ from fusionloc.reloc.data import (
     channel_count,
     check_range_encoding,
     crop_offsets,
+    evaluation_crops,
     make_loader,
     poses_from_labels,
     stack_channels,
@@ -35,15 +36,41 @@ from fusionloc.reloc.posenet import PoseNet
 from fusionloc.reloc.quaternion import angle_error_deg
 
 
+def median_of_crops(xyz: NDArray[np.float64], q_wxyz: NDArray[np.float64]
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """One label per frame from the labels of its K crops, xyz (N,K,3) and q_wxyz (N,K,4): the
+    coordinate-wise median of the positions, and of the unit quaternions turned to the hemisphere of
+    the middle crop's (q and -q are one rotation), renormalised. A median, not a mean: a crop that
+    sees a changed or misleading part of the view is outvoted instead of averaged in."""
+    q_unit = q_wxyz / np.maximum(np.linalg.norm(q_wxyz, axis=2, keepdims=True), 1e-12)
+    middle = q_unit[:, q_unit.shape[1] // 2][:, None]
+    q_unit = q_unit * np.where((q_unit * middle).sum(axis=2, keepdims=True) < 0, -1.0, 1.0)
+    q_median = np.median(q_unit, axis=1)
+    return np.median(xyz, axis=1), q_median / np.maximum(np.linalg.norm(q_median, axis=1, keepdims=True), 1e-12)
+
+
+@torch.no_grad()
+def predict_images(net: PoseNet, images: torch.Tensor) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Final-head (xyz (N,3), q_wxyz (N,4)) float64 of a batch (N,C,S,S), or of a batch of crop stacks
+    (N,K,C,S,S) combined by :func:`median_of_crops`."""
+    stacked = images.ndim == 5
+    xyz, q = net(images.flatten(0, 1) if stacked else images)
+    xyz_np, q_np = xyz.double().cpu().numpy(), q.double().cpu().numpy()
+    if not stacked:
+        return xyz_np, q_np
+    frames, crops = images.shape[:2]
+    return median_of_crops(xyz_np.reshape(frames, crops, 3), q_np.reshape(frames, crops, 4))
+
+
 @torch.no_grad()
 def predict_labels(net: PoseNet, loader: DataLoader, device: torch.device) -> tuple[NDArray[np.float64], ...]:
     """Final-head predictions over ``loader``: (xyz (N,3), q_wxyz (N,4), xyz_true, q_true), float64."""
     net.eval()
     parts: list[list[NDArray[np.float64]]] = [[], [], [], []]
     for images, xyz, q in loader:
-        xyz_pred, q_pred = net(images.to(device, non_blocking=True))
-        for store, value in zip(parts, (xyz_pred, q_pred, xyz, q), strict=True):
-            store.append(value.double().cpu().numpy())
+        predicted = predict_images(net, images.to(device, non_blocking=True))
+        for store, value in zip(parts, (*predicted, xyz.double().numpy(), q.double().numpy()), strict=True):
+            store.append(value)
     return tuple(np.concatenate(p) for p in parts)
 
 
@@ -60,10 +87,12 @@ class Predictor:
     (rgbd models): every query's colour is replaced by the training mean colour, as RGB dropout did in
     training, so the network localises from the range channel alone, which another season's light
     and foliage change less than the colours. ``gated`` (rgbd models): only the colour of queries
-    unlike every training frame is replaced (:mod:`fusionloc.reloc.appearance`)."""
+    unlike every training frame is replaced (:mod:`fusionloc.reloc.appearance`). ``crops`` > 1: each
+    query is that many crops spread across the width, their poses combined by :func:`median_of_crops`
+    (one centre crop otherwise)."""
 
     def __init__(self, checkpoint: dict, device: str = "cpu", source: str = "checkpoint",
-                 range_only: bool = False, gated: bool = False) -> None:
+                 range_only: bool = False, gated: bool = False, crops: int = 1) -> None:
         cfg = checkpoint["config"]
         self.source = source
         self.channels: str = cfg["channels"]
@@ -72,8 +101,11 @@ class Predictor:
                 raise TrainingError(f"{source}: {flag} queries need an rgbd model, this one is {self.channels}")
         if range_only and gated:
             raise TrainingError(f"{source}: a query is either range-only or gated, not both")
+        if crops < 1:
+            raise TrainingError(f"{source}: crops: expected at least 1, got {crops}")
         self.range_only = range_only
         self.gated = gated
+        self.crops = crops
         self.train_dataset = Path(str(cfg.get("dataset") or ""))
         self.train_split: str = str(cfg.get("train_split", "train"))
         self.train_frames = int(cfg.get("train_frames", 0))
@@ -144,7 +176,7 @@ class Predictor:
     def _predict_split(self, dataset_dir: str | os.PathLike[str], split: str, range_only: bool,
                        batch_size: int, workers: int) -> NDArray[np.float64]:
         data = PoseDataset(dataset_dir, split, self.channels, self.resize_wh, self.crop, self.norm, train=False,
-                           range_only=range_only, range_encoding=self.range_encoding)
+                           range_only=range_only, range_encoding=self.range_encoding, crops=self.crops)
         self.check_dataset(dataset_dir, split)
         loader = make_loader(data, batch_size, workers, self.device.type == "cuda")
         xyz, q, _, _ = predict_labels(self.net, loader, self.device)
@@ -166,18 +198,22 @@ class Predictor:
                                     f"got {range_mm.dtype} {range_mm.shape}")
         else:
             range_mm = None
-        image = self.centre_crop(stack_channels(rgb, range_mm, self.resize_wh, "frame", self.range_encoding))
-        if self.range_only or (self.gated and not self.appearance().familiar(colour_features(image))[0]):
+        image = stack_channels(rgb, range_mm, self.resize_wh, "frame", self.range_encoding)
+        familiar = not self.gated or self.appearance().familiar(colour_features(self.centre_crop(image)))[0]
+        if self.range_only or not familiar:
             blank_colour(image, self.norm.mean)
-        batch = to_tensor(image, self.norm)[None].to(self.device)
-        xyz, q = self.net(batch)
-        return poses_from_labels(xyz.double().cpu().numpy(), q.double().cpu().numpy(), self.norm.position_mean_m)[0]
+        views = [to_tensor(view, self.norm) for view in evaluation_crops(image, self.crop, self.crops)]
+        batch = (views[0][None] if self.crops == 1 else torch.stack(views)[None]).to(self.device)
+        xyz, q = predict_images(self.net, batch)
+        return poses_from_labels(xyz, q, self.norm.position_mean_m)[0]
 
 
 def load_run(run_dir: str | os.PathLike[str], device: str = "cpu", which: str = "best",
-             range_only: bool = False, gated: bool = False) -> Predictor:
-    """Predictor from ``run_dir/checkpoint_<which>.pt`` (``which``: 'best', 'last' or 'swa')."""
+             range_only: bool = False, gated: bool = False, crops: int = 1) -> Predictor:
+    """Predictor from ``run_dir/checkpoint_<which>.pt`` (``which``: 'best', 'last' or 'swa'); ``crops``:
+    test crops per query (see :class:`Predictor`)."""
     if which not in CHECKPOINTS:
         raise TrainingError(f"which: expected one of {sorted(CHECKPOINTS)}, got {which!r}")
     path = Path(run_dir) / CHECKPOINTS[which]
-    return Predictor(load_checkpoint(path), device=device, source=str(path), range_only=range_only, gated=gated)
+    return Predictor(load_checkpoint(path), device=device, source=str(path), range_only=range_only, gated=gated,
+                     crops=crops)

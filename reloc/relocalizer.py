@@ -95,17 +95,19 @@ class FrameResult:
 
 
 class Relocalizer:
-    """A trained run, the LiDAR-camera calibration and (optionally) the particle filter."""
+    """A trained run, the LiDAR-camera calibration and (optionally) the particle filter; ``range_only``,
+    ``gated`` and ``crops`` say how the network is queried (:class:`fusionloc.reloc.inference.Predictor`)."""
 
     def __init__(self, run: str | os.PathLike[str] | Any, calib: Calibration, pf_config: FilterConfig | None = None,
                  *, use_pf: bool = True, settings: RenderSettings | None = None, device: str = "cpu",
                  which: str = "best", rng: RngLike = 0, map_model: MapModel | None = None,
                  icp: IcpRefiner | None = None, range_only: bool = False, gated: bool = False,
-                 odometry: OdometryConfig | None = None) -> None:
+                 crops: int = 1, odometry: OdometryConfig | None = None) -> None:
         if isinstance(run, (str, os.PathLike)):
             from fusionloc.reloc.inference import load_run
 
-            self.predictor = load_run(run, device=device, which=which, range_only=range_only, gated=gated)
+            self.predictor = load_run(run, device=device, which=which, range_only=range_only, gated=gated,
+                                      crops=crops)
             if gated:
                 self.predictor.appearance()  # read the training frames now, not at the first frame
             self.settings = settings or render_settings(run, self.predictor)

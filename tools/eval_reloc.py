@@ -65,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--gated", action="store_true", help="query the rgbd network on its range channel alone "
                         "where the image is unlike every training frame's colour statistics, with its colour "
                         "elsewhere (RUN: every output; --table: more rows)")
+    parser.add_argument("--test-crops", type=positive_int, default=1, metavar="K",
+                        help="query each image with K crops spread across its width and take the median of "
+                        "their poses (default 1: the centre crop)")
     parser.add_argument("--device", default="cpu", help="torch device for the network (default cpu)")
     parser.add_argument("--batch-size", type=positive_int, default=32, help="inference batch size")
     parser.add_argument("--which", choices=("best", "last", "swa"), default="best",
@@ -91,7 +94,8 @@ def _mode(args: argparse.Namespace) -> str:
     for flag, given in (("--map", args.map is not None), ("--odometry", args.odometry)):
         if given and mode == "pred":
             raise UsageError(f"{flag} needs the scans of a dataset split: use it with RUN --split NAME or --table")
-    for flag, given in (("--range-only", args.range_only), ("--gated", args.gated)):
+    for flag, given in (("--range-only", args.range_only), ("--gated", args.gated),
+                        ("--test-crops", args.test_crops != 1)):
         if given and mode == "pred":
             raise UsageError(f"{flag} queries a network: use it with RUN --split NAME or --table")
     if args.range_only and args.gated and mode == "run":
@@ -135,7 +139,7 @@ def split_filter_configs(predictor: Any, run_dir: str, dataset: Path,
     from fusionloc.reloc.inference import load_run
 
     by_mode = {familiar: run_filter_config(load_run(run_dir, device=args.device, which=args.which,
-                                                    range_only=not familiar), dataset, args)
+                                                    range_only=not familiar, crops=args.test_crops), dataset, args)
                for familiar in (True, False)}
 
     return lambda split: by_mode[bool(predictor.split_familiar(dataset, split).mean() >= 0.5)]
@@ -191,7 +195,7 @@ def _run_mode(args: argparse.Namespace) -> int:
 
     dataset = run_dataset(args.run, args.dataset)
     predictor = load_run(args.run, device=args.device, which=args.which, range_only=args.range_only,
-                         gated=args.gated)
+                         gated=args.gated, crops=args.test_crops)
     filtering = args.pf or args.map is not None or args.odometry
     config, map_config = (None, None)
     if filtering:
@@ -208,7 +212,8 @@ def _run_mode(args: argparse.Namespace) -> int:
     info = {"source": {"run": str(args.run), "dataset": str(dataset), "split": args.split,
                        "channels": predictor.channels, "range_only": args.range_only, "checkpoint": args.which,
                        "sigma_from": args.sigma_from, "map": None if args.map is None else str(args.map),
-                       "odometry": args.odometry, **gate_info(predictor, dataset, args.split)}}
+                       "odometry": args.odometry, "test_crops": args.test_crops,
+                       **gate_info(predictor, dataset, args.split)}}
     write_evaluation(args.output, ev, train_positions_m=predictor.train_positions_m, info=info,
                      title=f"{args.split} ({predictor.channels})", overwrite=args.overwrite)
     _report(ev, args.output)
@@ -265,7 +270,8 @@ def _table_mode(args: argparse.Namespace) -> int:
     motions: dict[tuple[Path, str], Any] = {}  # each split's odometry, shared by the queries
     with atomic_dir(args.output, overwrite=args.overwrite) as tmp:
         for run_dir, channels, range_only, gated in queries:
-            predictor = load_run(run_dir, device=args.device, which=args.which, range_only=range_only, gated=gated)
+            predictor = load_run(run_dir, device=args.device, which=args.which, range_only=range_only, gated=gated,
+                                 crops=args.test_crops)
             if predictor.channels != channels:
                 raise FilterError(f"{run_dir}: Table 2 needs a {channels} run here, this run is {predictor.channels}")
             query = query_name(channels, range_only, gated)
@@ -288,7 +294,8 @@ def _table_mode(args: argparse.Namespace) -> int:
                 info = {"source": {"run": str(run_dir), "dataset": str(dataset), "split": split,
                                    "channels": channels, "range_only": range_only, "checkpoint": args.which,
                                    "sigma_from": args.sigma_from, "map": None if mapping is None else str(args.map),
-                                   "odometry": args.odometry, **gate_info(predictor, dataset, split)}}
+                                   "odometry": args.odometry, "test_crops": args.test_crops,
+                                   **gate_info(predictor, dataset, split)}}
                 write_evaluation(tmp / f"{split}_{query}", ev, train_positions_m=predictor.train_positions_m,
                                  info=info, title=f"{split} ({query})", overwrite=True)
         notes = [MAP_ODOMETRY_NOTE] if args.map is not None and args.odometry else []

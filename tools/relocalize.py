@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from fusionloc.errors import FilterError, UsageError
-from fusionloc.tools.cli import add_verbose, positive_float, run_main
+from fusionloc.tools.cli import add_verbose, positive_float, positive_int, run_main
 from fusionloc.tools.filter_cli import add_filter_arguments, filter_config
 
 log = logging.getLogger("relocalize")
@@ -63,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--gated", action="store_true", help="query the rgbd network on its range channel alone "
                         "for images unlike every training frame's colour statistics, with their colour otherwise "
                         "(needs the run's dataset)")
+    parser.add_argument("--test-crops", type=positive_int, default=1, metavar="K",
+                        help="query each image with K crops spread across its width and take the median of "
+                        "their poses (default 1: the centre crop)")
     parser.add_argument("--device", default="cpu", help="torch device (default cpu)")
     parser.add_argument("--which", choices=("best", "last", "swa"), default="best",
                         help="checkpoint to load (swa: the weight average of train-reloc --swa-epochs)")
@@ -126,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
         map_model, icp = (None, None) if args.map is None else load_map_stage(args.map, args.run, args.filter_from)
         reloc = Relocalizer(args.run, dataclasses.replace(calib, camera=camera), config, use_pf=not args.no_pf,
                             device=args.device, which=args.which, rng=args.seed, map_model=map_model, icp=icp,
-                            range_only=args.range_only, gated=args.gated,
+                            range_only=args.range_only, gated=args.gated, crops=args.test_crops,
                             odometry=OdometryConfig() if args.odometry else None)
         image = bag.resolve_topic(args.image_topic, IMAGE_TYPES, "image")
         lidar = None
@@ -209,7 +212,8 @@ def _evaluate(args: argparse.Namespace, eval_dir: Path, stamps_ns: Any, T_raw: A
         ev = dataclasses.replace(ev, consensus=ConsensusSequence(agreed.T_world_cam[index], agreed.support[index],
                                                                  agreed.radius_m, agreed.config))
     info = {"source": {"bag": str(args.bag), "run": str(args.run), "gt": str(args.gt), "channels": reloc.channels,
-                       "range_only": args.range_only, "gated": args.gated, "odometry": args.odometry,
+                       "range_only": args.range_only, "gated": args.gated, "test_crops": args.test_crops,
+                       "odometry": args.odometry,
                        "consensus": args.consensus,
                        "frames_relocalized": int(len(stamps_ns)),
                        "frames_with_ground_truth": int(len(index))}}

@@ -177,6 +177,31 @@ def test_range_only_queries_ignore_the_colour(tiny_runs: tuple[Path, Path, Path]
         load_run(run_rgb, range_only=True)
 
 
+def test_test_crops_query_the_width_of_each_image(tiny_runs: tuple[Path, Path, Path], tmp_path: Path) -> None:
+    from fusionloc.dataset.layout import read_manifest
+    from fusionloc.errors import TrainingError
+    from fusionloc.reloc.data import read_range_mm, read_rgb
+    from fusionloc.reloc.inference import load_run
+
+    dataset, _, run_rgbd = tiny_runs
+    centre, spread = load_run(run_rgbd), load_run(run_rgbd, crops=5)
+    T_spread = spread.predict_split(dataset, "test1", batch_size=4)
+    assert T_spread.shape == (6, 4, 4) and not np.allclose(T_spread, centre.predict_split(dataset, "test1"))
+    # one frame queried alone gives what the split gave it
+    rgb_path = dataset / read_manifest(dataset, "test1").rgb_paths[2]
+    rgb, range_mm = read_rgb(rgb_path), read_range_mm(dataset / "test1" / "range" / rgb_path.name)
+    np.testing.assert_allclose(spread.predict(rgb, range_mm), T_spread[2], atol=1e-5)
+    out = tmp_path / "eval"
+    assert eval_main([str(run_rgbd), "--split", "test1", "--test-crops", "5", "-o", str(out)]) == 0
+    metrics = yaml.safe_load((out / "metrics.yaml").read_text())
+    assert metrics["source"]["test_crops"] == 5
+    np.testing.assert_allclose(read_tum(out / "pred.tum")[1], T_spread, atol=1e-5)
+    with pytest.raises(TrainingError, match="crops: expected at least 1"):
+        load_run(run_rgbd, crops=0)
+    assert eval_main(["--pred", str(out / "pred.tum"), "--gt", str(out / "gt.tum"), "--test-crops", "3",
+                      "-o", str(tmp_path / "p")]) == 2
+
+
 def test_table2_range_only_rows(tiny_runs: tuple[Path, Path, Path], tmp_path: Path,
                                 capsys: pytest.CaptureFixture[str]) -> None:
     dataset, run_rgb, run_rgbd = tiny_runs

@@ -11,7 +11,14 @@ import torch
 from train_fixtures import write_tiny_dataset
 
 from fusionloc.errors import DatasetError, TrainingError
-from fusionloc.reloc.data import PoseDataset, compute_normalization, crop_offsets, read_range_mm, stack_channels
+from fusionloc.reloc.data import (
+    PoseDataset,
+    compute_normalization,
+    crop_offsets,
+    evaluation_crops,
+    read_range_mm,
+    stack_channels,
+)
 from fusionloc.reloc.loss import PoseLoss
 
 
@@ -67,6 +74,49 @@ def test_resize_keeps_range_values_and_crops_are_seeded() -> None:
         crop_offsets((64, 80), 100, None)
     with pytest.raises(DatasetError, match="differ in size"):
         stack_channels(rgb, range_mm[:10], (80, 64))
+
+
+def test_test_crops_span_the_width_and_stack_per_sample(tmp_path: Path) -> None:
+    image = np.arange(64 * 80 * 4, dtype=np.float32).reshape(64, 80, 4)
+    assert [view[0, 0, 0] for view in evaluation_crops(image, 64, 3)] == [image[0, c, 0] for c in (0, 8, 16)]
+    (centre,) = evaluation_crops(image, 64, 1)
+    np.testing.assert_array_equal(centre, image[:, 8:72])
+    root = write_tiny_dataset(tmp_path / "d", {"train": 3}, size_wh=(80, 64))
+    norm = compute_normalization(root, "train", "rgbd", (80, 64))
+    single = PoseDataset(root, "train", "rgbd", (80, 64), 64, norm, train=False)
+    stacked = PoseDataset(root, "train", "rgbd", (80, 64), 64, norm, train=False, crops=5)
+    images, xyz, _ = stacked[1]
+    assert images.shape == (5, 4, 64, 64)
+    torch.testing.assert_close(images[2], single[1][0])  # the middle of 5 crops over 17 columns is the centre
+    assert not torch.equal(images[0], images[4])
+    torch.testing.assert_close(xyz, single[1][1])
+    ranged = PoseDataset(root, "train", "rgbd", (80, 64), 64, norm, train=False, range_only=True, crops=5)[1][0]
+    torch.testing.assert_close(ranged[:, 3], images[:, 3])
+    assert torch.all(ranged[:, :3] == ranged[0, :3, :1, :1])  # every crop's colour blanked to one value
+    with pytest.raises(TrainingError, match="crops: expected 1 in training"):
+        PoseDataset(root, "train", "rgbd", (80, 64), 64, norm, train=True, crops=3)
+
+
+def test_median_of_crops_outvotes_a_stray_crop() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from fusionloc.calib.transforms import quat_wxyz_from_xyzw
+    from fusionloc.reloc.inference import median_of_crops
+    from fusionloc.reloc.quaternion import angle_error_deg
+
+    rng = np.random.default_rng(3)
+    truth_q = quat_wxyz_from_xyzw(Rotation.from_euler("z", [[30.0], [-120.0]], degrees=True).as_quat())
+    truth_xyz = np.array([[10.0, -4.0, 1.5], [-30.0, 2.0, 1.4]])
+    xyz = truth_xyz[:, None] + rng.normal(0.0, 0.05, (2, 7, 3))
+    xyz[:, 1] += 40.0  # one crop sees a look-alike place
+    q = truth_q[:, None] * rng.uniform(0.5, 2.0, (2, 7, 1))  # unnormalised, as the head gives them
+    q[:, 2] *= -1.0  # the same rotation on the other hemisphere
+    q[:, 4] = quat_wxyz_from_xyzw(Rotation.from_euler("z", [[210.0], [60.0]], degrees=True).as_quat())  # flipped
+    xyz_median, q_median = median_of_crops(xyz, q)
+    assert np.abs(xyz_median - truth_xyz).max() < 0.15
+    assert np.allclose(np.linalg.norm(q_median, axis=1), 1.0)
+    assert angle_error_deg(q_median, truth_q).max() < 1e-6
+    assert angle_error_deg(q[:, 0] / np.linalg.norm(q[:, 0], axis=1, keepdims=True), truth_q).max() < 1e-6
 
 
 def test_normalization_from_training_split(tmp_path: Path) -> None:

@@ -37,3 +37,26 @@ def test_min_weight_and_bad_inputs():
         make_edge_frame(np.ones((3, 3)), np.ones(2), np.zeros((150, 200)), CAMERA)
     with pytest.raises(InputError, match="no frames"):
         EdgeScorer([], CAMERA)
+
+
+def test_frames_of_every_size_sample_as_each_frame_alone():
+    """Frames of 0, 1, one remap row and more points share one remap layout; each samples its own
+    distance image exactly as it would alone (sample_bilinear), 0 outside the image and behind."""
+    from fusionloc.calib.edge_score import sample_bilinear
+
+    rng = np.random.default_rng(1)
+    frames = []
+    for n in (1024, 0, 1, 2500, 7):
+        D = cv2.GaussianBlur(rng.random((150, 200)).astype(np.float32), (0, 0), 3.0)
+        P_cam = np.column_stack([rng.uniform(-3, 3, n), rng.uniform(-2, 2, n), rng.uniform(-1, 6, n)])
+        frames.append(make_edge_frame(transform_points(np.linalg.inv(T), P_cam), rng.uniform(0.1, 1, n), D, CAMERA))
+    scorer = EdgeScorer(frames, CAMERA)
+    u, v = scorer.pixels(T)
+    samples = scorer.samples(T)
+    assert samples.shape == (scorer.n_points,) and np.count_nonzero(samples == 0) > 0
+    for i, frame in enumerate(frames):
+        a, b = scorer.bounds[i], scorer.bounds[i + 1]
+        if b > a:  # remap takes no empty map
+            np.testing.assert_array_equal(samples[a:b], sample_bilinear(frame.distance_image, u[a:b], v[a:b]))
+    np.testing.assert_allclose(scorer.frame_scores(T), [float(samples[scorer.bounds[i]:scorer.bounds[i + 1]]
+                               @ f.weights) for i, f in enumerate(frames)], rtol=1e-5, atol=1e-6)

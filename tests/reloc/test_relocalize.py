@@ -14,6 +14,7 @@ from fusionloc.dataset.bagread import Bag
 from fusionloc.dataset.layout import read_manifest
 from fusionloc.dataset.stream import pair_frames, stream_frames
 from fusionloc.dataset.tum import read_tum
+from fusionloc.reloc.inference import load_run
 from fusionloc.reloc.metrics import METRIC_KEYS
 from fusionloc.reloc.particle_filter import FilterConfig
 from fusionloc.reloc.relocalizer import Relocalizer
@@ -84,6 +85,14 @@ def test_relocalize_with_ground_truth_topic(drive: dict[str, Path], tmp_path: Pa
     _, T_pred = read_tum(tmp_path / "traj_eval" / "pred.tum")
     np.testing.assert_allclose(T_raw[:, :3, 3], T_pred[:, :3, 3], atol=1e-5)
     assert not (tmp_path / "raw_eval" / "pf.tum").exists()
+    # --test-crops reaches the network's queries: the poses of the Predictor on the dataset's frames
+    crops = tmp_path / "crops.tum"
+    assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]), "-o",
+                       str(crops), "--no-pf", "--test-crops", "3", "--gt", "/odom", "--no-progress"]) == 0
+    assert yaml.safe_load((tmp_path / "crops_eval" / "metrics.yaml").read_text())["source"]["test_crops"] == 3
+    stamps_crops, T_crops = read_tum(crops)
+    T_split = load_run(drive["rgbd"], crops=3).predict_split(drive["data"], "train")
+    np.testing.assert_allclose(T_crops[np.argsort(stamps_crops)][:, :3, 3], T_split[order, :3, 3], atol=1e-4)
     assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]),
                        "-o", str(traj)]) == 1  # exists
     # --filter-from takes every filter setting of an earlier evaluation, over the flags' defaults
@@ -120,6 +129,7 @@ def test_relocalize_writes_the_odometry_consensus(drive: dict[str, Path], tmp_pa
 def test_streaming_api_and_bad_frames(drive: dict[str, Path]) -> None:
     calib = read_calibration(drive["calib"])
     reloc = Relocalizer(drive["rgbd"], calib, FilterConfig(particles=50), rng=1)
+    assert reloc.predictor.crops == 1 and Relocalizer(drive["rgbd"], calib, crops=5).predictor.crops == 5
     rgb = np.zeros((120, 160, 3), np.uint8)
     points = np.array([[5.0, 0.0, 0.0], [6.0, 1.0, 0.5]])
     T, cov = reloc.step(rgb, points, 1_000)

@@ -88,11 +88,10 @@ class EdgeScorer:
         counts = [len(f.points_lidar) for f in frames]
         self.bounds = np.concatenate([[0], np.cumsum(counts)])
         self.n_points = int(len(self.points))
-        # remap's layout: frame i fills rows row_bounds[i]..row_bounds[i+1] of a (rows, _REMAP_ROW) map,
-        # point j sits at slots[j] of it and the rest of each frame's last row points outside the image
+        # remap's layout: frame i's points fill rows row_bounds[i].. of a (rows, _REMAP_ROW) map from their
+        # start; the rest of its last row keeps pointing outside the image (each score rewrites the points)
         self.row_bounds = np.concatenate([[0], np.cumsum([-(-n // _REMAP_ROW) for n in counts])])
-        self.slots = np.concatenate([self.row_bounds[i] * _REMAP_ROW + np.arange(n) for i, n in enumerate(counts)])
-        self._maps = np.full((2, int(self.row_bounds[-1]) * _REMAP_ROW), -10.0, np.float32)  # slots rewritten per call
+        self._maps = np.full((2, int(self.row_bounds[-1]) * _REMAP_ROW), -10.0, np.float32)
 
     def _pixels(self, T_cam_lidar: NDArray[np.float64]) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
         """Undistorted pixel coordinates (u, v) of all points; points behind the camera get u = -10."""
@@ -121,15 +120,17 @@ class EdgeScorer:
     def samples(self, T_cam_lidar: ArrayLike) -> NDArray[np.float32]:
         """D_f at every projected edge point (M,), frames in order (0 outside the image)."""
         u, v = self.pixels(T_cam_lidar)
-        self._maps[0, self.slots], self._maps[1, self.slots] = u, v
         mu, mv = self._maps.reshape(2, -1, _REMAP_ROW)
-        out = np.zeros(mu.shape, np.float32)
+        out = np.zeros(self.n_points, np.float32)
         for i, frame in enumerate(self.frames):
-            a, b = self.row_bounds[i], self.row_bounds[i + 1]
+            a, b = self.bounds[i], self.bounds[i + 1]
             if b > a:
-                out[a:b] = cv2.remap(frame.distance_image, mu[a:b], mv[a:b], cv2.INTER_LINEAR,
-                                     borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-        return out.reshape(-1)[self.slots]
+                start, rows = self.row_bounds[i] * _REMAP_ROW, slice(self.row_bounds[i], self.row_bounds[i + 1])
+                self._maps[0, start:start + b - a], self._maps[1, start:start + b - a] = u[a:b], v[a:b]
+                sampled = cv2.remap(frame.distance_image, mu[rows], mv[rows], cv2.INTER_LINEAR,
+                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+                out[a:b] = sampled.reshape(-1)[:b - a]
+        return out
 
     def frame_scores(self, T_cam_lidar: ArrayLike) -> NDArray[np.float64]:
         """Velas eq. 4 per frame: (F,) the weighted sum of D at the projected edge points."""

@@ -63,6 +63,12 @@ def make_edge_frame(points_lidar: ArrayLike, weights: ArrayLike, distance_image:
     return EdgeFrame(P[keep].astype(np.float32), X[keep].astype(np.float32), np.ascontiguousarray(D_undistorted))
 
 
+def _remap(D: NDArray[np.float32], map_u: NDArray[np.float32], map_v: NDArray[np.float32]) -> NDArray[np.float32]:
+    """``D`` (H,W) at the pixels of the maps (rows of at most _REMAP_ROW), bilinear, 0 outside the image."""
+    out = cv2.remap(D, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    return np.asarray(out, dtype=np.float32)
+
+
 def sample_bilinear(D: NDArray[np.float32], u: NDArray[np.float32], v: NDArray[np.float32]) -> NDArray[np.float32]:
     """``D`` (H,W) at pixels (u, v) (M,), bilinear, 0 outside the image (OpenCV remap)."""
     n = len(u)
@@ -70,8 +76,7 @@ def sample_bilinear(D: NDArray[np.float32], u: NDArray[np.float32], v: NDArray[n
     pad = rows * _REMAP_ROW - n
     mu = np.pad(u, (0, pad), constant_values=-10.0).reshape(rows, _REMAP_ROW)
     mv = np.pad(v, (0, pad), constant_values=-10.0).reshape(rows, _REMAP_ROW)
-    out = cv2.remap(D, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-    return np.asarray(out, dtype=np.float32).reshape(-1)[:n]
+    return _remap(D, mu, mv).reshape(-1)[:n]
 
 
 class EdgeScorer:
@@ -127,9 +132,7 @@ class EdgeScorer:
             if b > a:
                 start, rows = self.row_bounds[i] * _REMAP_ROW, slice(self.row_bounds[i], self.row_bounds[i + 1])
                 self._maps[0, start:start + b - a], self._maps[1, start:start + b - a] = u[a:b], v[a:b]
-                sampled = cv2.remap(frame.distance_image, mu[rows], mv[rows], cv2.INTER_LINEAR,
-                                    borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-                out[a:b] = sampled.reshape(-1)[:b - a]
+                out[a:b] = _remap(frame.distance_image, mu[rows], mv[rows]).reshape(-1)[:b - a]
         return out
 
     def frame_scores(self, T_cam_lidar: ArrayLike) -> NDArray[np.float64]:

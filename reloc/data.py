@@ -186,6 +186,13 @@ def to_tensor(image_hwc: NDArray[np.float32], norm: Normalization) -> torch.Tens
     return torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))
 
 
+def evaluation_input(image_hwc: NDArray[np.float32], crop: int, count: int, norm: Normalization) -> torch.Tensor:
+    """The normalised network input of one evaluation image: its centre crop (C,S,S), or with ``count``
+    > 1 the stack (count,C,S,S) of its :func:`evaluation_crops`."""
+    tensors = [to_tensor(view, norm) for view in evaluation_crops(image_hwc, crop, count)]
+    return tensors[0] if count == 1 else torch.stack(tensors)
+
+
 class FrameReader:
     """Frames of one manifest at ``resize_wh``, (H,W,C) float32 before normalisation."""
 
@@ -243,11 +250,9 @@ class PoseDataset(Dataset):
         image = self.reader.load(index)
         labels = torch.from_numpy(self.xyz[index]), torch.from_numpy(self.q_wxyz[index])
         if not self.train:
-            views = evaluation_crops(image, self.crop, self.crops)
             if self.range_only:
-                blank_colour(image, self.norm.mean)  # the views share the image's memory
-            tensors = [to_tensor(view, self.norm) for view in views]
-            return (tensors[0] if self.crops == 1 else torch.stack(tensors)), *labels
+                blank_colour(image, self.norm.mean)
+            return evaluation_input(image, self.crop, self.crops, self.norm), *labels
         rng = np.random.default_rng((self.seed, self.epoch, index))
         row, col = crop_offsets(image.shape[:2], self.crop, rng)
         image = image[row:row + self.crop, col:col + self.crop]

@@ -26,14 +26,13 @@ from fusionloc.reloc.data import (
     channel_count,
     check_range_encoding,
     crop_offsets,
-    evaluation_crops,
+    evaluation_input,
     make_loader,
     poses_from_labels,
     stack_channels,
-    to_tensor,
 )
 from fusionloc.reloc.posenet import PoseNet
-from fusionloc.reloc.quaternion import angle_error_deg
+from fusionloc.reloc.quaternion import angle_error_deg, hemisphere
 
 
 def median_of_crops(xyz: NDArray[np.float64], q_wxyz: NDArray[np.float64]
@@ -43,9 +42,8 @@ def median_of_crops(xyz: NDArray[np.float64], q_wxyz: NDArray[np.float64]
     the middle crop's (q and -q are one rotation), renormalised. A median, not a mean: a crop that
     sees a changed or misleading part of the view is outvoted instead of averaged in."""
     q_unit = q_wxyz / np.maximum(np.linalg.norm(q_wxyz, axis=2, keepdims=True), 1e-12)
-    middle = q_unit[:, q_unit.shape[1] // 2][:, None]
-    q_unit = q_unit * np.where((q_unit * middle).sum(axis=2, keepdims=True) < 0, -1.0, 1.0)
-    q_median = np.median(q_unit, axis=1)
+    # hemisphere() flips by the dot product with the reference, so the wxyz order serves as well
+    q_median = np.median([hemisphere(crops, crops[len(crops) // 2]) for crops in q_unit], axis=1)
     return np.median(xyz, axis=1), q_median / np.maximum(np.linalg.norm(q_median, axis=1, keepdims=True), 1e-12)
 
 
@@ -202,8 +200,7 @@ class Predictor:
         familiar = not self.gated or self.appearance().familiar(colour_features(self.centre_crop(image)))[0]
         if self.range_only or not familiar:
             blank_colour(image, self.norm.mean)
-        views = [to_tensor(view, self.norm) for view in evaluation_crops(image, self.crop, self.crops)]
-        batch = (views[0][None] if self.crops == 1 else torch.stack(views)[None]).to(self.device)
+        batch = evaluation_input(image, self.crop, self.crops, self.norm)[None].to(self.device)
         xyz, q = predict_images(self.net, batch)
         return poses_from_labels(xyz, q, self.norm.position_mean_m)[0]
 

@@ -3,7 +3,10 @@
 The extrinsic is searched as ``T = Exp(delta) @ T_start`` with ``delta`` = (rotation vector, translation)
 in the camera frame, inside the absolute box +-``search_deg`` / +-``search_cm`` around the start.
 A joint grid over the three rotations, then levels of cyclic grid scans along each axis that
-shrink around the best point, then a local optimiser (Powell) finishes. While a round raises the
+shrink around the best point, then a local optimiser (Nelder-Mead) finishes, in pixel units: each
+axis scaled by the change that moves an edge point by about one pixel (in degrees and centimetres
+a degree moves the image tens of times more than a centimetre, and a search in those units stops
+short along the valleys where a rotation and a translation trade off). While a round raises the
 score by more than ``round_gain``, the search runs again centred on its result (at most
 ``rounds`` rounds), still inside the same absolute box: from a start far off along several axes
 at once, one round can stop on a ridge of the score that the next one leaves. Then ``restarts``
@@ -73,8 +76,8 @@ class FineConfig:
     levels: int = 4
     shrink: float = 0.35
     max_cycles: int = 4
-    local_tol: float = 1e-4
-    local_max_evals: int = 400
+    local_tol_px: float = 0.01
+    local_max_evals: int = 1500
     rounds: int = 3
     round_gain: float = 1e-3
     restarts: int = 5
@@ -133,6 +136,7 @@ class _Objective:
         self.scorer = scorer
         self.T_start = T_start
         self.evaluations = 0
+        self.pixel_step = pixel_steps(scorer, T_start)  # (deg, cm) per pixel: the local optimiser's units
 
     def __call__(self, delta: NDArray[np.float64]) -> float:
         self.evaluations += 1
@@ -188,12 +192,17 @@ def _grid_search(objective: _Objective, config: FineConfig, half: NDArray[np.flo
 
 def _local(objective: _Objective, start: NDArray[np.float64], config: FineConfig,
            half: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+    """Nelder-Mead from ``start`` in pixel units (``objective.pixel_step`` per unit), a first simplex
+    of 2 px along each axis (towards the box's inside), inside the box; the start where it ends lower."""
+    step = objective.pixel_step
     start = np.clip(start, -half, half)
-    res = minimize(lambda d: -objective(d), start, method="Powell",
-                   bounds=list(zip(-half, half, strict=True)),
-                   options={"xtol": config.local_tol, "ftol": config.local_tol * 1e-2,
-                            "maxfev": config.local_max_evals})
-    x = np.asarray(res.x, dtype=np.float64)
+    y0, y_half = start / step, half / step
+    edge = np.where(y0 + 2.0 <= y_half, 2.0, -2.0)
+    res = minimize(lambda y: -objective(y * step), y0, method="Nelder-Mead",
+                   bounds=list(zip(-y_half, y_half, strict=True)),
+                   options={"xatol": config.local_tol_px, "fatol": 1e-4, "maxfev": config.local_max_evals,
+                            "initial_simplex": np.vstack([y0, y0 + np.diag(edge)])})
+    x = np.clip(np.asarray(res.x, dtype=np.float64) * step, -half, half)
     value = objective(x)
     start_value = objective(start)
     return (x, value) if value >= start_value else (start, start_value)

@@ -127,6 +127,7 @@ class _TwoPeaks:
         self.scorer = type("OneFrame", (), {"frames": [None]})()
         self.T_start = np.eye(4)
         self.evaluations = 0
+        self.pixel_step = np.array([0.06] * 3 + [1.0] * 3)
         self.high = np.array(high)
         self.width = width
 
@@ -172,3 +173,30 @@ def test_restarts_around_the_first_optimum_find_a_higher_peak_beside_it():
     assert len(higher) >= 2
     for delta in higher:
         np.testing.assert_allclose(delta, [0, 0, 0, 2.0, 2.0, 0], atol=0.1)
+
+
+class _Valley:
+    """A peak at ``peak`` (deg, cm) at the end of a narrow valley where yaw and a lateral shift move the
+    image alike (pixel steps 0.06 deg and 1 cm): across the valley the score falls 400x faster."""
+
+    def __init__(self, peak: np.ndarray) -> None:
+        self.pixel_step = np.array([0.06] * 3 + [1.0] * 3)
+        self.peak = peak
+        self.evaluations = 0
+
+    def __call__(self, delta: np.ndarray) -> float:
+        self.evaluations += 1
+        y = (np.asarray(delta) - self.peak) / self.pixel_step
+        along, across = (y[1] + y[3]) / np.sqrt(2), (y[1] - y[3]) / np.sqrt(2)
+        return float(-(along ** 2) - 400.0 * across ** 2 - np.sum(y[[0, 2, 4, 5]] ** 2))
+
+
+def test_the_local_search_follows_a_rotation_translation_valley_to_its_peak():
+    from fusionloc.calib.fine import _local
+
+    peak = np.array([0.0, 0.12, 0.0, 2.0, 0.0, 0.0])
+    start = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # in the valley, 2.8 px from the peak along it
+    half = np.array([2.0] * 3 + [10.0] * 3)
+    best, value = _local(_Valley(peak), start, FineConfig(), half)
+    np.testing.assert_allclose(best / _Valley(peak).pixel_step, peak / _Valley(peak).pixel_step, atol=0.05)
+    assert value > _Valley(peak)(start)

@@ -197,6 +197,7 @@ def test_the_local_search_follows_a_rotation_translation_valley_to_its_peak():
     peak = np.array([0.0, 0.12, 0.0, 2.0, 0.0, 0.0])
     start = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # in the valley, 2.8 px from the peak along it
     half = np.array([2.0] * 3 + [10.0] * 3)
-    best, value = _local(_Valley(peak), start, FineConfig(), half)
-    np.testing.assert_allclose(best / _Valley(peak).pixel_step, peak / _Valley(peak).pixel_step, atol=0.05)
-    assert value > _Valley(peak)(start)
+    valley = _Valley(peak)
+    best, value = _local(valley, start, FineConfig(), half)
+    np.testing.assert_allclose(best / valley.pixel_step, peak / valley.pixel_step, atol=0.05)
+    assert value > valley(start)

@@ -21,16 +21,20 @@ from fusionloc.errors import InputError
 class LidarScan:
     """One scan: ``points_lidar`` (N,3) metres, ``rings`` (N,) laser index, stamp in ns, and where
     the scan was moved to another instant (``fusionloc.dataset.scan_motion``) the sensor's origin
-    when each point was measured, ``origins_lidar`` (N,3) in the same frame (None: the frame's origin)."""
+    when each point was measured, ``origins_lidar`` (N,3) in the same frame (None: the frame's origin),
+    and the return intensity (N,) when the recording has one (any unit: a PointCloud2 ``intensity``
+    field, KITTI's reflectance)."""
 
     stamp_ns: int
     points_lidar: NDArray[np.float64]
     rings: NDArray[np.int64]
     origins_lidar: NDArray[np.float32] | None = None
+    intensity: NDArray[np.float32] | None = None
 
     @classmethod
     def build(cls, stamp_ns: int, points_lidar: NDArray[np.float64], rings: NDArray[np.int64] | None = None,
-              *, scan_ordered: bool = False, source: str = "scan") -> LidarScan:
+              *, intensity: NDArray[np.generic] | None = None, scan_ordered: bool = False,
+              source: str = "scan") -> LidarScan:
         """Checked scan; rings from the scan order or the elevation angles when not given."""
         P = check_shape(points_lidar, (None, 3), f"{source} points")
         if len(P) == 0:
@@ -43,7 +47,14 @@ class LidarScan:
             ring = np.asarray(rings).astype(np.int64)
             if ring.shape != (len(P),):
                 raise InputError(f"{source} ring: expected shape ({len(P)},), got {ring.shape}")
-        return cls(int(stamp_ns), P, ring)
+        values = None
+        if intensity is not None:
+            values = np.asarray(intensity, dtype=np.float32)
+            if values.shape != (len(P),):
+                raise InputError(f"{source} intensity: expected shape ({len(P)},), got {values.shape}")
+            if not np.all(np.isfinite(values)):
+                raise InputError(f"{source} intensity: {int((~np.isfinite(values)).sum())} values are NaN or inf")
+        return cls(int(stamp_ns), P, ring, None, values)
 
 
 @dataclass(frozen=True)

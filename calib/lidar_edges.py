@@ -148,6 +148,38 @@ def edge_boundary_points(points_lidar: ArrayLike, rings: ArrayLike, *, max_gap_r
     return weights, moved
 
 
+def intensity_edge_points(points_lidar: ArrayLike, rings: ArrayLike, intensity: ArrayLike, *,
+                          min_step: float = 0.3, max_range_step: float = 0.05,
+                          max_gap_rad: float = DEFAULT_MAX_GAP_RAD, origins: ArrayLike | None = None
+                          ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Reflectance steps along rings: edge weights (K,) and edge points (K,3).
+
+    Ring edges (:func:`edge_weights`) are depth steps, and a spinning LiDAR's rings cross them where
+    objects end left and right: they place vertical image edges and say little about a vertical
+    shift. Paint on the road (lane lines, crossings) runs obliquely through the image and shows as a
+    step in the return's intensity on one surface. Between ring neighbours whose ranges differ by
+    less than ``max_range_step`` of the nearer one and whose intensities, divided by the scan's 99th
+    percentile, differ by more than ``min_step``, the edge lies between the two points: it is placed
+    at their midpoint, with the step (at most 1) as its weight.
+    """
+    P = check_finite(check_shape(points_lidar, (None, 3), "points_lidar"), "points_lidar")
+    I = check_finite(check_shape(intensity, (len(P),), "intensity"), "intensity").astype(np.float64)
+    ring = np.asarray(rings).astype(np.int64, copy=False)
+    if ring.shape != (len(P),):
+        raise InputError(f"rings: expected shape ({len(P)},), got {ring.shape}")
+    scale = float(np.percentile(I, 99)) if len(I) else 0.0
+    if len(P) < 2 or scale <= 0:
+        return np.zeros(0), np.zeros((0, 3))
+    rays = measured_rays(P, origins)
+    order, linked = ring_neighbours(rays, ring, max_gap_rad)
+    r_s = np.linalg.norm(rays, axis=1)[order]
+    step = np.abs(np.diff(I[order])) / scale
+    one_surface = np.abs(np.diff(r_s)) < max_range_step * np.minimum(r_s[1:], r_s[:-1])
+    i = np.flatnonzero(linked & one_surface & (step > min_step))
+    P_s = P[order]
+    return np.minimum(step[i], 1.0), 0.5 * (P_s[i] + P_s[i + 1])
+
+
 def scan_edges(points_lidar: ArrayLike, rings: ArrayLike | None = None, *, scan_ordered: bool = False,
                max_gap_rad: float = DEFAULT_MAX_GAP_RAD) -> NDArray[np.float64]:
     """Edge weights (N,) with rings from ``rings``, else the scan order, else the elevation angles."""

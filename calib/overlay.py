@@ -16,8 +16,7 @@ from fusionloc.atomic import atomic_dir
 from fusionloc.calib.camera import CameraModel
 from fusionloc.calib.edges import edge_distance_image
 from fusionloc.calib.frames import Recording
-from fusionloc.calib.lidar_edges import edge_weights
-from fusionloc.calib.pipeline import CalibConfig, CalibrationRun, with_board_outline
+from fusionloc.calib.pipeline import CalibConfig, CalibrationRun, scan_edge_points, with_board_outline
 from fusionloc.calib.projection import project_points
 from fusionloc.calib.transforms import transform_points
 from fusionloc.errors import InputError
@@ -91,9 +90,7 @@ def write_overlays(out_dir: Path, recording: Recording, run: CalibrationRun, con
             D = edge_distance_image(recording.images[view.image].image_rgb, config.edge_alpha, config.edge_gamma)
             heat = cv2.applyColorMap((np.clip(D / max(float(D.max()), 1e-9), 0, 1) * 255).astype(np.uint8),
                                      cv2.COLORMAP_BONE)
-            X = edge_weights(scan.points_lidar, scan.rings, origins=scan.origins_lidar)
-            edge = X > config.min_edge_weight
-            points, weights = scan.points_lidar[edge], X[edge]
+            points, weights, _ = scan_edge_points(scan, config)
             if view.T_lidar_board is not None:  # what the fine stage scored: the board's outline
                 points, weights = with_board_outline(points, weights, view.T_lidar_board, config)
             name = f"frame{k:02d}_edges_final.png"

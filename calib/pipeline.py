@@ -23,8 +23,8 @@ from fusionloc.calib.detect_image import ImageDetectConfig, detect_board_image
 from fusionloc.calib.edge_score import EdgeFrame, EdgeScorer, make_edge_frame
 from fusionloc.calib.edges import DEFAULT_ALPHA, DEFAULT_GAMMA, edge_distance_image
 from fusionloc.calib.fine import AXES, FineConfig, FineResult, refine
-from fusionloc.calib.frames import Recording
-from fusionloc.calib.lidar_edges import edge_boundary_points
+from fusionloc.calib.frames import LidarScan, Recording
+from fusionloc.calib.lidar_edges import edge_boundary_points, intensity_edge_points
 from fusionloc.calib.observability import Observability, ObservabilityConfig, check_observability
 from fusionloc.calib.static_segments import StaticConfig, static_segments
 from fusionloc.calib.target import DEFAULT_TARGET, TargetBoard
@@ -51,6 +51,8 @@ class CalibConfig:
     edge_alpha: float = DEFAULT_ALPHA
     edge_gamma: float = DEFAULT_GAMMA
     min_edge_weight: float = 0.3
+    intensity_edge_weight: float = 1.0
+    min_intensity_step: float = 0.3
     compensate_slope: bool = True
     centre_distance: bool = True
     centre_window_px: int = 31
@@ -112,6 +114,7 @@ class CalibrationRun:
     rejected: dict[str, str] = field(default_factory=dict)
     timings_s: dict[str, float] = field(default_factory=dict)
     observability: Observability | None = None
+    edge_points: dict[str, int] = field(default_factory=dict)
 
     @property
     def poorly_observed(self) -> list[str]:
@@ -139,25 +142,44 @@ class _Stage:
         log.info("stage %s: %.2f s", self.name, self.timings[self.name])
 
 
+def scan_edge_points(scan: LidarScan, config: CalibConfig
+                     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+    """The edge points (K,3) of one scan, their weights (K,) and which are intensity steps (K,):
+    its ring edges (depth steps) above ``min_edge_weight`` and, when the scan has intensities and
+    ``intensity_edge_weight`` > 0, its intensity steps with their weights scaled by it."""
+    weights, points = edge_boundary_points(scan.points_lidar, scan.rings, compensate_slope=config.compensate_slope,
+                                           origins=scan.origins_lidar)
+    keep = weights > config.min_edge_weight
+    points, weights = points[keep], weights[keep]
+    if scan.intensity is None or config.intensity_edge_weight <= 0:
+        return points, weights, np.zeros(len(points), bool)
+    steps, painted = intensity_edge_points(scan.points_lidar, scan.rings, scan.intensity,
+                                           min_step=config.min_intensity_step, origins=scan.origins_lidar)
+    return (np.concatenate([points, painted]), np.concatenate([weights, config.intensity_edge_weight * steps]),
+            np.arange(len(points) + len(painted)) >= len(points))
+
+
 def _edge_frames(recording: Recording, views: list[EdgeView], config: CalibConfig,
-                 progress: bool) -> list[EdgeFrame]:
+                 progress: bool) -> tuple[list[EdgeFrame], dict[str, int]]:
+    """The score's frames, and how many edge points of each kind their scans gave."""
     frames = []
+    counts = {"depth_steps": 0, "intensity_steps": 0}
     for view in tqdm(views, desc="edge images", unit="frame", disable=not progress, leave=False):
-        scans = [recording.scans[i] for i in view.scans]
-        edges = [edge_boundary_points(s.points_lidar, s.rings, compensate_slope=config.compensate_slope,
-                                       origins=s.origins_lidar)
-                 for s in scans]
-        weights = np.concatenate([w for w, _ in edges])
-        points = np.concatenate([p for _, p in edges])
+        edges = [scan_edge_points(recording.scans[i], config) for i in view.scans]
+        points = np.concatenate([p for p, _, _ in edges])
+        weights = np.concatenate([w for _, w, _ in edges])
+        from_intensity = int(sum(k.sum() for _, _, k in edges))
+        counts["intensity_steps"] += from_intensity
+        counts["depth_steps"] += len(points) - from_intensity
         if view.board_centre_lidar is not None:
             near = np.linalg.norm(points - np.asarray(view.board_centre_lidar), axis=1) < view.board_reach_m
             points, weights = points[near], weights[near]
         if view.T_lidar_board is not None:
             points, weights = with_board_outline(points, weights, view.T_lidar_board, config)
         D = edge_distance_image(recording.images[view.image].image_rgb, config.edge_alpha, config.edge_gamma)
-        frames.append(make_edge_frame(points, weights, D, recording.camera, min_weight=config.min_edge_weight,
-                                      centre=config.centre_distance, centre_window_px=config.centre_window_px))
-    return frames
+        frames.append(make_edge_frame(points, weights, D, recording.camera, centre=config.centre_distance,
+                                      centre_window_px=config.centre_window_px))
+    return frames, counts
 
 
 def with_board_outline(points_lidar: NDArray[np.float64], weights: NDArray[np.float64],
@@ -268,7 +290,11 @@ def calibrate(recording: Recording, config: CalibConfig | None = None, *, target
         log.info("coarse: %d poses, Kabsch rms %.1f mm, reprojection rms %.2f px", len(coarse.used),
                  coarse.kabsch_rms_m * 1e3, coarse.reprojection_rms_px)
     with _Stage(timings, "edge images"):
-        frames = _edge_frames(recording, views, cfg, progress)
+        frames, edge_counts = _edge_frames(recording, views, cfg, progress)
+    if cfg.intensity_edge_weight > 0 and edge_counts["intensity_steps"] == 0:
+        log.info("%s: no intensity steps scored (%s)", recording.source,
+                 "the scans have no intensity" if all(s.intensity is None for s in recording.scans)
+                 else f"none above {cfg.min_intensity_step} of the 99th percentile")
     # after the target stage the start is close: one round in a small box
     fine_cfg = cfg.fine if targetless else replace(cfg.fine, search_deg=cfg.target_search_deg,
                                                       search_cm=cfg.target_search_cm, rounds=1, restarts=0,
@@ -283,4 +309,4 @@ def calibrate(recording: Recording, config: CalibConfig | None = None, *, target
     log.info("fine: score %.4g (start %.4g), %d evaluations of %d edge points", fine.score, fine.start_score,
              fine.evaluations, scorer.n_points)
     return CalibrationRun(fine.T_cam_lidar, fine, None if T0 is None else np.asarray(T0, dtype=np.float64),
-                          coarse, views, rejected, timings, observability)
+                          coarse, views, rejected, timings, observability, edge_counts)

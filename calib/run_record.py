@@ -1,6 +1,7 @@
 """The calibration file of a run: the extrinsic with its score and per-axis uncertainty, and what a
 reader needs to judge it (mode, per-frame scores, search box, axes at its bound, observability,
-poorly observed axes, the coarse stage, timings, the configuration and the inputs)."""
+poorly observed axes, the edge points of each kind, the coarse stage, timings, the configuration
+and the inputs)."""
 
 from __future__ import annotations
 
@@ -29,6 +30,7 @@ def calibration_from_run(result: CalibrationRun, config: CalibConfig, camera: Ca
                        "around": "initial calibration" if targetless else "coarse stage"},
         "axes_at_search_bound": list(result.fine.at_bound),
         "scan_motion": motion or "not recorded",
+        "edge_points": dict(result.edge_points),
         "timings_s": {k: round(float(v), 3) for k, v in result.timings_s.items()},
         "config": config.to_dict(),
     }

@@ -110,7 +110,7 @@ def load_bag(path: Path, opts: InputOptions, *, progress: bool = True) -> Record
                 if fields is None:
                     fields, times_field = _cloud_fields(msg, opts.move_to_images)
                 cloud = decode_pointcloud2(msg, fields, source=f"{bag.path}: {lidar}")
-                scans.append(LidarScan.build(stamp, cloud["xyz"], cloud.get("ring"),
+                scans.append(LidarScan.build(stamp, cloud["xyz"], cloud.get("ring"), intensity=cloud.get("intensity"),
                                              source=f"{bag.path}: {lidar} scan at {stamp} ns"))
                 point_times.append(None if times_field is None else point_times_ns(cloud[times_field], stamp))
             else:
@@ -131,11 +131,12 @@ def load_bag(path: Path, opts: InputOptions, *, progress: bool = True) -> Record
 
 
 def _cloud_fields(msg: Any, with_times: bool) -> tuple[tuple[str, ...], str | None]:
-    """The optional fields to decode (``ring`` when present, and the time field) and, for moving
-    scans, the cloud's per-point time field."""
+    """The optional fields to decode (``ring`` and ``intensity`` when present, and the time field)
+    and, for moving scans, the cloud's per-point time field."""
     names = [f.name for f in msg.fields]
     times = time_field(names) if with_times else None
-    return tuple(n for n in ("ring" if "ring" in names else None, times) if n is not None), times
+    wanted = (n if n in names else None for n in ("ring", "intensity"))
+    return tuple(n for n in (*wanted, times) if n is not None), times
 
 
 def _moved_scans(bag: Bag, lidar: str, scans: list[LidarScan], point_times: list[NDArray[np.int64] | None],
@@ -179,7 +180,8 @@ def load_kitti(path: Path, opts: InputOptions, *, progress: bool = True) -> Reco
         if size == 0 or size % KITTI_RECORD_BYTES:
             raise FormatError(f"{scan_path}: {size} bytes is not a whole number of x y z reflectance records "
                               f"({KITTI_RECORD_BYTES} bytes each: 4 float32)")
-        xyz = np.fromfile(scan_path, dtype=np.float32).reshape(-1, 4)[:, :3].astype(np.float64)
+        records = np.fromfile(scan_path, dtype=np.float32).reshape(-1, 4)
+        xyz = records[:, :3].astype(np.float64)
         calib_path = path / "calib" / f"{stem}.txt"
         if calib_path.is_file():
             cam_k, T_k = read_kitti_object_calib(calib_path, bgr.shape[1], bgr.shape[0])
@@ -190,7 +192,7 @@ def load_kitti(path: Path, opts: InputOptions, *, progress: bool = True) -> Reco
                 raise DatasetError(f"{calib_path}: calibration differs from the first frame's; "
                                    "calibrate frames of one recording day together")
         stamp = k * KITTI_STEP_NS
-        scans.append(LidarScan.build(stamp, xyz, scan_ordered=True, source=str(scan_path)))
+        scans.append(LidarScan.build(stamp, xyz, intensity=records[:, 3], scan_ordered=True, source=str(scan_path)))
         images.append(CameraImage(stamp, np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)))
     if camera is None:
         raise InputError(f"{path}: missing intrinsics: no calib/*.txt (object or raw) and no --camera-info FILE")

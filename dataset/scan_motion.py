@@ -75,6 +75,6 @@ def move_scans_to_images(scans: list[LidarScan], point_times_ns: list[NDArray[np
             continue
         # each point's sensor origin goes with it: its edge is found along the ray it was measured on
         out.append(LidarScan(target, apply_motions(scan.points_lidar, motions), scan.rings,
-                             motions[:, :3, 3].astype(np.float32)))
+                             motions[:, :3, 3].astype(np.float32), scan.intensity))
         moved += 1
     return out, moved

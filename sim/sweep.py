@@ -46,7 +46,7 @@ def simulated_sweep(poses: int, extrinsic_seed: int, *, resolution: tuple[int, i
             stamp = (i * scans_per_pose + k) * SIM_SCAN_PERIOD_NS
             cloud = scan_lidar(scene, T_map_lidar, rng)
             xyz = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=1).astype(np.float64)
-            scans.append(LidarScan.build(stamp, xyz, cloud["ring"]))
+            scans.append(LidarScan.build(stamp, xyz, cloud["ring"], intensity=cloud["intensity"]))
             images.append(CameraImage(stamp, image))
     recording = Recording(scans, images, rig.camera, None, f"sim sweep {extrinsic_seed}")
     return SimulatedSweep(recording, rig.T_cam_lidar, boards, scans_per_pose)

@@ -50,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="targetless: searches from this many random points of the box and as many around "
                         "the first optimum, to leave lower optima (default 5; 0 is faster)")
     parser.add_argument("--gamma", type=positive_float, default=None, help="IDT decay per pixel (default 0.98)")
+    parser.add_argument("--no-intensity-edges", action="store_true",
+                        help="score the LiDAR's depth steps only, not its intensity steps (road paint)")
     parser.add_argument("--board-outline", action="store_true",
                         help="target mode: score the board's outline at its fitted pose instead of its ring edges")
     parser.add_argument("--pose-topic", help="targetless on a moving rig: the pose topic (Odometry, PoseStamped, "
@@ -105,6 +107,8 @@ def _config(args: argparse.Namespace) -> CalibConfig:
         config = replace(config, edge_gamma=args.gamma)
     if args.board_outline:
         config = replace(config, board_model_edges=True)
+    if args.no_intensity_edges:
+        config = replace(config, intensity_edge_weight=0.0)
     return config
 
 

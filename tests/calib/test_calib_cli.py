@@ -35,18 +35,20 @@ def test_cli_calibrates_a_sweep(sweep_bag, tmp_path):
     assert data["search_box"] == {"half_width_deg": 0.5, "half_width_cm": 2.0, "around": "coarse stage"}
     assert data["observability"]["usable_frames"] == len(data["frame_scores"])
     assert isinstance(data["poorly_observed_axes"], list) and isinstance(data["axes_at_search_bound"], list)
+    assert data["edge_points"]["depth_steps"] > 0 and data["edge_points"]["intensity_steps"] > 0
     assert (tmp_path / "calib.kitti_velo_to_cam.txt").is_file() and (tmp_path / "calib.ros_static_tf.txt").is_file()
     assert sorted(p.name for p in (tmp_path / "overlay").iterdir())[0].startswith("frame00_")
     assert main([str(bag), "-o", str(out), "--no-progress"]) == 1  # exists without --overwrite
 
 
-def test_cli_board_outline_is_recorded_in_the_yaml(sweep_bag, tmp_path):
+def test_cli_board_outline_and_depth_steps_only_are_recorded_in_the_yaml(sweep_bag, tmp_path):
     bag, truth = sweep_bag
     out = tmp_path / "calib.yaml"
-    assert main([str(bag), "-o", str(out), "--board-outline", "--overlay", str(tmp_path / "overlay"),
-                 "--no-progress"]) == 0
+    assert main([str(bag), "-o", str(out), "--board-outline", "--no-intensity-edges", "--overlay",
+                 str(tmp_path / "overlay"), "--no-progress"]) == 0
     data = yaml.safe_load(out.read_text())
     assert data["config"]["board_model_edges"] is True
+    assert data["config"]["intensity_edge_weight"] == 0.0 and data["edge_points"]["intensity_steps"] == 0
     rot_deg, trans_m = transform_error(np.array(data["T_cam_lidar"]), truth)
     assert rot_deg < 1.5 and trans_m < 0.05
 
@@ -84,6 +86,8 @@ def test_no_board_found_names_the_poses(sweep_factory):
 
 def test_kitti_targetless_refinement(kitti_dir):
     recording = load_recording(kitti_dir, InputOptions(kitti_frames=(1, 2)), progress=False)
+    reflectance = np.fromfile(kitti_dir / "velodyne" / "000001.bin", dtype=np.float32).reshape(-1, 4)[:, 3]
+    np.testing.assert_array_equal(recording.scans[0].intensity, reflectance)
     T_kitti = recording.T_cam_lidar_init
     start = perturb(T_kitti, np.radians([0.3, -0.25, 0.2]), [0.02, -0.01, 0.015])
     config = CalibConfig(fine=FineConfig(search_deg=1.0, search_cm=5.0))

@@ -4,6 +4,7 @@ import pytest
 from fusionloc.calib.lidar_edges import (
     edge_boundary_points,
     edge_weights,
+    intensity_edge_points,
     rings_from_elevation,
     rings_from_scan_order,
     scan_edges,
@@ -88,3 +89,29 @@ def test_edges_of_a_moved_scan_are_found_along_the_rays_they_were_measured_on():
     assert np.linalg.norm(placed_parallax[1] - placed[1]) > 0.9 * np.linalg.norm(placed[1] - P_moved[1])
     with pytest.raises(InputError, match="origins"):
         edge_weights(P_moved, np.zeros(4, int), origins=np.zeros((3, 3)))
+
+
+def test_paint_steps_on_the_road_are_edges_half_way_between_their_points():
+    # one ring of a sensor 1.7 m above a flat road crosses a painted stripe (y from 1.0 to 1.15 m,
+    # intensity 180 on asphalt of 20) ahead of it; a box 4 m away covers azimuths beyond 30 deg
+    step = np.radians(0.2)
+    az = np.arange(-np.pi / 3, np.pi / 3, step)
+    ground = 1.7 / np.tan(np.radians(10.0))
+    P = ring_points(np.full(len(az), ground / np.cos(np.radians(10.0))), np.full(len(az), np.radians(-10.0)), az)
+    box = az > np.radians(30.0)
+    P[box] *= 4.0 / np.linalg.norm(P[box], axis=1, keepdims=True)
+    painted = (P[:, 1] >= 1.0) & (P[:, 1] <= 1.15) & ~box
+    intensity = np.where(painted, 180.0, 20.0)
+    intensity[box] = 180.0  # the box is as bright as the paint: its depth step is not a paint edge
+    shuffled = np.random.default_rng(1).permutation(len(P))
+    weights, points = intensity_edge_points(P[shuffled], np.zeros(len(P), int), intensity[shuffled])
+    assert len(points) == 2
+    np.testing.assert_allclose(weights, 160.0 / 180.0)
+    half_step_m = ground * step / 2
+    np.testing.assert_allclose(np.sort(points[:, 1]), [1.0, 1.15], atol=half_step_m)
+    np.testing.assert_allclose(points[:, 2], P[0, 2], atol=1e-9)  # on the road
+    weak, _ = intensity_edge_points(P, np.zeros(len(P), int), np.where(painted, 30.0, 20.0) + (box * 10.0),
+                                    min_step=0.5)
+    assert len(weak) == 0
+    with pytest.raises(InputError, match="intensity"):
+        intensity_edge_points(P, np.zeros(len(P), int), intensity[:-1])

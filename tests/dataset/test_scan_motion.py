@@ -41,6 +41,7 @@ def test_scans_move_to_their_images_times(drive) -> None:
         # as recorded, the same scan read at the image's time is off by the motion over the gap and the sweep
         assert np.median(_world_error_m(r.points_lidar, T_world_lidar, truth.points_world)) > 0.05
         assert np.array_equal(m.rings, r.rings)
+        assert r.intensity is not None and np.array_equal(m.intensity, r.intensity)  # the cloud's intensity field
         # each point keeps the ray it was measured on: its range from its sensor origin is unchanged
         assert r.origins_lidar is None and m.origins_lidar is not None
         np.testing.assert_allclose(np.linalg.norm(m.points_lidar - m.origins_lidar, axis=1),

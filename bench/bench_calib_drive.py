@@ -18,7 +18,7 @@ from fusionloc.bench.bench_calib import CalibCase, starts_around, targetless_cas
 from fusionloc.bench.common import BenchRow, check
 
 TUNING_SEEDS = (0, 1, 2, 5, 6, 8)  # 5, 6 and 8 read run by run when the restarts were chosen
-REPORTING_SEEDS = (15, 16, 17, 18, 19, 20)  # 9-14 (read run by run before the local search's change) in neither
+REPORTING_SEEDS = (21, 22, 23, 24, 25, 26)  # 9-20 (read run by run before earlier changes) in neither
 RESOLUTION = (1280, 720)  # the rig camera's own size: at 640x360 a pixel is 2.9 cm at 10 m
 FRAMES = 60
 

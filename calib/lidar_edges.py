@@ -1,4 +1,4 @@
-"""LiDAR edge weights along laser rings (Velas et al. 2014, eq. 1).
+"""LiDAR edge weights along laser rings (Velas et al. 2014, eq. 1), and intensity steps.
 
 Along each ring, ordered by azimuth, a point in front of its neighbours is an edge::
 
@@ -12,7 +12,9 @@ further apart in azimuth than ``max_gap_rad`` (missing returns) are not neighbou
 Ranges and azimuths are taken along the ray each point was measured on, from its sensor origin
 ``origins`` (N,3) when the scan was moved to another instant: from the moved frame's origin a
 near point and its far neighbour shift by different angles (parallax), so the gap between them,
-and the edge placed in it, would no longer be where the scan saw it. Pure numpy; no I/O.
+and the edge placed in it, would no longer be where the scan saw it. Steps of the return intensity
+between neighbours on one surface (road paint) are a second kind of edge
+(:func:`intensity_edge_points`). Pure numpy; no I/O.
 """
 
 from __future__ import annotations

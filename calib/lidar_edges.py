@@ -80,15 +80,21 @@ def measured_rays(points_lidar: NDArray[np.float64], origins: ArrayLike | None) 
     return np.asarray(points_lidar - O, dtype=np.float64)
 
 
-def _ring_jumps(rays: NDArray[np.float64], rings: ArrayLike, max_gap_rad: float, compensate_slope: bool
-                ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
-    """Azimuth order of the rays (N,3) and, in that order, ``r_{p-1} - r_p`` and ``r_{p+1} - r_p``
-    (0 without a neighbour)."""
+def _ring_ranges(rays: NDArray[np.float64], rings: ArrayLike, max_gap_rad: float
+                 ) -> tuple[NDArray[np.int64], NDArray[np.bool_], NDArray[np.float64]]:
+    """:func:`ring_neighbours` of the rays (N,3) with checked ``rings``, and their ranges in that order."""
     ring = np.asarray(rings).astype(np.int64, copy=False)
     if ring.shape != (len(rays),):
         raise InputError(f"rings: expected shape ({len(rays)},), got {ring.shape}")
     order, linked = ring_neighbours(rays, ring, max_gap_rad)
-    r_s = np.linalg.norm(rays, axis=1)[order]
+    return order, linked, np.linalg.norm(rays, axis=1)[order]
+
+
+def _ring_jumps(rays: NDArray[np.float64], rings: ArrayLike, max_gap_rad: float, compensate_slope: bool
+                ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
+    """Azimuth order of the rays (N,3) and, in that order, ``r_{p-1} - r_p`` and ``r_{p+1} - r_p``
+    (0 without a neighbour)."""
+    order, linked, r_s = _ring_ranges(rays, rings, max_gap_rad)
     jump_next = np.zeros(len(rays))
     jump_prev = np.zeros(len(rays))
     jump_next[:-1] = np.where(linked, r_s[1:] - r_s[:-1], 0.0)
@@ -166,15 +172,10 @@ def intensity_edge_points(points_lidar: ArrayLike, rings: ArrayLike, intensity: 
     """
     P = check_finite(check_shape(points_lidar, (None, 3), "points_lidar"), "points_lidar")
     I = check_finite(check_shape(intensity, (len(P),), "intensity"), "intensity").astype(np.float64)
-    ring = np.asarray(rings).astype(np.int64, copy=False)
-    if ring.shape != (len(P),):
-        raise InputError(f"rings: expected shape ({len(P)},), got {ring.shape}")
+    order, linked, r_s = _ring_ranges(measured_rays(P, origins), rings, max_gap_rad)
     scale = float(np.percentile(I, 99)) if len(I) else 0.0
     if len(P) < 2 or scale <= 0:
         return np.zeros(0), np.zeros((0, 3))
-    rays = measured_rays(P, origins)
-    order, linked = ring_neighbours(rays, ring, max_gap_rad)
-    r_s = np.linalg.norm(rays, axis=1)[order]
     step = np.abs(np.diff(I[order])) / scale
     one_surface = np.abs(np.diff(r_s)) < max_range_step * np.minimum(r_s[1:], r_s[:-1])
     i = np.flatnonzero(linked & one_surface & (step > min_step))

@@ -143,20 +143,20 @@ class _Stage:
 
 
 def scan_edge_points(scan: LidarScan, config: CalibConfig
-                     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
-    """The edge points (K,3) of one scan, their weights (K,) and which are intensity steps (K,):
-    its ring edges (depth steps) above ``min_edge_weight`` and, when the scan has intensities and
-    ``intensity_edge_weight`` > 0, its intensity steps with their weights scaled by it."""
+                     ) -> tuple[NDArray[np.float64], NDArray[np.float64], int]:
+    """The edge points (K,3) of one scan, their weights (K,) and how many of them, the last ones, are
+    intensity steps: its ring edges (depth steps) above ``min_edge_weight`` and, when the scan has
+    intensities and ``intensity_edge_weight`` > 0, its intensity steps with their weights scaled by it."""
     weights, points = edge_boundary_points(scan.points_lidar, scan.rings, compensate_slope=config.compensate_slope,
                                            origins=scan.origins_lidar)
     keep = weights > config.min_edge_weight
     points, weights = points[keep], weights[keep]
     if scan.intensity is None or config.intensity_edge_weight <= 0:
-        return points, weights, np.zeros(len(points), bool)
+        return points, weights, 0
     steps, painted = intensity_edge_points(scan.points_lidar, scan.rings, scan.intensity,
                                            min_step=config.min_intensity_step, origins=scan.origins_lidar)
     return (np.concatenate([points, painted]), np.concatenate([weights, config.intensity_edge_weight * steps]),
-            np.arange(len(points) + len(painted)) >= len(points))
+            len(painted))
 
 
 def _edge_frames(recording: Recording, views: list[EdgeView], config: CalibConfig,
@@ -168,7 +168,7 @@ def _edge_frames(recording: Recording, views: list[EdgeView], config: CalibConfi
         edges = [scan_edge_points(recording.scans[i], config) for i in view.scans]
         points = np.concatenate([p for p, _, _ in edges])
         weights = np.concatenate([w for _, w, _ in edges])
-        from_intensity = int(sum(k.sum() for _, _, k in edges))
+        from_intensity = sum(n for _, _, n in edges)
         counts["intensity_steps"] += from_intensity
         counts["depth_steps"] += len(points) - from_intensity
         if view.board_centre_lidar is not None:

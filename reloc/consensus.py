@@ -41,18 +41,28 @@ Array = NDArray[np.float64]
 
 @dataclass(frozen=True)
 class ConsensusConfig:
-    """Window length (s of stamps), the agreement radius in units of the CNN's position sigma (σ_p of
-    ``eval-reloc --sigma-from``) and the orientation gate (deg)."""
+    """Window length (s of stamps before the frame), the agreement radius in units of the CNN's position
+    sigma (σ_p of ``eval-reloc --sigma-from``), the orientation gate (deg) and the seconds after the
+    frame also in the window (0: causal, as a robot runs it; > 0: offline, over a whole recording)."""
 
     window_s: float = 12.0
     radius_sigmas: float = 2.0
     gate_orientation_deg: float = 30.0
+    future_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("window_s", "radius_sigmas", "gate_orientation_deg"):
             value = getattr(self, name)
             if not (value > 0 and math.isfinite(value)):
                 raise FilterError(f"consensus {name}: expected a finite value > 0, got {value}")
+        if not (self.future_s >= 0 and math.isfinite(self.future_s)):
+            raise FilterError(f"consensus future_s: expected a finite value >= 0, got {self.future_s}")
+
+    @classmethod
+    def offline(cls, window_s: float = 24.0) -> ConsensusConfig:
+        """The offline consensus: ``window_s`` seconds before and after each frame (24 s chosen on the
+        simulated campus of world 7, docs/benchmarks.md "Offline consensus")."""
+        return cls(window_s=window_s, future_s=window_s)
 
     def radius_m(self, sigma_position_m: float) -> float:
         """The agreement radius (m) for a CNN whose position sigma is ``sigma_position_m``."""
@@ -113,35 +123,71 @@ class OdometryConsensus:
             self._window.popleft()
         if not self._window:
             return np.full((4, 4), np.nan), 0
-        return self._estimate(np.array([G for _, G in self._window]) @ self._A)
+        C = np.array([G for _, G in self._window]) @ self._A
+        return agreeing_estimate(C, np.arange(len(C))[::-1], self.radius_m, self._gate_dot)
 
-    def _estimate(self, C: Array) -> tuple[Array, int]:
-        """The largest agreeing set among the carried poses C (K,4,4, oldest first): its mean horizontal
-        position; height and orientation of its newest member."""
-        p = C[:, :3, 3]
-        q = np.array([quat.from_matrix(R) for R in C[:, :3, :3]])
-        d2 = np.sum((p[:, None, :] - p[None, :, :]) ** 2, axis=2)
-        agree = (d2 <= self.radius_m**2) & (np.abs(q @ q.T) >= self._gate_dot)
-        counts = agree.sum(axis=1)
-        j = int(np.flatnonzero(counts == counts.max())[-1])
-        members = agree[j]
-        newest = int(np.flatnonzero(members)[-1])  # carried over the fewest frames
-        T = np.eye(4)
-        T[:3, 3] = p[members].mean(axis=0)
-        T[2, 3] = p[newest, 2]
-        T[:3, :3] = C[newest, :3, :3]
-        return T, int(counts[j])
+
+def agreeing_estimate(C: Array, carried: ArrayLike, radius_m: float, gate_dot: float) -> tuple[Array, int]:
+    """The largest agreeing set among the carried poses C (K,4,4), each carried over ``carried`` (K,) frames:
+    its mean horizontal position; height and orientation of the member carried the least. Ties between
+    sets: the one around the pose carried the least."""
+    carried = np.asarray(carried)
+    p = C[:, :3, 3]
+    q = np.array([quat.from_matrix(R) for R in C[:, :3, :3]])
+    d2 = np.sum((p[:, None, :] - p[None, :, :]) ** 2, axis=2)
+    agree = (d2 <= radius_m**2) & (np.abs(q @ q.T) >= gate_dot)
+    counts = agree.sum(axis=1)
+    best = np.flatnonzero(counts == counts.max())
+    j = int(best[np.argmin(carried[best])])
+    members = np.flatnonzero(agree[j])
+    nearest = int(members[np.argmin(carried[members])])
+    T = np.eye(4)
+    T[:3, 3] = p[members].mean(axis=0)
+    T[2, 3] = p[nearest, 2]
+    T[:3, :3] = C[nearest, :3, :3]
+    return T, int(counts[j])
 
 
 def consensus_sequence(stamps_ns: ArrayLike, T_world_cam_meas: ArrayLike, motions: ArrayLike, radius_m: float,
                        config: ConsensusConfig | None = None) -> ConsensusSequence:
     """The consensus over measured poses (N,4,4; NaN rows: none) at increasing ``stamps_ns`` (N,) with
-    each frame's odometry T_prev_cur (N,4,4; NaN where refused and for the first frame)."""
+    each frame's odometry T_prev_cur (N,4,4; NaN where refused and for the first frame). With
+    ``config.future_s`` > 0 the window also holds the measurements of the next ``future_s`` seconds
+    (offline: every frame's estimate waits for them)."""
     stamps, T_meas, moves = sequence_inputs(stamps_ns, T_world_cam_meas, motions)
     assert moves is not None  # motions were given
     cons = OdometryConsensus(radius_m, config)
+    if cons.config.future_s > 0:
+        return _two_sided(stamps, T_meas, moves, cons)
     out = np.empty_like(T_meas)
     support = np.zeros(len(T_meas), dtype=np.int64)
     for i, (stamp, Z, motion) in enumerate(zip(stamps, T_meas, moves, strict=True)):
         out[i], support[i] = cons.step(Z, int(stamp), motion)
+    return ConsensusSequence(out, support, cons.radius_m, cons.config)
+
+
+def _two_sided(stamps_ns: NDArray[np.int64], T_meas: Array, motions: Array,
+               cons: OdometryConsensus) -> ConsensusSequence:
+    """The consensus at frame t over the measurements i of (t − window_s, t + future_s] on t's unbroken odometry
+    chain, each carried by C_i = Z_i · A_i⁻¹ · A_t."""
+    n = len(T_meas)
+    A = np.empty((n, 4, 4))  # each frame's pose in the odometry's frame of its chain
+    chain = np.zeros(n, dtype=np.int64)
+    for i in range(n):
+        linked = i > 0 and bool(np.all(np.isfinite(motions[i])))
+        A[i] = A[i - 1] @ motions[i] if linked else np.eye(4)
+        chain[i] = chain[i - 1] + (not linked) if i > 0 else 0
+    measured = np.all(np.isfinite(T_meas[:, :3]), axis=(1, 2))
+    G = np.full_like(T_meas, np.nan)
+    G[measured] = T_meas[measured] @ np.linalg.inv(A[measured])
+    past_ns = int(round(cons.config.window_s * 1e9))
+    future_ns = int(round(cons.config.future_s * 1e9))
+    out = np.full_like(T_meas, np.nan)
+    support = np.zeros(n, dtype=np.int64)
+    for t in range(n):
+        offset = stamps_ns - stamps_ns[t]
+        members = np.flatnonzero(measured & (chain == chain[t]) & (offset > -past_ns) & (offset <= future_ns))
+        if len(members):
+            out[t], support[t] = agreeing_estimate(G[members] @ A[t], np.abs(members - t), cons.radius_m,
+                                                   quat.min_abs_dot(cons.config.gate_orientation_deg))
     return ConsensusSequence(out, support, cons.radius_m, cons.config)

@@ -1,10 +1,11 @@
 """Write an :class:`~fusionloc.reloc.evaluate.Evaluation` to a folder, atomically, and read back the
 filter settings it used.
 
-``OUT/pred.tum``, ``OUT/pf.tum`` (with the filter), ``OUT/odom.tum`` (the filter with LiDAR odometry) and
-``OUT/cons.tum`` (the odometry consensus), ``OUT/map.tum`` and ``OUT/icp.tum`` (with the map), ``OUT/gt.tum``,
+``OUT/pred.tum``, ``OUT/pf.tum`` (with the filter), ``OUT/odom.tum`` (the filter with LiDAR odometry),
+``OUT/cons.tum`` and ``OUT/offline.tum`` (the odometry consensus, causal and offline), ``OUT/map.tum`` and
+``OUT/icp.tum`` (with the map), ``OUT/gt.tum``,
 ``OUT/errors.csv`` (one row per frame), ``OUT/metrics.yaml`` (sections ``raw``, ``pf``, ``odom``, ``cons``,
-``map``, ``icp``, the filter, consensus and map settings and
+``offline``, ``map``, ``icp``, the filter, consensus and map settings and
 what they did), ``OUT/trajectory.png``,
 ``OUT/error_cdf.png`` and, with the map or the consensus, ``OUT/error_time.png``.
 """
@@ -23,11 +24,14 @@ from numpy.typing import NDArray
 from fusionloc.atomic import atomic_dir
 from fusionloc.dataset.tum import stamps_ns_to_text, write_tum
 from fusionloc.errors import FilterError
+from fusionloc.reloc.consensus import ConsensusSequence
 from fusionloc.reloc.evaluate import Evaluation
 from fusionloc.reloc.map_likelihood import MapConfig
 from fusionloc.reloc.odometry import registered
 from fusionloc.reloc.particle_filter import FilterConfig
 from fusionloc.reloc.plots import plot_error_cdf, plot_error_time, plot_trajectory
+
+CONSENSUS_LABELS = {"cons": "odometry consensus", "offline": "offline odometry consensus"}
 
 
 def format_errors_csv(ev: Evaluation) -> str:
@@ -39,8 +43,9 @@ def format_errors_csv(ev: Evaluation) -> str:
     stages = ev.stage_errors()
     if ev.odometry is not None:
         head += ["odom_translation_m", "odom_rotation_deg", "odom_event"]
-    if ev.consensus is not None:
-        head += ["cons_translation_m", "cons_rotation_deg", "cons_support"]
+    agreed = consensus_sections(ev)
+    for name in agreed:
+        head += [f"{name}_translation_m", f"{name}_rotation_deg", f"{name}_support"]
     if ev.mapped is not None:
         head += ["map_translation_m", "map_rotation_deg", "map_event", "icp_translation_m", "icp_rotation_deg",
                  "icp_accepted"]
@@ -53,15 +58,20 @@ def format_errors_csv(ev: Evaluation) -> str:
         if ev.odometry is not None:
             odom_t, odom_r = stages["odom"]
             row += [f"{odom_t[i]:.6f}", f"{odom_r[i]:.6f}", ev.odometry.events[i]]
-        if ev.consensus is not None:
-            cons_t, cons_r = stages["cons"]
-            row += [f"{cons_t[i]:.6f}", f"{cons_r[i]:.6f}", str(int(ev.consensus.support[i]))]
+        for name, sequence in agreed.items():
+            cons_t, cons_r = stages[name]
+            row += [f"{cons_t[i]:.6f}", f"{cons_r[i]:.6f}", str(int(sequence.support[i]))]
         if ev.mapped is not None:
             (map_t, map_r), (icp_t, icp_r) = stages["map"], stages["icp"]
             row += [f"{map_t[i]:.6f}", f"{map_r[i]:.6f}", ev.mapped.filtered.events[i], f"{icp_t[i]:.6f}",
                     f"{icp_r[i]:.6f}", str(int(ev.mapped.icp_accepted[i]))]
         out.write(",".join(row) + "\n")
     return out.getvalue()
+
+
+def consensus_sections(ev: Evaluation) -> dict[str, ConsensusSequence]:
+    """The consensus sequences of an evaluation by section name: 'cons' (causal) and 'offline'."""
+    return {name: seq for name, seq in (("cons", ev.consensus), ("offline", ev.offline_consensus)) if seq is not None}
 
 
 def metrics_document(ev: Evaluation, info: Mapping[str, object] | None = None) -> dict[str, object]:
@@ -72,9 +82,10 @@ def metrics_document(ev: Evaluation, info: Mapping[str, object] | None = None) -
     if ev.odometry is not None and ev.motions is not None:
         doc["odometry_filter"] = {"events": ev.odometry.event_counts(),
                                   "motions": int(registered(ev.motions).sum())}
-    if ev.consensus is not None:
-        doc["consensus"] = {"config": ev.consensus.config.to_dict(), "radius_m": ev.consensus.radius_m,
-                            "support_median": float(np.median(ev.consensus.support))}
+    for name, sequence in consensus_sections(ev).items():
+        doc["consensus" if name == "cons" else "offline_consensus"] = {
+            "config": sequence.config.to_dict(), "radius_m": sequence.radius_m,
+            "support_median": float(np.median(sequence.support))}
     if ev.mapped is not None:
         doc["map_filter"] = {"map": ev.mapped.map_source, "config": ev.mapped.map_config.to_dict(),
                              "events": ev.mapped.filtered.event_counts(), "icp": ev.mapped.icp_config.to_dict(),
@@ -130,10 +141,11 @@ def write_evaluation(out_dir: str | os.PathLike[str], ev: Evaluation, *, train_p
             write_tum(tmp / "odom.tum", ev.stamps_ns, ev.odometry.T_world_cam,
                       "particle filter with LiDAR odometry, T_world_cam")
             extra["PF + odometry"] = ev.odometry.T_world_cam[:, :3, 3]
-        if ev.consensus is not None:
-            write_tum(tmp / "cons.tum", ev.stamps_ns, ev.consensus.T_world_cam,
-                      "odometry consensus of the regressed poses, T_world_cam")
-            extra["odometry consensus"] = ev.consensus.T_world_cam[:, :3, 3]
+        for name, sequence in consensus_sections(ev).items():
+            label = CONSENSUS_LABELS[name]
+            write_tum(tmp / f"{name}.tum", ev.stamps_ns, sequence.T_world_cam,
+                      f"{label} of the regressed poses, T_world_cam")
+            extra[label] = sequence.T_world_cam[:, :3, 3]
         if ev.mapped is not None:
             write_tum(tmp / "map.tum", ev.stamps_ns, ev.mapped.filtered.T_world_cam,
                       "particle filter with the LiDAR map, T_world_cam")
@@ -153,7 +165,8 @@ def write_evaluation(out_dir: str | os.PathLike[str], ev: Evaluation, *, train_p
             rot[f"{raw_label} + PF"] = ev.pf_rotation_deg
         errors = ev.stage_errors()
         for name, label in (("odom", f"{raw_label} + PF + odometry"), ("cons", f"{raw_label} + consensus"),
-                            ("map", f"{raw_label} + PF + map"), ("icp", "+ ICP")):
+                            ("offline", f"{raw_label} + offline consensus"), ("map", f"{raw_label} + PF + map"),
+                            ("icp", "+ ICP")):
             if name in errors:
                 trans[label], rot[label] = errors[name]
         plot_error_cdf(tmp / "error_cdf.png", trans, rot)

@@ -45,7 +45,7 @@ class MapRun:
 class Evaluation:
     """Poses (N,4,4) of one sequence, their per-frame errors and, with the filter, its output; with
     odometry (each frame's T_prev_cur (N,4,4), NaN where none) the filter's output driven by it and
-    the odometry consensus of the poses (:mod:`fusionloc.reloc.consensus`)."""
+    the odometry consensus of the poses (:mod:`fusionloc.reloc.consensus`), causal and offline."""
 
     stamps_ns: NDArray[np.int64]
     T_world_cam_gt: Array
@@ -60,10 +60,12 @@ class Evaluation:
     motions: Array | None = None
     odometry: FilteredSequence | None = None
     consensus: ConsensusSequence | None = None
+    offline_consensus: ConsensusSequence | None = None
 
     def stage_errors(self) -> dict[str, tuple[Array, Array]]:
-        """``{'odom': (translation m, rotation deg), 'cons': ..., 'map': ..., 'icp': ...}`` per frame: the
-        filter with odometry and the odometry consensus (when they ran) and with the map (when it ran)."""
+        """``{'odom': (translation m, rotation deg), 'cons': ..., 'offline': ..., 'map': ..., 'icp': ...}`` per
+        frame: the filter with odometry and the odometry consensus, causal and offline (when they ran), and
+        with the map (when it ran)."""
         stages = {}
         if self.odometry is not None:
             stages["odom"] = pose_errors(self.odometry.T_world_cam, self.T_world_cam_gt, "odometry-filtered poses",
@@ -71,6 +73,9 @@ class Evaluation:
         if self.consensus is not None:
             stages["cons"] = pose_errors(self.consensus.T_world_cam, self.T_world_cam_gt, "consensus poses",
                                          "ground-truth poses")
+        if self.offline_consensus is not None:
+            stages["offline"] = pose_errors(self.offline_consensus.T_world_cam, self.T_world_cam_gt,
+                                            "offline consensus poses", "ground-truth poses")
         if self.mapped is not None:
             stages["map"] = pose_errors(self.mapped.filtered.T_world_cam, self.T_world_cam_gt, "map-filtered poses",
                                         "ground-truth poses")
@@ -80,7 +85,8 @@ class Evaluation:
 
     def metrics(self) -> dict[str, dict[str, float | int]]:
         """``{'raw': summary, 'pf': ..., 'odom': ..., 'map': ..., 'icp': ...}`` (``pf`` only with the filter,
-        ``odom`` and ``cons`` only with odometry, ``map`` and ``icp`` only with the map); see :func:`summarize`."""
+        ``odom``, ``cons`` and ``offline`` only with odometry, ``map`` and ``icp`` only with the map); see
+        :func:`summarize`."""
         out = {"raw": summarize(self.raw_translation_m, self.raw_rotation_deg)}
         if self.pf_translation_m is not None and self.pf_rotation_deg is not None:
             out["pf"] = summarize(self.pf_translation_m, self.pf_rotation_deg)
@@ -89,7 +95,8 @@ class Evaluation:
         return out
 
     def medians(self, name: str) -> tuple[float, float]:
-        """(translation median (m), rotation median (deg)) of a section: 'raw', 'pf', 'odom', 'cons', 'map' or 'icp'."""
+        """(translation median (m), rotation median (deg)) of a section: 'raw', 'pf', 'odom', 'cons', 'offline',
+        'map' or 'icp'."""
         section = self.metrics()[name]
         return float(section["translation_median_m"]), float(section["rotation_median_deg"])
 
@@ -123,14 +130,15 @@ def evaluation_of(stamps_ns: NDArray[np.int64], T_world_cam_pred: Array, T_world
 
 
 def odometry_filter(ev: Evaluation, motions: Array, config: FilterConfig, rng: RngLike = 0,
-                    consensus: ConsensusConfig | None = None) -> Evaluation:
+                    consensus: ConsensusConfig | None = None, offline: ConsensusConfig | None = None) -> Evaluation:
     """``ev`` with its predictions also filtered with each frame's measured motion T_prev_cur (N,4,4), and
-    their odometry consensus within ``consensus.radius_sigmas`` of the filter's position sigma."""
+    their odometry consensus, causal (``consensus``) and offline (``offline``, both sides of each frame),
+    within ``radius_sigmas`` of the filter's position sigma."""
     filtered = filter_sequence(ev.stamps_ns, ev.T_world_cam_raw, config, rng, motions)
-    cons_config = consensus or ConsensusConfig()
-    agreed = consensus_sequence(ev.stamps_ns, ev.T_world_cam_raw, motions, cons_config.radius_m(config.sigma_p),
-                                cons_config)
-    return replace(ev, motions=np.asarray(motions), odometry=filtered, consensus=agreed)
+    agreed = [consensus_sequence(ev.stamps_ns, ev.T_world_cam_raw, motions, c.radius_m(config.sigma_p), c)
+              for c in (consensus or ConsensusConfig(), offline or ConsensusConfig.offline())]
+    return replace(ev, motions=np.asarray(motions), odometry=filtered, consensus=agreed[0],
+                   offline_consensus=agreed[1])
 
 
 def map_step(pf: ParticleFilter, icp: IcpRefiner, T_world_cam_meas: Array | None, stamp_ns: int,

@@ -16,7 +16,8 @@ from fusionloc.errors import FilterError
 @dataclass(frozen=True)
 class System:
     """One row of Table 2: the network's input channels, whether the particle filter runs, the
-    evaluation section its errors come from ('raw', 'pf', 'odom', 'cons', or with a map 'map' and 'icp') and whether
+    evaluation section its errors come from ('raw', 'pf', 'odom', 'cons', 'offline', or with a map 'map' and
+    'icp') and whether
     the rgbd network is queried on range alone or gated by appearance."""
 
     name: str
@@ -63,7 +64,9 @@ CONSENSUS_SYSTEMS = (
     System("PoseNet + consensus", "rgb", False, "cons"),
     System("PoseNet+Depth + consensus", "rgbd", False, "cons"),
 )
-RANGE_CONSENSUS_SYSTEMS = (System("PoseNet+Depth, range only + consensus", "rgbd", False, "cons", range_only=True),)
+RANGE_CONSENSUS_SYSTEMS = (System("PoseNet+Depth, range only + consensus", "rgbd", False, "cons", range_only=True),
+                           System("PoseNet+Depth, range only + offline consensus", "rgbd", False, "offline",
+                                  range_only=True))
 # the rgbd network with its colour where the image looks like the training season and on range alone
 # elsewhere (eval-reloc --table ... --gated; fusionloc.reloc.appearance)
 GATED_SYSTEMS = (
@@ -71,7 +74,8 @@ GATED_SYSTEMS = (
     System("Proposed, gated", "rgbd", True, gated=True),
 )
 GATED_ODOMETRY_SYSTEMS = (System("Proposed, gated + odometry", "rgbd", True, "odom", gated=True),
-                          System("PoseNet+Depth, gated + consensus", "rgbd", False, "cons", gated=True))
+                          System("PoseNet+Depth, gated + consensus", "rgbd", False, "cons", gated=True),
+                          System("PoseNet+Depth, gated + offline consensus", "rgbd", False, "offline", gated=True))
 MAP_ODOMETRY_NOTE = "The filter of the map rows predicts with LiDAR odometry (--odometry)."
 # and with a LiDAR map of the training split (eval-reloc --table ... --map MAP)
 MAP_SYSTEMS = (

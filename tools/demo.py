@@ -219,7 +219,8 @@ def ordering_findings(table_dir: Path, splits: list[str], target_m: float) -> li
             f"; {name} {t[name]:.2f} m (target: {'met' if t[name] <= target_m else 'not met'})"
             for name in ("Proposed, range only", "Proposed + odometry", "Proposed, range only + odometry",
                          "PoseNet+Depth + consensus", "PoseNet+Depth, range only + consensus", "Proposed, gated",
-                         "Proposed, gated + odometry", "PoseNet+Depth, gated + consensus") if name in t)
+                         "Proposed, gated + odometry", "PoseNet+Depth, gated + consensus",
+                         "PoseNet+Depth, gated + offline consensus") if name in t)
         r_rgb, r_rgbd = m["rgb"]["raw"]["rotation_median_deg"], m["rgbd"]["raw"]["rotation_median_deg"]
         best = min((row.name for row in SYSTEMS), key=t.__getitem__)
         lines.append(
@@ -373,7 +374,8 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         "\"... + odometry\" predict the filter with the camera's motion from LiDAR odometry (scan-to-scan ICP, "
         "`--odometry`) instead of constant velocity. The rows \"... + consensus\" replace the filter by the "
         "odometry consensus: the CNN poses of the last 12 s carried to each frame by the odometry, and the largest "
-        "set of them that agree, averaged (docs/method.md). The rows "
+        "set of them that agree, averaged (docs/method.md); \"... + offline consensus\" takes those of 24 s before "
+        "and 24 s after each frame, for a recording evaluated as a whole rather than a live run. The rows "
         "\"Proposed + map\" and \"+ ICP\" add the LiDAR map of the train split (`build-map`): the filter "
         "weighs each scan against it, predicts with the odometry, and the rgbd network only seeds the particles "
         "(docs/method.md). The rows "

@@ -57,6 +57,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "the map stage predicts with it too")
     parser.add_argument("--consensus-window", type=positive_float, default=12.0, metavar="S",
                         help="with --odometry: the consensus looks at the CNN poses of the last S seconds (default 12)")
+    parser.add_argument("--offline-window", type=positive_float, default=24.0, metavar="S",
+                        help="with --odometry: the offline consensus looks at the CNN poses of S seconds before and "
+                        "S after each frame (default 24; RUN: the 'offline' section; --table: the '+ offline "
+                        "consensus' rows)")
     parser.add_argument("--consensus-radius", type=positive_float, default=2.0, metavar="K",
                         help="with --odometry: carried CNN poses within K position sigmas of each other agree "
                         "(default 2)")
@@ -145,11 +149,15 @@ def split_filter_configs(predictor: Any, run_dir: str, dataset: Path,
     return lambda split: by_mode[bool(predictor.split_familiar(dataset, split).mean() >= 0.5)]
 
 
-def consensus_config(args: argparse.Namespace) -> Any:
-    """The ConsensusConfig of --consensus-window and --consensus-radius."""
+def consensus_configs(args: argparse.Namespace) -> tuple[Any, Any]:
+    """The causal and the offline ConsensusConfig of --consensus-window, --offline-window and
+    --consensus-radius."""
+    from dataclasses import replace
+
     from fusionloc.reloc.consensus import ConsensusConfig
 
-    return ConsensusConfig(window_s=args.consensus_window, radius_sigmas=args.consensus_radius)
+    return (ConsensusConfig(window_s=args.consensus_window, radius_sigmas=args.consensus_radius),
+            replace(ConsensusConfig.offline(args.offline_window), radius_sigmas=args.consensus_radius))
 
 
 def load_map(args: argparse.Namespace, map_config: Any) -> tuple[Any, Any, Any]:
@@ -205,7 +213,7 @@ def _run_mode(args: argparse.Namespace) -> int:
     if args.odometry:
         assert config is not None   # run_filter_config ran: --odometry was given
         ev = odometry_filter(ev, split_motions(dataset, args.split, ev.stamps_ns), config, args.seed,
-                             consensus_config(args))
+                             *consensus_configs(args))
     if args.map is not None:
         assert config is not None   # run_filter_config ran: --map was given
         ev = evaluate_map(ev, dataset, args.split, config, load_map(args, map_config), args.seed)
@@ -285,7 +293,7 @@ def _table_mode(args: argparse.Namespace) -> int:
                 if args.odometry:
                     if (dataset, split) not in motions:
                         motions[dataset, split] = split_motions(dataset, split, ev.stamps_ns)
-                    ev = odometry_filter(ev, motions[dataset, split], config, args.seed, consensus_config(args))
+                    ev = odometry_filter(ev, motions[dataset, split], config, args.seed, *consensus_configs(args))
                 if mapping is not None:
                     ev = evaluate_map(ev, dataset, split, config, mapping, args.seed)
                 for system in systems:

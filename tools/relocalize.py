@@ -10,7 +10,8 @@ where ICP's gates fail); ``--filter-from`` then also takes the map settings of t
 spread of the particles drawn around a CNN pose, matched on a held-out split). With ``--odometry``
 the filter predicts each frame with the camera's motion registered from consecutive scans (LiDAR
 odometry) instead of constant velocity; with ``--consensus`` as well, the trajectory is the odometry
-consensus of the network's poses (``fusionloc.reloc.consensus``) instead of the filter's.
+consensus of the network's poses (``fusionloc.reloc.consensus``) instead of the filter's, and with
+``--offline`` the consensus of the poses before and after each frame (a recorded bag, not a live run).
 """
 
 from __future__ import annotations
@@ -58,6 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--consensus", action="store_true", help="with --odometry: write the odometry consensus "
                         "of the network's poses (those of the last 12 s carried to each frame by the odometry, the "
                         "largest set within 2 position sigmas averaged) instead of the filter's estimate")
+    parser.add_argument("--offline", action="store_true", help="with --consensus: the consensus also looks at the "
+                        "network's poses of the next 24 s (and of the last 24 s): for a recorded bag, not live")
     parser.add_argument("--range-only", action="store_true", help="query the rgbd network on its range channel "
                         "alone (the colour replaced by the training mean); for a season other than the training one")
     parser.add_argument("--gated", action="store_true", help="query the rgbd network on its range channel alone "
@@ -114,6 +117,8 @@ def run(args: argparse.Namespace) -> int:
     for flag, given in (("--map", args.map is not None), ("--odometry", args.odometry)):
         if given and args.no_pf:
             raise UsageError(f"{flag} needs the particle filter (leave out --no-pf)")
+    if args.offline and not args.consensus:
+        raise UsageError("--offline is a setting of --consensus: give --odometry --consensus --offline")
     if args.consensus and (not args.odometry or args.map is not None):
         raise UsageError("--consensus needs --odometry and replaces the filter's output: give --odometry, "
                          "leave out --map")
@@ -155,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
     if args.consensus:
         from fusionloc.reloc.consensus import ConsensusConfig, consensus_sequence
 
-        consensus = ConsensusConfig()
+        consensus = ConsensusConfig.offline() if args.offline else ConsensusConfig()
         radius_m = consensus.radius_m(config.sigma_p)
         if args.filter_from is None and args.sigma_position is None:
             log.warning("--consensus: poses within %g m (%g position sigmas) agree; set the sigma from held-out "
@@ -178,7 +183,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.no_pf and warning:
         log.warning("%s", warning)
     source = "network poses" if args.no_pf else "particle filter" if mapped is None else "particle filter + map + ICP"
-    source = "odometry consensus" if agreed is not None else source + (" with LiDAR odometry" if args.odometry else "")
+    if agreed is not None:
+        source = "offline odometry consensus" if args.offline else "odometry consensus"
+    elif args.odometry:
+        source += " with LiDAR odometry"
     write_tum(args.output, stamps_ns, T_out, f"relocalize {args.bag} with {args.run} ({source}), T_world_cam")
     print(f"wrote {args.output}: {n} frames ({reloc.channels}, {source})")
     if args.gt:
@@ -214,7 +222,7 @@ def _evaluate(args: argparse.Namespace, eval_dir: Path, stamps_ns: Any, T_raw: A
     info = {"source": {"bag": str(args.bag), "run": str(args.run), "gt": str(args.gt), "channels": reloc.channels,
                        "range_only": args.range_only, "gated": args.gated, "test_crops": args.test_crops,
                        "odometry": args.odometry,
-                       "consensus": args.consensus,
+                       "consensus": args.consensus, "offline": args.offline,
                        "frames_relocalized": int(len(stamps_ns)),
                        "frames_with_ground_truth": int(len(index))}}
     write_evaluation(eval_dir, ev, train_positions_m=reloc.predictor.train_positions_m, info=info,

@@ -77,12 +77,48 @@ def test_evaluation_with_odometry_reports_the_consensus() -> None:
     ev = odometry_filter(evaluate_sequence(stamps, T_cnn, T_true, config, rng=0), relative_motions(T_true), config, 0,
                          ConsensusConfig(window_s=4.0))
     assert ev.consensus is not None and ev.consensus.radius_m == pytest.approx(3.0)
+    assert ev.offline_consensus is not None and ev.offline_consensus.config.future_s == 24.0
     metrics = ev.metrics()
-    assert metrics["cons"]["frames"] == 120
+    assert metrics["cons"]["frames"] == metrics["offline"]["frames"] == 120
     assert metrics["cons"]["translation_p95_m"] < 0.2 * metrics["raw"]["translation_p95_m"]
+    assert metrics["offline"]["translation_p95_m"] < 0.2 * metrics["raw"]["translation_p95_m"]
 
 
-@pytest.mark.parametrize("kwargs", [{"window_s": 0.0}, {"radius_sigmas": -1.0}, {"gate_orientation_deg": float("nan")}])
+def test_offline_consensus_outvotes_a_wrong_start_that_the_causal_one_follows() -> None:
+    """The first 15 frames 30 m off: the causal window holds only them there, the offline one also the
+    good poses after them."""
+    rng = np.random.default_rng(5)
+    T_true = u_turn_drive(120)
+    T_cnn = cnn_with_a_look_alike(T_true, rng, 0, 15)
+    motions = relative_motions(T_true)
+    motions[1:, :3, 3] *= 1.0 + rng.normal(0.0, 0.02, (len(T_true) - 1, 1))
+    stamps = np.arange(120, dtype=np.int64) * STEP_NS
+    causal = consensus_sequence(stamps, T_cnn, motions, 3.0, ConsensusConfig(window_s=4.0))
+    offline = consensus_sequence(stamps, T_cnn, motions, 3.0, ConsensusConfig.offline(4.0))
+    error = {name: np.linalg.norm(out.T_world_cam[:, :3, 3] - T_true[:, :3, 3], axis=1)
+             for name, out in (("causal", causal), ("offline", offline))}
+    assert error["causal"][:15].min() > 25.0
+    assert error["offline"][:15].max() < 2.0
+    assert offline.support[60] == 80  # 4 s before and 4 s after at 10 Hz
+    assert np.median(error["offline"][40:80]) <= np.median(error["causal"][40:80])
+
+
+def test_offline_consensus_without_a_future_is_the_causal_one() -> None:
+    """The batch code path with a window that ends at the frame gives the streaming estimates."""
+    rng = np.random.default_rng(6)
+    T_true = u_turn_drive(80)
+    T_cnn = cnn_with_a_look_alike(T_true, rng, 30, 8)
+    motions = relative_motions(T_true)
+    motions[50] = np.nan
+    stamps = np.arange(80, dtype=np.int64) * STEP_NS
+    causal = consensus_sequence(stamps, T_cnn, motions, 3.0, ConsensusConfig(window_s=3.0))
+    batch = consensus_sequence(stamps, T_cnn, motions, 3.0, ConsensusConfig(window_s=3.0, future_s=1e-12))
+    np.testing.assert_allclose(batch.T_world_cam, causal.T_world_cam, atol=1e-9)
+    np.testing.assert_array_equal(batch.support, causal.support)
+
+
+@pytest.mark.parametrize("kwargs", [{"window_s": 0.0}, {"radius_sigmas": -1.0}, {"gate_orientation_deg": float("nan")},
+                                    {"future_s": -1.0}])
 def test_bad_consensus_settings_are_refused(kwargs: dict[str, float]) -> None:
     with pytest.raises(FilterError, match="consensus"):
         ConsensusConfig(**kwargs)

@@ -118,6 +118,15 @@ def test_relocalize_writes_the_odometry_consensus(drive: dict[str, Path], tmp_pa
     # the trajectory is the consensus, the evaluation also holds the filter's
     np.testing.assert_allclose(read_tum(traj)[1], read_tum(tmp_path / "cons_eval" / "cons.tum")[1], atol=1e-6)
     assert (tmp_path / "cons_eval" / "pf.tum").is_file()
+    offline = tmp_path / "offline.tum"
+    assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]), "-o",
+                       str(offline), "--particles", "200", "--odometry", "--consensus", "--offline",
+                       "--no-progress"]) == 0
+    assert "offline odometry consensus" in offline.read_text().splitlines()[0]
+    assert read_tum(offline)[1].shape == read_tum(traj)[1].shape
+    assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]),
+                       "-o", str(tmp_path / "no.tum"), "--odometry", "--offline"]) == 2
+    assert "--offline is a setting of --consensus" in capsys.readouterr().err
     for extra in ([], ["--map", str(tmp_path)]):
         assert reloc_main([str(drive["bag"]), "--run", str(drive["rgbd"]), "--calib", str(drive["calib"]),
                            "-o", str(tmp_path / "no.tum"), "--consensus", *(["--odometry"] if extra else []),

@@ -31,7 +31,9 @@ def test_tiny_demo_runs_the_whole_pipeline(tmp_path):
     for row in ("PoseNet", "PoseNet+Depth", "PoseNet+PF", "Proposed", "Proposed, range only", "PoseNet+PF + odometry",
                 "Proposed + odometry", "Proposed, range only + odometry", "PoseNet + consensus",
                 "PoseNet+Depth + consensus", "PoseNet+Depth, range only + consensus", "Proposed, gated",
-                "Proposed, gated + odometry", "PoseNet+Depth, gated + consensus", "Proposed + map", "+ ICP"):
+                "Proposed, gated + odometry", "PoseNet+Depth, gated + consensus",
+                "PoseNet+Depth, range only + offline consensus", "PoseNet+Depth, gated + offline consensus",
+                "Proposed + map", "+ ICP"):
         assert re.search(rf"^\| {re.escape(row)} \|", table2, re.MULTILINE), table2
     assert "predicts with LiDAR odometry" in table2
     # the odometry registered the test drive's scans: its filter ran on them, and so did the map's
@@ -39,7 +41,9 @@ def test_tiny_demo_runs_the_whole_pipeline(tmp_path):
     assert rgbd["odometry_filter"]["motions"] >= 0.8 * rgbd["raw"]["frames"]
     assert rgbd["odom"]["frames"] == rgbd["raw"]["frames"] and rgbd["source"]["odometry"] is True
     assert rgbd["cons"]["frames"] == rgbd["raw"]["frames"] and rgbd["consensus"]["radius_m"] > 0
-    assert "cons_support" in (out / "table2" / "test1_rgbd" / "errors.csv").read_text().splitlines()[0]
+    assert rgbd["offline"]["frames"] == rgbd["raw"]["frames"] and rgbd["offline_consensus"]["config"]["future_s"] > 0
+    header = (out / "table2" / "test1_rgbd" / "errors.csv").read_text().splitlines()[0]
+    assert "cons_support" in header and "offline_support" in header
     assert rgbd["icp"]["translation_median_m"] < 0.5
     # the gate keeps some of the training season's colour (val; 24 training frames are few for its 15
     # statistics) and drops all of winter's (test2)

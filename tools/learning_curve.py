@@ -32,7 +32,8 @@ from fusionloc.tools.demo import PRESETS, Demo, train_argv
 ROWS = table_systems(range_only=True, odometry=True, mapped=False)  # the rows of Table 2 each point reports
 CROSSING_FIT_POINTS = 3  # the largest sizes the power law of the crossing is fitted through
 CROSSING_MAX_FACTOR = 100  # a crossing beyond this many times the largest size is not extrapolated
-PLOTTED = ("PoseNet", "Proposed", "Proposed, range only + odometry", "PoseNet+Depth, range only + consensus")
+PLOTTED = ("PoseNet", "Proposed", "Proposed, range only + odometry", "PoseNet+Depth, range only + consensus",
+           "PoseNet+Depth, range only + offline consensus")
 COMPARED = ("Proposed", "PoseNet+Depth, range only + consensus")  # across input sizes, against CPU minutes
 MEASURED = ["translation_median_m", "rotation_median_deg", "train_cpu_min", "train_wall_min"]  # floats of a row
 FIELDS = ["frames", "input", "seed", "method", "split", *MEASURED]

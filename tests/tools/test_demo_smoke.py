@@ -68,7 +68,7 @@ def test_tiny_demo_runs_the_whole_pipeline(tmp_path):
     run_config = yaml.safe_load((curve / "f12_114x64-c64_s0" / "run_rgbd" / "config.yaml").read_text())
     assert run_config["train_frames"] == 12
     rows = (curve / "curve.csv").read_text().splitlines()
-    assert len(rows) == 1 + 12 * 2 and rows[1].startswith("12,114x64-c64,0,PoseNet,val,")
+    assert len(rows) == 1 + 13 * 2 and rows[1].startswith("12,114x64-c64,0,PoseNet,val,")
     assert (curve / "curve_114x64-c64.png").stat().st_size > 1000
     summary = (curve / "curve.md").read_text()
     assert "| 114x64-c64 | 12 | Proposed, range only |" in summary

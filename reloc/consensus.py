@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.distance import cdist
 
 from fusionloc.calib.transforms import check_shape
 from fusionloc.config import config_to_dict
@@ -93,8 +94,9 @@ class OdometryConsensus:
         self.config = config or ConsensusConfig()
         self.radius_m = float(radius_m)
         self._gate_dot = quat.min_abs_dot(self.config.gate_orientation_deg)
-        # the window: (stamp_ns, Z_i · A_i⁻¹), each measurement moved into the odometry's frame
-        self._window: deque[tuple[int, Array]] = deque()
+        # the window: (stamp_ns, G_i = Z_i · A_i⁻¹, G_i's quaternion), each measurement moved into the
+        # odometry's frame
+        self._window: deque[tuple[int, Array, Array]] = deque()
         self._A = np.eye(4)  # the current frame's pose in the odometry's frame
         self._last_stamp_ns: int | None = None
 
@@ -117,34 +119,36 @@ class OdometryConsensus:
         if T_world_cam_meas is not None:
             Z = check_shape(T_world_cam_meas, (4, 4), "T_world_cam_meas")
             if np.all(np.isfinite(Z[:3])):
-                self._window.append((stamp_ns, Z @ np.linalg.inv(self._A)))
+                G = Z @ np.linalg.inv(self._A)
+                self._window.append((stamp_ns, G, quat.from_matrix(G[:3, :3])))
         horizon = stamp_ns - int(round(self.config.window_s * 1e9))
         while self._window and self._window[0][0] <= horizon:
             self._window.popleft()
         if not self._window:
             return np.full((4, 4), np.nan), 0
-        C = np.array([G for _, G in self._window]) @ self._A
-        return agreeing_estimate(C, np.arange(len(C))[::-1], self.radius_m, self._gate_dot)
+        G = np.array([G for _, G, _ in self._window])
+        q_G = np.array([q for _, _, q in self._window])
+        return agreeing_estimate(G, q_G, self._A, np.arange(len(G))[::-1], self.radius_m, self._gate_dot)
 
 
-def agreeing_estimate(C: Array, carried: ArrayLike, radius_m: float, gate_dot: float) -> tuple[Array, int]:
-    """The largest agreeing set among the carried poses C (K,4,4), each carried over ``carried`` (K,) frames:
-    its mean horizontal position; height and orientation of the member carried the least. Ties between
-    sets: the one around the pose carried the least."""
+def agreeing_estimate(G: Array, q_G: Array, A_t: Array, carried: ArrayLike, radius_m: float,
+                      gate_dot: float) -> tuple[Array, int]:
+    """The largest agreeing set among the carried poses C_i = G_i · A_t (G: K,4,4 with quaternions q_G: K,4;
+    A_t: 4,4), each carried over ``carried`` (K,) frames: its mean horizontal position; height and
+    orientation of the member carried the least. Ties between sets: the one around the pose carried the
+    least. Two carried poses differ in orientation by R_Gi · R_Gj⁻¹ whatever A_t, so the gate compares q_G."""
     carried = np.asarray(carried)
-    p = C[:, :3, 3]
-    q = np.array([quat.from_matrix(R) for R in C[:, :3, :3]])
-    d2 = np.sum((p[:, None, :] - p[None, :, :]) ** 2, axis=2)
-    agree = (d2 <= radius_m**2) & (np.abs(q @ q.T) >= gate_dot)
+    p = G[:, :3, :3] @ A_t[:3, 3] + G[:, :3, 3]
+    d2 = cdist(p, p, "sqeuclidean")
+    agree = (d2 <= radius_m**2) & (np.abs(q_G @ q_G.T) >= gate_dot)
     counts = agree.sum(axis=1)
     best = np.flatnonzero(counts == counts.max())
     j = int(best[np.argmin(carried[best])])
     members = np.flatnonzero(agree[j])
     nearest = int(members[np.argmin(carried[members])])
-    T = np.eye(4)
-    T[:3, 3] = p[members].mean(axis=0)
-    T[2, 3] = p[nearest, 2]
-    T[:3, :3] = C[nearest, :3, :3]
+    T = G[nearest] @ A_t
+    T[:2, 3] = p[members, :2].mean(axis=0)
+    T[3] = (0.0, 0.0, 0.0, 1.0)
     return T, int(counts[j])
 
 
@@ -180,6 +184,9 @@ def _two_sided(stamps_ns: NDArray[np.int64], T_meas: Array, motions: Array,
     measured = np.all(np.isfinite(T_meas[:, :3]), axis=(1, 2))
     G = np.full_like(T_meas, np.nan)
     G[measured] = T_meas[measured] @ np.linalg.inv(A[measured])
+    q_G = np.full((n, 4), np.nan)
+    q_G[measured] = [quat.from_matrix(R) for R in G[measured, :3, :3]]
+    gate_dot = quat.min_abs_dot(cons.config.gate_orientation_deg)
     past_ns = int(round(cons.config.window_s * 1e9))
     future_ns = int(round(cons.config.future_s * 1e9))
     out = np.full_like(T_meas, np.nan)
@@ -188,6 +195,6 @@ def _two_sided(stamps_ns: NDArray[np.int64], T_meas: Array, motions: Array,
         offset = stamps_ns - stamps_ns[t]
         members = np.flatnonzero(measured & (chain == chain[t]) & (offset > -past_ns) & (offset <= future_ns))
         if len(members):
-            out[t], support[t] = agreeing_estimate(G[members] @ A[t], np.abs(members - t), cons.radius_m,
-                                                   quat.min_abs_dot(cons.config.gate_orientation_deg))
+            out[t], support[t] = agreeing_estimate(G[members], q_G[members], A[t], np.abs(members - t),
+                                                   cons.radius_m, gate_dot)
     return ConsensusSequence(out, support, cons.radius_m, cons.config)

@@ -16,9 +16,8 @@ from fusionloc.errors import FilterError
 @dataclass(frozen=True)
 class System:
     """One row of Table 2: the network's input channels, whether the particle filter runs, the
-    evaluation section its errors come from ('raw', 'pf', 'odom', 'cons', 'offline', or with a map 'map' and
-    'icp') and whether
-    the rgbd network is queried on range alone or gated by appearance."""
+    evaluation section its errors come from ('raw', 'pf', 'odom', 'cons', 'offline', or with a map 'map'
+    and 'icp') and whether the rgbd network is queried on range alone or gated by appearance."""
 
     name: str
     channels: str

@@ -31,7 +31,9 @@ from fusionloc.reloc.odometry import registered
 from fusionloc.reloc.particle_filter import FilterConfig
 from fusionloc.reloc.plots import plot_error_cdf, plot_error_time, plot_trajectory
 
-CONSENSUS_LABELS = {"cons": "odometry consensus", "offline": "offline odometry consensus"}
+# each consensus section: its label in the plots and TUM headers, and the key of its settings in metrics.yaml
+CONSENSUS_SECTIONS = {"cons": ("odometry consensus", "consensus"),
+                      "offline": ("offline odometry consensus", "offline_consensus")}
 
 
 def format_errors_csv(ev: Evaluation) -> str:
@@ -83,7 +85,7 @@ def metrics_document(ev: Evaluation, info: Mapping[str, object] | None = None) -
         doc["odometry_filter"] = {"events": ev.odometry.event_counts(),
                                   "motions": int(registered(ev.motions).sum())}
     for name, sequence in consensus_sections(ev).items():
-        doc["consensus" if name == "cons" else "offline_consensus"] = {
+        doc[CONSENSUS_SECTIONS[name][1]] = {
             "config": sequence.config.to_dict(), "radius_m": sequence.radius_m,
             "support_median": float(np.median(sequence.support))}
     if ev.mapped is not None:
@@ -142,7 +144,7 @@ def write_evaluation(out_dir: str | os.PathLike[str], ev: Evaluation, *, train_p
                       "particle filter with LiDAR odometry, T_world_cam")
             extra["PF + odometry"] = ev.odometry.T_world_cam[:, :3, 3]
         for name, sequence in consensus_sections(ev).items():
-            label = CONSENSUS_LABELS[name]
+            label = CONSENSUS_SECTIONS[name][0]
             write_tum(tmp / f"{name}.tum", ev.stamps_ns, sequence.T_world_cam,
                       f"{label} of the regressed poses, T_world_cam")
             extra[label] = sequence.T_world_cam[:, :3, 3]

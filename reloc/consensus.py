@@ -11,11 +11,13 @@ the current frame t at
     C_i = Z_i · A_i⁻¹ · A_t
 
 (world-from-camera, 4x4). The largest set of C_i that lie within ``radius_m`` of one C_j and within
-``gate_orientation_deg`` of its orientation (ties: the latest j) gives the estimate: the set's mean
-position in the world's x and y, and the height (world z, up) and orientation of its newest member.
-Scan-to-scan odometry drifts in pitch (about 0.15° per metre on the simulated drives,
+``gate_orientation_deg`` of its orientation (ties: the latest j) gives the estimate's position in the
+world's x and y: the set's mean. Its height (world z, up) and orientation are those of the measurement
+nearest in time whose orientation lies within the gate of the set's newest member, member or not: a
+CNN pose off by metres in position usually still has the right orientation, and a nearer measurement
+is carried less. Scan-to-scan odometry drifts in pitch (about 0.15° per metre on the simulated drives,
 docs/method.md), which tilts a pose carried over tens of metres by degrees and moves its height by
-metres; the newest member is carried the least. A run of wrong poses shorter than the good ones in the window
+metres. A run of wrong poses shorter than the good ones in the window
 is outvoted, whatever its length before the window's start. The support (the set's size) says how
 many measurements agree. A refused registration (NaN motion) breaks the chain: the window starts
 again at that frame.
@@ -135,18 +137,21 @@ def agreeing_estimate(G: Array, q_G: Array, A_t: Array, carried: ArrayLike, radi
                       gate_dot: float) -> tuple[Array, int]:
     """The largest agreeing set among the carried poses C_i = G_i · A_t (G: K,4,4 with quaternions q_G: K,4;
     A_t: 4,4), each carried over ``carried`` (K,) frames: its mean horizontal position; height and
-    orientation of the member carried the least. Ties between sets: the one around the pose carried the
-    least. Two carried poses differ in orientation by R_Gi · R_Gj⁻¹ whatever A_t, so the gate compares q_G."""
+    orientation of the pose carried the least among those within the gate of the set's member carried
+    the least. Ties between sets: the one around the pose carried the least. Two carried poses differ in
+    orientation by R_Gi · R_Gj⁻¹ whatever A_t, so the gate compares q_G."""
     carried = np.asarray(carried)
     p = G[:, :3, :3] @ A_t[:3, 3] + G[:, :3, 3]
     d2 = cdist(p, p, "sqeuclidean")
-    agree = (d2 <= radius_m**2) & (np.abs(q_G @ q_G.T) >= gate_dot)
+    aligned = np.abs(q_G @ q_G.T) >= gate_dot
+    agree = (d2 <= radius_m**2) & aligned
     counts = agree.sum(axis=1)
     best = np.flatnonzero(counts == counts.max())
     j = int(best[np.argmin(carried[best])])
     members = np.flatnonzero(agree[j])
-    nearest = int(members[np.argmin(carried[members])])
-    T = G[nearest] @ A_t
+    newest = int(members[np.argmin(carried[members])])
+    oriented = np.flatnonzero(aligned[newest])  # holds the newest member itself
+    T = G[oriented[np.argmin(carried[oriented])]] @ A_t
     T[:2, 3] = p[members, :2].mean(axis=0)
     T[3] = (0.0, 0.0, 0.0, 1.0)
     return T, int(counts[j])

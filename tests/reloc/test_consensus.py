@@ -84,6 +84,25 @@ def test_evaluation_with_odometry_reports_the_consensus() -> None:
     assert metrics["offline"]["translation_p95_m"] < 0.2 * metrics["raw"]["translation_p95_m"]
 
 
+def test_orientation_and_height_come_from_the_nearest_pose_in_time_even_when_its_position_is_off() -> None:
+    """The odometry drifts 0.3° in pitch per frame, so a pose carried over frames tilts. Frames 30-39 have
+    the right orientation and height but are 30 m off along the road: their own orientation and height
+    are taken (not those of frame 29 carried over up to 10 frames), and their position is outvoted."""
+    rng = np.random.default_rng(7)
+    T_true = u_turn_drive(60)
+    T_cnn = cnn_with_a_look_alike(T_true, rng, 30, 10)
+    T_cnn[:, 2, 3] = T_true[:, 2, 3]
+    motions = relative_motions(T_true)
+    pitch = np.radians(0.3)  # about the camera's x axis
+    tilt = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(pitch), -np.sin(pitch)], [0.0, np.sin(pitch), np.cos(pitch)]])
+    motions[1:, :3, :3] = motions[1:, :3, :3] @ tilt
+    stamps = np.arange(60, dtype=np.int64) * STEP_NS
+    out = consensus_sequence(stamps, T_cnn, motions, 3.0, ConsensusConfig(window_s=4.0))
+    np.testing.assert_allclose(out.T_world_cam[30:40, :3, :3], T_true[30:40, :3, :3], atol=1e-9)
+    np.testing.assert_allclose(out.T_world_cam[30:40, 2, 3], T_true[30:40, 2, 3], atol=1e-9)
+    assert np.linalg.norm(out.T_world_cam[30:40, :2, 3] - T_true[30:40, :2, 3], axis=1).max() < 3.0
+    assert out.support[35] == 30  # 36 poses so far, the 6 of the run not in the set that gives the position
+
 def test_offline_consensus_outvotes_a_wrong_start_that_the_causal_one_follows() -> None:
     """The first 15 frames 30 m off: the causal window holds only them there, the offline one also the
     good poses after them."""

@@ -12,13 +12,13 @@ the current frame t at
 
 (world-from-camera, 4x4). The largest set of C_i that lie within ``radius_m`` of one C_j and within
 ``gate_orientation_deg`` of its orientation (ties: the latest j) gives the estimate's position in the
-world's x and y: the set's mean. Its height (world z, up) and orientation are those of the measurement
-nearest in time whose orientation lies within the gate of the set's newest member, member or not: a
-CNN pose off by metres in position usually still has the right orientation, and a nearer measurement
-is carried less. Scan-to-scan odometry drifts in pitch (about 0.15° per metre on the simulated drives,
-docs/method.md), which tilts a pose carried over tens of metres by degrees and moves its height by
-metres. A run of wrong poses shorter than the good ones in the window
-is outvoted, whatever its length before the window's start. The support (the set's size) says how
+world's x and y: the set's mean. Its height (world z, up) and orientation are those of the
+measurement nearest in time whose orientation lies within the gate of the set's member nearest in
+time, in the set or not: a CNN pose off by metres in position usually still has the right
+orientation, and a nearer measurement is carried less. Scan-to-scan odometry drifts in pitch
+(about 0.15° per metre on the simulated drives, docs/method.md), which tilts a pose carried over
+tens of metres by degrees and moves its height by metres. A run of wrong poses shorter than the
+good ones in the window is outvoted, whatever its length before the window's start. The support (the set's size) says how
 many measurements agree. A refused registration (NaN motion) breaks the chain: the window starts
 again at that frame.
 """
@@ -149,8 +149,8 @@ def agreeing_estimate(G: Array, q_G: Array, A_t: Array, carried: ArrayLike, radi
     best = np.flatnonzero(counts == counts.max())
     j = int(best[np.argmin(carried[best])])
     members = np.flatnonzero(agree[j])
-    newest = int(members[np.argmin(carried[members])])
-    oriented = np.flatnonzero(aligned[newest])  # holds the newest member itself
+    nearest_member = int(members[np.argmin(carried[members])])
+    oriented = np.flatnonzero(aligned[nearest_member])  # holds that member itself
     T = G[oriented[np.argmin(carried[oriented])]] @ A_t
     T[:2, 3] = p[members, :2].mean(axis=0)
     T[3] = (0.0, 0.0, 0.0, 1.0)

@@ -103,6 +103,7 @@ def test_orientation_and_height_come_from_the_nearest_pose_in_time_even_when_its
     assert np.linalg.norm(out.T_world_cam[30:40, :2, 3] - T_true[30:40, :2, 3], axis=1).max() < 3.0
     assert out.support[35] == 30  # 36 poses so far, the 6 of the run not in the set that gives the position
 
+
 def test_offline_consensus_outvotes_a_wrong_start_that_the_causal_one_follows() -> None:
     """The first 15 frames 30 m off: the causal window holds only them there, the offline one also the
     good poses after them."""

@@ -18,9 +18,9 @@ time, in the set or not: a CNN pose off by metres in position usually still has 
 orientation, and a nearer measurement is carried less. Scan-to-scan odometry drifts in pitch
 (about 0.15° per metre on the simulated drives, docs/method.md), which tilts a pose carried over
 tens of metres by degrees and moves its height by metres. A run of wrong poses shorter than the
-good ones in the window is outvoted, whatever its length before the window's start. The support (the set's size) says how
-many measurements agree. A refused registration (NaN motion) breaks the chain: the window starts
-again at that frame.
+good ones in the window is outvoted, whatever its length before the window's start. The support
+(the set's size) says how many measurements agree. A refused registration (NaN motion) breaks the
+chain: the window starts again at that frame.
 """
 
 from __future__ import annotations

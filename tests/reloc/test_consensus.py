@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from fusionloc.errors import FilterError, InputError
+from fusionloc.reloc import quaternion as quat
 from fusionloc.reloc.consensus import ConsensusConfig, OdometryConsensus, consensus_sequence
 from fusionloc.reloc.evaluate import evaluate_sequence, odometry_filter
 from fusionloc.reloc.map_synthetic import STEP_NS, relative_motions, u_turn_drive
@@ -93,8 +94,7 @@ def test_orientation_and_height_come_from_the_nearest_pose_in_time_even_when_its
     T_cnn = cnn_with_a_look_alike(T_true, rng, 30, 10)
     T_cnn[:, 2, 3] = T_true[:, 2, 3]
     motions = relative_motions(T_true)
-    pitch = np.radians(0.3)  # about the camera's x axis
-    tilt = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(pitch), -np.sin(pitch)], [0.0, np.sin(pitch), np.cos(pitch)]])
+    tilt = quat.to_matrix(quat.exp_rotvec(np.array([[np.radians(0.3), 0.0, 0.0]])))[0]  # about the camera's x axis
     motions[1:, :3, :3] = motions[1:, :3, :3] @ tilt
     stamps = np.arange(60, dtype=np.int64) * STEP_NS
     out = consensus_sequence(stamps, T_cnn, motions, 3.0, ConsensusConfig(window_s=4.0))

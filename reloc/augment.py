@@ -1,6 +1,6 @@
 """Training-time augmentation for appearance change between recordings (light, season).
 
-Three independent options, all off by default (the paper trains with random crops only):
+Four independent options, all off by default (the paper trains with random crops only):
 
 * colour jitter of strength ``s``: the RGB values of a sample go through one random affine colour
   map ``x' = c·(M·x − m) + m`` clipped to [0, 1], where ``M = b · H(θ) · S(a) · diag(g)`` combines
@@ -13,10 +13,14 @@ Three independent options, all off by default (the paper trains with random crop
   day and the season, so a shadow edge of the training drive is no landmark);
 * RGB dropout with probability ``p``: an RGB-D sample's colour channels are replaced by the
   training mean colour, so the network must also localise from range alone (modality dropout,
-  Neverova et al. 2015, "ModDrop").
+  Neverova et al. 2015, "ModDrop");
+* random erasing with probability ``p_e`` (Zhong et al. 2017): one rectangle of area fraction
+  ``U(0.02, 0.4)`` and aspect ratio (height / width) ``exp(U(ln 0.3, ln 1/0.3))`` at a uniform position
+  loses its content, the colour becoming the training mean and the range "no return" (0), as where
+  a crown, a parked car or a passer-by of the training drive is missing in another recording.
 
-Both act on (H,W,C) float32 images before normalisation (RGB in [0, 1], range in metres, which is
-never changed) and draw from the sample's generator, so training stays reproducible.
+All act on (H,W,C) float32 images before normalisation (RGB in [0, 1], range in metres, which is
+changed only by random erasing) and draw from the sample's generator, so training stays reproducible.
 """
 
 from __future__ import annotations
@@ -58,6 +62,8 @@ def blank_colour(image_hwc: NDArray[np.float32], mean_rgb: NDArray[np.float32]) 
     image_hwc[..., :3] = mean_rgb[:3]
 
 
+ERASE_AREA_FRACTION = (0.02, 0.4)  # Zhong et al. 2017, "Random Erasing Data Augmentation"
+ERASE_ASPECT = (0.3, 1.0 / 0.3)  # height / width
 SHADOW_LOG_GAIN = (-1.0, 0.4)   # range of log f for a shadow (f < 1) or sun patch (f > 1)
 SHADOW_MAX_POLYGONS = 3
 
@@ -76,23 +82,37 @@ def shadow_gain(shape_hw: tuple[int, int], rng: np.random.Generator) -> NDArray[
     return gain[..., None]
 
 
+def erased_rectangle(shape_hw: tuple[int, int], rng: np.random.Generator) -> tuple[slice, slice]:
+    """Rows and columns of one random-erasing rectangle of an (H,W) sample: area s·H·W with s ~
+    U(ERASE_AREA_FRACTION), aspect r ~ log-uniform over ERASE_ASPECT, so h = √(s·H·W·r) and w = √(s·H·W/r),
+    each clipped to the sample; its corner is uniform over the positions where it fits."""
+    height, width = shape_hw
+    area = rng.uniform(*ERASE_AREA_FRACTION) * height * width
+    aspect = np.exp(rng.uniform(*np.log(ERASE_ASPECT)))
+    h = int(np.clip(round(np.sqrt(area * aspect)), 1, height))
+    w = int(np.clip(round(np.sqrt(area / aspect)), 1, width))
+    top, left = int(rng.integers(0, height - h + 1)), int(rng.integers(0, width - w + 1))
+    return slice(top, top + h), slice(left, left + w)
+
+
 @dataclass(frozen=True)
 class Augmentation:
-    """Colour jitter strength in [0, 1], shadow and RGB dropout probabilities in [0, 1]."""
+    """Colour jitter strength in [0, 1]; shadow, RGB dropout and random erasing probabilities in [0, 1]."""
 
     color_jitter: float = 0.0
     rgb_dropout: float = 0.0
     shadows: float = 0.0
+    random_erasing: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("color_jitter", "rgb_dropout", "shadows"):
+        for name in ("color_jitter", "rgb_dropout", "shadows", "random_erasing"):
             value = getattr(self, name)
             if not 0.0 <= value <= 1.0:
                 raise TrainingError(f"{name}: expected a value in [0, 1], got {value}")
 
     @property
     def active(self) -> bool:
-        return self.color_jitter > 0 or self.rgb_dropout > 0 or self.shadows > 0
+        return self.color_jitter > 0 or self.rgb_dropout > 0 or self.shadows > 0 or self.random_erasing > 0
 
     def apply(self, image_hwc: NDArray[np.float32], rng: np.random.Generator,
               mean_rgb: NDArray[np.float32]) -> NDArray[np.float32]:
@@ -108,4 +128,8 @@ class Augmentation:
             np.clip(rgb * shadow_gain(rgb.shape[:2], rng), 0.0, 1.0, out=rgb)
         if self.rgb_dropout > 0 and out.shape[2] == 4 and rng.random() < self.rgb_dropout:
             blank_colour(out, mean_rgb)
+        if self.random_erasing > 0 and rng.random() < self.random_erasing:
+            rows, cols = erased_rectangle(out.shape[:2], rng)
+            out[rows, cols, :3] = mean_rgb[:3]
+            out[rows, cols, 3:] = 0.0  # no return, in every range encoding
         return out

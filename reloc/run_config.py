@@ -57,6 +57,7 @@ class TrainConfig:
     color_jitter: float = 0.0  # strength of the random colour map (reloc/augment.py)
     rgb_dropout: float = 0.0  # probability of training an RGB-D sample on range alone
     shadows: float = 0.0  # probability of random shadow polygons on a sample's RGB
+    random_erasing: float = 0.0  # probability of erasing one random rectangle of a sample (reloc/augment.py)
     range_encoding: str = "metres"  # or "metres-filled", "inverse", "inverse-filled" (reloc/data.py, encode_range)
     swa_epochs: int = 0  # average the weights of the last N epochs into checkpoint_swa.pt; 0 = off
     progress: bool = True
@@ -84,7 +85,8 @@ class TrainConfig:
         for name in ("dropout", "dropout_aux"):
             if not 0 <= getattr(self, name) < 1:
                 raise TrainingError(f"{name}: expected a probability in [0, 1), got {getattr(self, name)}")
-        Augmentation(self.color_jitter, self.rgb_dropout, self.shadows)  # raises on values outside [0, 1]
+        # raises on values outside [0, 1]
+        Augmentation(self.color_jitter, self.rgb_dropout, self.shadows, self.random_erasing)
         check_range_encoding(self.range_encoding)
         if not 0 <= self.swa_epochs <= self.epochs:
             raise TrainingError(f"swa_epochs: expected 0 .. epochs ({self.epochs}), got {self.swa_epochs}")

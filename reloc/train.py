@@ -223,9 +223,9 @@ def _start(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
         norm = compute_normalization(cfg.dataset, cfg.train_split, cfg.channels, (cfg.resize[0], cfg.resize[1]),
                                      cfg.train_frames, cfg.range_encoding)
     resize_wh = (cfg.resize[0], cfg.resize[1])
+    augment = Augmentation(cfg.color_jitter, cfg.rgb_dropout, cfg.shadows, cfg.random_erasing)
     train_set = PoseDataset(cfg.dataset, cfg.train_split, cfg.channels, resize_wh, cfg.crop, norm, True, cfg.seed,
-                            Augmentation(cfg.color_jitter, cfg.rgb_dropout, cfg.shadows), cfg.train_frames,
-                            range_encoding=cfg.range_encoding)
+                            augment, cfg.train_frames, range_encoding=cfg.range_encoding)
     val_set = (PoseDataset(cfg.dataset, cfg.val_split, cfg.channels, resize_wh, cfg.crop, norm, False,
                            range_encoding=cfg.range_encoding)
                if cfg.val_split else None)

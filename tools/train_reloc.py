@@ -24,7 +24,7 @@ FIELD_OF = {"dataset": "dataset", "output": "run_dir", "channels": "channels", "
             "freeze_bn": "freeze_bn", "threads": "threads", "progress": "progress", "weight_decay": "weight_decay",
             "lr_schedule": "lr_schedule", "color_jitter": "color_jitter", "rgb_dropout": "rgb_dropout",
             "shadows": "shadows", "swa_epochs": "swa_epochs", "channels_last": "channels_last",
-            "range_encoding": "range_encoding"}
+            "range_encoding": "range_encoding", "random_erasing": "random_erasing"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -61,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="darken or brighten random polygons of a sample's RGB with probability P (default 0)")
     parser.add_argument("--rgb-dropout", type=float, metavar="P",
                         help="rgbd: train a sample on range alone with probability P (default 0)")
+    parser.add_argument("--random-erasing", type=float, metavar="P",
+                        help="with probability P replace one random rectangle of a sample by the mean colour and "
+                             "no range return (random erasing; default 0)")
     parser.add_argument("--range-encoding", choices=("metres", "metres-filled", "inverse", "inverse-filled"),
                         help="rgbd: the range channel in metres (default) or as inverse range (1/m, no return = 0); "
                              "-filled: with the rows between the LiDAR's rings filled")

@@ -1,4 +1,5 @@
-"""Colour jitter, random shadows and RGB dropout: identities, ranges, reproducibility, range channel untouched."""
+"""Colour jitter, random shadows, RGB dropout and random erasing: identities, ranges, reproducibility, and
+the range channel untouched by all but random erasing."""
 
 from __future__ import annotations
 
@@ -10,7 +11,16 @@ import torch
 from train_fixtures import write_tiny_dataset
 
 from fusionloc.errors import TrainingError
-from fusionloc.reloc.augment import SHADOW_LOG_GAIN, Augmentation, colour_matrix, hue_rotation, shadow_gain
+from fusionloc.reloc.augment import (
+    ERASE_AREA_FRACTION,
+    ERASE_ASPECT,
+    SHADOW_LOG_GAIN,
+    Augmentation,
+    colour_matrix,
+    erased_rectangle,
+    hue_rotation,
+    shadow_gain,
+)
 from fusionloc.reloc.data import PoseDataset, compute_normalization
 
 
@@ -87,10 +97,49 @@ def test_shadows_scale_polygons_of_the_colour_only() -> None:
     assert 0.15 < np.mean([not np.array_equal(k, image) for k in kept]) < 0.35
 
 
+def test_erased_rectangles_follow_the_drawn_area_and_aspect_and_fit_the_sample() -> None:
+    height, width = 64, 64
+    areas, aspects = [], []
+    for s in range(400):
+        rows, cols = erased_rectangle((height, width), np.random.default_rng(s))
+        assert 0 <= rows.start < rows.stop <= height and 0 <= cols.start < cols.stop <= width
+        h, w = rows.stop - rows.start, cols.stop - cols.start
+        areas.append(h * w / (height * width))
+        aspects.append(h / w)
+    # rounding to whole pixels and clipping to the sample widen the drawn ranges a little
+    assert ERASE_AREA_FRACTION[0] * 0.8 <= min(areas) and max(areas) <= ERASE_AREA_FRACTION[1] * 1.2
+    assert abs(np.median(areas) - np.mean(ERASE_AREA_FRACTION)) < 0.04
+    assert ERASE_ASPECT[0] * 0.8 <= min(aspects) and max(aspects) <= ERASE_ASPECT[1] * 1.25
+    assert abs(np.median(np.log(aspects))) < 0.15  # log-uniform about 1: as many tall as wide
+    tops = [erased_rectangle((height, width), np.random.default_rng(s))[0].start for s in range(400)]
+    assert np.mean(tops) > 5 and max(tops) > height / 2  # placed all over the sample, not at one corner
+
+
+def test_random_erasing_blanks_one_rectangle_to_the_mean_colour_and_no_return() -> None:
+    mean = np.array([0.2, 0.3, 0.4, 9.0], np.float32)
+    image = _image(np.random.default_rng(9))
+    image[..., 3] += 1.0  # every pixel of the sample has a return
+    for s in range(20):
+        out = Augmentation(random_erasing=1.0).apply(image, np.random.default_rng(s), mean)
+        erased = out[..., 3] == 0.0
+        rows, cols = np.nonzero(erased)
+        box = np.zeros_like(erased)
+        box[rows.min():rows.max() + 1, cols.min():cols.max() + 1] = True
+        np.testing.assert_array_equal(erased, box)  # one axis-aligned rectangle
+        np.testing.assert_array_equal(out[erased, :3], np.broadcast_to(mean[:3], (int(erased.sum()), 3)))
+        np.testing.assert_array_equal(out[~erased], image[~erased])  # the rest untouched
+    rgb = _image(np.random.default_rng(10), channels=3)
+    out = Augmentation(random_erasing=1.0).apply(rgb, np.random.default_rng(0), mean[:3])
+    assert 0 < np.mean(np.all(out == mean[:3], axis=2)) < 1  # an rgb sample loses colour only
+    kept = [Augmentation(random_erasing=0.25).apply(image, np.random.default_rng(s), mean) for s in range(200)]
+    assert 0.15 < np.mean([not np.array_equal(k, image) for k in kept]) < 0.35
+
+
 SHADOW_MAX_LOG_SPAN = (3 * SHADOW_LOG_GAIN[0], 3 * SHADOW_LOG_GAIN[1])   # up to three polygons overlap
 
 
-@pytest.mark.parametrize("field,value", [("color_jitter", 1.5), ("rgb_dropout", -0.1), ("shadows", 2.0)])
+@pytest.mark.parametrize("field,value", [("color_jitter", 1.5), ("rgb_dropout", -0.1), ("shadows", 2.0),
+                                         ("random_erasing", 1.1)])
 def test_out_of_range_options_are_refused(field: str, value: float) -> None:
     with pytest.raises(TrainingError, match=field):
         Augmentation(**{field: value})

@@ -57,8 +57,9 @@ def colour_matrix(strength: float, rng: np.random.Generator) -> tuple[NDArray[np
 
 
 def blank_colour(image_hwc: NDArray[np.float32], mean_rgb: NDArray[np.float32]) -> None:
-    """Replace the colour channels of an RGB-D image (H,W,4) by ``mean_rgb`` (3,) in place: the image
-    as RGB dropout shows it in training, and as a range-only query (``--range-only``) sees it."""
+    """Replace the colour channels of an image (H,W,3 or 4) by ``mean_rgb`` (3,) in place: the image
+    as RGB dropout shows it in training, and as a range-only query (``--range-only``) sees it; on a
+    rectangle of a sample, what random erasing leaves of its colour."""
     image_hwc[..., :3] = mean_rgb[:3]
 
 
@@ -130,6 +131,7 @@ class Augmentation:
             blank_colour(out, mean_rgb)
         if self.random_erasing > 0 and rng.random() < self.random_erasing:
             rows, cols = erased_rectangle(out.shape[:2], rng)
-            out[rows, cols, :3] = mean_rgb[:3]
-            out[rows, cols, 3:] = 0.0  # no return, in every range encoding
+            patch = out[rows, cols]  # a view: the sample changes with it
+            blank_colour(patch, mean_rgb)
+            patch[..., 3:] = 0.0  # no return, in every range encoding
         return out

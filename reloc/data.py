@@ -4,9 +4,11 @@ A sample is ``(image (C,S,S) float32, xyz (3,) float32, q_wxyz (4,) float32)``: 
 range) channels, resized to ``resize_wh`` when stored at another size, cropped to ``S`` (random
 in training; in evaluation centred, or ``crops`` crops spread across the width, a sample then
 being (K,C,S,S)) and normalised with per-channel statistics of the training
-split; RGB is scaled to [0, 1], range by the run's range encoding to metres (0 = no return) or to
-inverse range (1/m, 0 = no return, as for a return at infinity), either with or without the rows
-between the LiDAR's rings filled (:func:`encode_range`), before normalisation.
+split; RGB is scaled to [0, 1] and given in the run's colour encoding (the colour itself, or the
+grey image's normalised gradient: :func:`encode_colour`), range by the run's range encoding to
+metres (0 = no return) or to inverse range (1/m, 0 = no return, as for a return at infinity), either
+with or without the rows between the LiDAR's rings filled (:func:`encode_range`), before
+normalisation.
 Labels: camera position in the world minus the training split's mean position (computed in
 float64: map coordinates can be large) and the unit quaternion on the w >= 0 hemisphere.
 """
@@ -32,6 +34,12 @@ CHANNELS = {"rgb": 3, "rgbd": 4}
 MM_PER_M = 1000.0
 STATS_MAX_FRAMES = 256
 RANGE_ENCODINGS = ("metres", "metres-filled", "inverse", "inverse-filled")
+COLOUR_ENCODINGS = ("rgb", "gradient")
+# the gradient encoding divides the grey image's Sobel gradient by its mean magnitude over this window,
+# plus a floor (Sobel units of a [0, 1] grey image) that keeps flat areas (sky, road) near zero
+GRADIENT_WINDOW_PX = 9
+GRADIENT_FLOOR = 0.01
+LUMA_RGB = np.array([0.299, 0.587, 0.114], np.float32)  # ITU-R BT.601 grey
 # a gap between returns of one column up to this fraction of the image height is filled: a 16-ring
 # LiDAR's rings lie 2 deg apart, 4 % of a 54 deg field of view
 FILL_MAX_GAP_FRACTION = 0.06
@@ -41,6 +49,29 @@ def check_range_encoding(encoding: str) -> str:
     if encoding not in RANGE_ENCODINGS:
         raise TrainingError(f"range_encoding: expected one of {RANGE_ENCODINGS}, got {encoding!r}")
     return encoding
+
+
+def check_colour_encoding(encoding: str) -> str:
+    if encoding not in COLOUR_ENCODINGS:
+        raise TrainingError(f"colour_encoding: expected one of {COLOUR_ENCODINGS}, got {encoding!r}")
+    return encoding
+
+
+def encode_colour(rgb: NDArray[np.float32], encoding: str) -> NDArray[np.float32]:
+    """The three colour channels (H,W,3) as the network sees them: the RGB values in [0, 1], or
+    ``gradient``: the grey image's Sobel gradient (g_x, g_y) and its magnitude |g|, each divided by
+    the mean |g| over a ``GRADIENT_WINDOW_PX`` window plus ``GRADIENT_FLOOR``. Light, exposure and
+    the colour of foliage and ground change the values of a place between seasons; where its edges
+    lie and which way they turn changes far less, and the local division removes their contrast."""
+    if encoding == "rgb":
+        return rgb
+    grey = rgb @ LUMA_RGB
+    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
+    magnitude = np.sqrt(gx * gx + gy * gy)
+    local = cv2.blur(magnitude, (GRADIENT_WINDOW_PX, GRADIENT_WINDOW_PX), borderType=cv2.BORDER_REFLECT)
+    local += np.float32(GRADIENT_FLOOR)
+    return np.stack([gx / local, gy / local, magnitude / local], axis=-1)
 
 
 def fill_column_gaps(inverse_range: NDArray[np.float32], max_gap_px: int) -> NDArray[np.float32]:
@@ -144,8 +175,10 @@ def read_range_mm(path: str | os.PathLike[str]) -> NDArray[np.uint16]:
 
 
 def stack_channels(rgb: NDArray[np.uint8], range_mm: NDArray[np.uint16] | None, resize_wh: tuple[int, int],
-                   name: str = "frame", range_encoding: str = "metres") -> NDArray[np.float32]:
-    """(H,W,C) float32 at ``resize_wh``: RGB / 255 and, if given, the range channel in ``range_encoding``."""
+                   name: str = "frame", range_encoding: str = "metres", colour_encoding: str = "rgb"
+                   ) -> NDArray[np.float32]:
+    """(H,W,C) float32 at ``resize_wh``: RGB / 255 in ``colour_encoding`` and, if given, the range
+    channel in ``range_encoding``."""
     width, height = resize_wh
     if range_mm is not None and range_mm.shape != rgb.shape[:2]:
         raise DatasetError(f"{name}: range image {range_mm.shape} and RGB image {rgb.shape[:2]} differ in size")
@@ -156,6 +189,8 @@ def stack_channels(rgb: NDArray[np.uint8], range_mm: NDArray[np.uint16] | None, 
                                   dtype=np.uint16)
     out = np.empty((height, width, 3 if range_mm is None else 4), np.float32)
     np.multiply(rgb, np.float32(1.0 / 255.0), out=out[..., :3])
+    if colour_encoding != "rgb":
+        out[..., :3] = encode_colour(out[..., :3], colour_encoding)
     if range_mm is not None:
         np.multiply(range_mm, np.float32(1.0 / MM_PER_M), out=out[..., 3])
         out[..., 3] = encode_range(out[..., 3], range_encoding)
@@ -197,12 +232,13 @@ class FrameReader:
     """Frames of one manifest at ``resize_wh``, (H,W,C) float32 before normalisation."""
 
     def __init__(self, root: str | os.PathLike[str], manifest: Manifest, channels: str,
-                 resize_wh: tuple[int, int], range_encoding: str = "metres") -> None:
+                 resize_wh: tuple[int, int], range_encoding: str = "metres", colour_encoding: str = "rgb") -> None:
         self.root = Path(root)
         self.manifest = manifest
         self.use_range = channel_count(channels) == 4
         self.resize_wh = resize_wh
         self.range_encoding = check_range_encoding(range_encoding)
+        self.colour_encoding = check_colour_encoding(colour_encoding)
 
     def __len__(self) -> int:
         return len(self.manifest)
@@ -211,7 +247,8 @@ class FrameReader:
         rgb_rel = self.manifest.rgb_paths[index]
         rgb = read_rgb(self.root / rgb_rel)
         range_mm = read_range_mm(self.root / range_relpath_for(rgb_rel)) if self.use_range else None
-        return stack_channels(rgb, range_mm, self.resize_wh, str(self.root / rgb_rel), self.range_encoding)
+        return stack_channels(rgb, range_mm, self.resize_wh, str(self.root / rgb_rel), self.range_encoding,
+                              self.colour_encoding)
 
 
 class PoseDataset(Dataset):
@@ -222,7 +259,7 @@ class PoseDataset(Dataset):
     def __init__(self, root: str | os.PathLike[str], split: str, channels: str, resize_wh: tuple[int, int],
                  crop: int, norm: Normalization, train: bool, seed: int = 0,
                  augment: Augmentation | None = None, frames: int = 0, range_only: bool = False,
-                 range_encoding: str = "metres", crops: int = 1) -> None:
+                 range_encoding: str = "metres", crops: int = 1, colour_encoding: str = "rgb") -> None:
         crop_offsets((resize_wh[1], resize_wh[0]), crop, None)
         if range_only and channel_count(channels) != 4:
             raise TrainingError(f"range only: needs rgbd samples, the channels are {channels!r}")
@@ -231,7 +268,7 @@ class PoseDataset(Dataset):
         self.crops = crops
         self.range_only = range_only
         self.reader = FrameReader(root, read_manifest(root, split).evenly_spaced(frames), channels, resize_wh,
-                                  range_encoding)
+                                  range_encoding, colour_encoding)
         self.crop = crop
         self.norm = norm
         self.train = train
@@ -264,10 +301,12 @@ class PoseDataset(Dataset):
 
 
 def compute_normalization(root: str | os.PathLike[str], split: str, channels: str,
-                          resize_wh: tuple[int, int], frames: int = 0, range_encoding: str = "metres") -> Normalization:
+                          resize_wh: tuple[int, int], frames: int = 0, range_encoding: str = "metres",
+                          colour_encoding: str = "rgb") -> Normalization:
     """Per-channel mean/std over up to ``STATS_MAX_FRAMES`` evenly spaced training frames (of the
     ``frames`` evenly spaced ones trained on; 0 = the whole split)."""
-    reader = FrameReader(root, read_manifest(root, split).evenly_spaced(frames), channels, resize_wh, range_encoding)
+    reader = FrameReader(root, read_manifest(root, split).evenly_spaced(frames), channels, resize_wh, range_encoding,
+                         colour_encoding)
     n = len(reader)
     picks = np.unique(np.linspace(0, n - 1, min(n, STATS_MAX_FRAMES)).round().astype(int))
     total = np.zeros(channel_count(channels))

@@ -24,6 +24,7 @@ from fusionloc.reloc.data import (
     Normalization,
     PoseDataset,
     channel_count,
+    check_colour_encoding,
     check_range_encoding,
     crop_offsets,
     evaluation_input,
@@ -113,6 +114,7 @@ class Predictor:
         self.crop: int = int(cfg["crop"])
         # runs from before the field: metres
         self.range_encoding: str = check_range_encoding(str(cfg.get("range_encoding", "metres")))
+        self.colour_encoding: str = check_colour_encoding(str(cfg.get("colour_encoding", "rgb")))
         self.norm = Normalization.from_state(checkpoint["normalization"])
         self.train_positions_m: NDArray[np.float64] = checkpoint["train_positions_m"].numpy().astype(np.float64)
         self.stored_frames: dict[str, object] | None = checkpoint.get("stored_frames")  # see dataset.layout
@@ -174,7 +176,8 @@ class Predictor:
     def _predict_split(self, dataset_dir: str | os.PathLike[str], split: str, range_only: bool,
                        batch_size: int, workers: int) -> NDArray[np.float64]:
         data = PoseDataset(dataset_dir, split, self.channels, self.resize_wh, self.crop, self.norm, train=False,
-                           range_only=range_only, range_encoding=self.range_encoding, crops=self.crops)
+                           range_only=range_only, range_encoding=self.range_encoding, crops=self.crops,
+                           colour_encoding=self.colour_encoding)
         self.check_dataset(dataset_dir, split)
         loader = make_loader(data, batch_size, workers, self.device.type == "cuda")
         xyz, q, _, _ = predict_labels(self.net, loader, self.device)
@@ -196,8 +199,10 @@ class Predictor:
                                     f"got {range_mm.dtype} {range_mm.shape}")
         else:
             range_mm = None
-        image = stack_channels(rgb, range_mm, self.resize_wh, "frame", self.range_encoding)
-        familiar = not self.gated or self.appearance().familiar(colour_features(self.centre_crop(image)))[0]
+        image = stack_channels(rgb, range_mm, self.resize_wh, "frame", self.range_encoding, self.colour_encoding)
+        # the gate looks at the colour itself, as split_colour_features does, whatever the colour encoding
+        familiar = not self.gated or self.appearance().familiar(
+            colour_features(self.centre_crop(stack_channels(rgb, None, self.resize_wh))))[0]
         if self.range_only or not familiar:
             blank_colour(image, self.norm.mean)
         batch = evaluation_input(image, self.crop, self.crops, self.norm)[None].to(self.device)

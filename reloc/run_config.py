@@ -16,7 +16,7 @@ from fusionloc.atomic import write_text_atomic
 from fusionloc.config import config_from_dict, config_to_dict, read_yaml_mapping
 from fusionloc.errors import TrainingError
 from fusionloc.reloc.augment import Augmentation
-from fusionloc.reloc.data import channel_count, check_range_encoding
+from fusionloc.reloc.data import channel_count, check_colour_encoding, check_range_encoding
 from fusionloc.reloc.posenet import MIN_CROP_PX
 
 CONFIG_FILE = "config.yaml"
@@ -59,6 +59,7 @@ class TrainConfig:
     shadows: float = 0.0  # probability of random shadow polygons on a sample's RGB
     random_erasing: float = 0.0  # probability of erasing one random rectangle of a sample (reloc/augment.py)
     range_encoding: str = "metres"  # or "metres-filled", "inverse", "inverse-filled" (reloc/data.py, encode_range)
+    colour_encoding: str = "rgb"  # or "gradient" (reloc/data.py, encode_colour)
     swa_epochs: int = 0  # average the weights of the last N epochs into checkpoint_swa.pt; 0 = off
     progress: bool = True
 
@@ -88,6 +89,11 @@ class TrainConfig:
         # raises on values outside [0, 1]
         Augmentation(self.color_jitter, self.rgb_dropout, self.shadows, self.random_erasing)
         check_range_encoding(self.range_encoding)
+        check_colour_encoding(self.colour_encoding)
+        if self.colour_encoding != "rgb" and (self.color_jitter > 0 or self.shadows > 0):
+            raise TrainingError(f"color_jitter, shadows: they change RGB values, and colour_encoding "
+                                f"{self.colour_encoding!r} has none; expected 0, got "
+                                f"{self.color_jitter}, {self.shadows}")
         if not 0 <= self.swa_epochs <= self.epochs:
             raise TrainingError(f"swa_epochs: expected 0 .. epochs ({self.epochs}), got {self.swa_epochs}")
         if self.lr_schedule not in LR_SCHEDULES:

@@ -221,13 +221,14 @@ def _start(cfg: TrainConfig, ctx: DistContext, resume: bool, overwrite: bool) ->
         norm = Normalization.from_state(checkpoint["normalization"])
     else:
         norm = compute_normalization(cfg.dataset, cfg.train_split, cfg.channels, (cfg.resize[0], cfg.resize[1]),
-                                     cfg.train_frames, cfg.range_encoding)
+                                     cfg.train_frames, cfg.range_encoding, cfg.colour_encoding)
     resize_wh = (cfg.resize[0], cfg.resize[1])
     augment = Augmentation(cfg.color_jitter, cfg.rgb_dropout, cfg.shadows, cfg.random_erasing)
     train_set = PoseDataset(cfg.dataset, cfg.train_split, cfg.channels, resize_wh, cfg.crop, norm, True, cfg.seed,
-                            augment, cfg.train_frames, range_encoding=cfg.range_encoding)
+                            augment, cfg.train_frames, range_encoding=cfg.range_encoding,
+                            colour_encoding=cfg.colour_encoding)
     val_set = (PoseDataset(cfg.dataset, cfg.val_split, cfg.channels, resize_wh, cfg.crop, norm, False,
-                           range_encoding=cfg.range_encoding)
+                           range_encoding=cfg.range_encoding, colour_encoding=cfg.colour_encoding)
                if cfg.val_split else None)
     positions_m = torch.from_numpy(train_set.reader.manifest.T_world_cam[:, :3, 3].copy())
     # how the dataset stored its frames travels with the weights, for relocalizing raw recordings

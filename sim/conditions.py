@@ -1,8 +1,9 @@
 """Recording conditions of the simulated campus: season, light and crowd.
 
 ``CONDITIONS`` / ``get_condition(name)``: ``train`` (summer noon), ``test1`` (autumn afternoon),
-``test2`` (winter morning). Colours are linear RGB in 0..1; the sun direction is in the map frame
-(x along the avenue, y to its left, z up).
+``test2`` (winter morning), and ``spring`` (spring morning): a season of its own for choosing
+cross-season settings, so that neither test season is looked at while choosing. Colours are linear
+RGB in 0..1; the sun direction is in the map frame (x along the avenue, y to its left, z up).
 """
 
 from __future__ import annotations
@@ -54,6 +55,9 @@ CONDITIONS: dict[str, Condition] = {
     "test2": Condition("test2", np.radians(150.0), np.radians(15.0), (0.9, 0.92, 1.0),
                        (0.5, 0.58, 0.72), (0.82, 0.84, 0.88), 0.5, 1.0,
                        (0.3, 0.25, 0.2), 0.35, (0.78, 0.8, 0.84), 6),
+    "spring": Condition("spring", np.radians(-130.0), np.radians(38.0), (1.0, 0.92, 0.82),
+                        (0.3, 0.5, 0.8), (0.78, 0.82, 0.86), 0.4, 0.9,
+                        (0.38, 0.55, 0.16), 0.55, (0.3, 0.48, 0.16), 5),
 }
 
 

@@ -14,8 +14,6 @@ from typing import Any
 from fusionloc.dataset.rosmsg import BAG_FORMATS
 from fusionloc.tools.cli import add_verbose, non_negative_int, positive_float, positive_int, run_main, size_wxh
 
-CONDITION_NAMES = ("train", "test1", "test2")
-
 
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("out", type=Path, help="output folder (bag, truth.yaml, gt.tum, config.yaml)")
@@ -40,7 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="{drive,calib-sweep}")
     drive = sub.add_parser("drive", help="record a loop drive through the procedural campus")
     _add_common(drive)
-    drive.add_argument("--condition", default="train", help="train | test1 (autumn) | test2 (winter)")
+    drive.add_argument("--condition", default="train",
+                       help="train | test1 (autumn) | test2 (winter) | spring (a season for choosing cross-season "
+                            "settings)")
     length = drive.add_mutually_exclusive_group()
     length.add_argument("--frames", type=positive_int, default=100, help="number of LiDAR scans at 10 Hz")
     length.add_argument("--loops", type=positive_float, default=0.0,
@@ -54,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(sweep)
     sweep.add_argument("--poses", type=positive_int, default=8, help="board poses, each held about 1 s")
     sweep.add_argument("--target", type=Path, default=None, help="target board YAML (default: the toolkit's board)")
-    sweep.add_argument("--condition", default="train", help="train | test1 | test2 (light of the scene)")
+    sweep.add_argument("--condition", default="train", help="train | test1 | test2 | spring (light of the scene)")
     return parser
 
 

@@ -24,7 +24,8 @@ FIELD_OF = {"dataset": "dataset", "output": "run_dir", "channels": "channels", "
             "freeze_bn": "freeze_bn", "threads": "threads", "progress": "progress", "weight_decay": "weight_decay",
             "lr_schedule": "lr_schedule", "color_jitter": "color_jitter", "rgb_dropout": "rgb_dropout",
             "shadows": "shadows", "swa_epochs": "swa_epochs", "channels_last": "channels_last",
-            "range_encoding": "range_encoding", "random_erasing": "random_erasing"}
+            "range_encoding": "range_encoding", "random_erasing": "random_erasing",
+            "colour_encoding": "colour_encoding"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--range-encoding", choices=("metres", "metres-filled", "inverse", "inverse-filled"),
                         help="rgbd: the range channel in metres (default) or as inverse range (1/m, no return = 0); "
                              "-filled: with the rows between the LiDAR's rings filled")
+    parser.add_argument("--colour-encoding", choices=("rgb", "gradient"),
+                        help="the colour channels as RGB (default) or as the grey image's gradient divided by its "
+                             "local mean magnitude (g_x, g_y, |g|), which changes less between seasons")
     parser.add_argument("--swa-epochs", type=non_negative_int, metavar="N",
                         help="also write checkpoint_swa.pt, the mean of the weights after each of the last N "
                              "epochs (stochastic weight averaging; default 0 = off)")

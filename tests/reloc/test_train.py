@@ -69,9 +69,16 @@ def test_cli_tiny_run_end_to_end(dataset: Path, tmp_path: Path, monkeypatch: pyt
     monkeypatch.chdir(dataset.parent)
     relative_run = tmp_path / "relative"
     assert main([dataset.name, "-o", str(relative_run), "--epochs", "1", "--range-encoding", "metres-filled",
-                 *TINY]) == 0
-    assert load_run(relative_run).range_encoding == "metres-filled"  # queried as it was trained
-    assert predictor.range_encoding == "metres"
+                 "--colour-encoding", "gradient", *TINY]) == 0
+    encoded = load_run(relative_run)
+    assert (encoded.range_encoding, encoded.colour_encoding) == ("metres-filled", "gradient")  # queried as trained
+    assert (predictor.range_encoding, predictor.colour_encoding) == ("metres", "rgb")
+    # one raw frame is encoded as the dataset's frames are
+    from fusionloc.dataset.layout import range_relpath_for, read_manifest
+    from fusionloc.reloc.data import read_range_mm, read_rgb
+    first = read_manifest(dataset, "val").rgb_paths[0]
+    single = encoded.predict(read_rgb(dataset / first), read_range_mm(dataset / range_relpath_for(first)))
+    np.testing.assert_allclose(single, encoded.predict_split(dataset, "val")[0], atol=1e-4)
     stored = Path(read_config(relative_run / "config.yaml")["dataset"])
     assert stored.is_absolute() and stored.resolve() == dataset.resolve()
     monkeypatch.chdir(tmp_path)

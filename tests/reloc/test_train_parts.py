@@ -229,3 +229,63 @@ def test_range_encoding_travels_from_the_config_to_the_samples(tmp_path: Path) -
 
     flag = next(a for a in build_parser()._actions if "--range-encoding" in a.option_strings)
     assert tuple(flag.choices) == RANGE_ENCODINGS
+
+
+def _blocks_scene(rng: np.random.Generator) -> np.ndarray:
+    """(64,96,3) float32 in [0, 1]: flat rectangles of random colours on a flat background."""
+    image = np.full((64, 96, 3), 0.4, np.float32)
+    for _ in range(6):
+        r, c = rng.integers(0, 48), rng.integers(0, 80)
+        image[r:r + rng.integers(8, 16), c:c + rng.integers(8, 16)] = rng.uniform(0.0, 1.0, 3)
+    return image
+
+
+def test_gradient_encoding_keeps_edges_under_other_light_and_colours() -> None:
+    from fusionloc.reloc.data import GRADIENT_FLOOR, encode_colour
+
+    rng = np.random.default_rng(3)
+    scene = _blocks_scene(rng)
+    assert encode_colour(scene, "rgb") is scene
+    # another light: a gain and an offset per channel, as exposure and the colour of the sun change
+    relit = np.clip(scene * np.float32([0.6, 0.7, 0.5]) + np.float32(0.1), 0.0, 1.0)
+    a, b = encode_colour(scene, "gradient"), encode_colour(relit, "gradient")
+    assert a.shape == (64, 96, 3) and a.dtype == np.float32
+    edges = a[..., 2] > 0.5
+    assert edges.mean() > 0.05
+    # the orientation of every edge is kept, and its normalised strength nearly so
+    dir_a = a[..., :2][edges] / a[..., 2][edges, None]
+    dir_b = b[..., :2][edges] / np.maximum(b[..., 2][edges, None], 1e-6)
+    assert np.median(np.sum(dir_a * dir_b, axis=1)) > 0.99
+    assert np.median(np.abs(a[..., 2] - b[..., 2])[edges] / a[..., 2][edges]) < 0.05
+    # while the raw contrast of the same edges moved by a third
+    from fusionloc.calib.edges import sobel_magnitude
+    raw_a, raw_b = sobel_magnitude(scene.mean(axis=2)), sobel_magnitude(relit.mean(axis=2))
+    assert np.median(np.abs(raw_a - raw_b)[edges] / raw_a[edges]) > 0.25
+    # flat areas stay near zero: away from any edge the gradient is 0 and the floor keeps it finite
+    assert np.abs(a[~edges]).max() < 1.0 and np.isfinite(a).all() and GRADIENT_FLOOR > 0
+    # a vertical step: a horizontal gradient only, of the step's sign
+    step = np.zeros((16, 16, 3), np.float32)
+    step[:, 8:] = 1.0
+    g = encode_colour(step, "gradient")
+    assert (g[:, 7:9, 0] > 0.5).all() and np.abs(g[..., 1]).max() < 1e-6
+
+
+def test_colour_encoding_travels_from_the_config_to_the_samples(tmp_path: Path) -> None:
+    from fusionloc.reloc.data import COLOUR_ENCODINGS
+    from fusionloc.reloc.run_config import TrainConfig
+    from fusionloc.tools.train_reloc import build_parser
+
+    root = write_tiny_dataset(tmp_path / "d", {"train": 3}, size_wh=(80, 64))
+    rgb = compute_normalization(root, "train", "rgbd", (80, 64))
+    gradient = compute_normalization(root, "train", "rgbd", (80, 64), colour_encoding="gradient")
+    assert gradient.mean[3] == pytest.approx(rgb.mean[3])  # the range channel is not touched
+    assert np.abs(gradient.mean[:2]).max() < np.abs(rgb.mean[:2]).min()  # signed gradients centre near 0
+    data = PoseDataset(root, "train", "rgbd", (80, 64), 64, gradient, train=False, colour_encoding="gradient")
+    assert data.reader.colour_encoding == "gradient"
+    with pytest.raises(TrainingError, match="colour_encoding: expected one of"):
+        TrainConfig(dataset="d", run_dir="r", resize=[80, 64], crop=64, colour_encoding="hsv").validate()
+    with pytest.raises(TrainingError, match="color_jitter, shadows: .*'gradient' has none"):
+        TrainConfig(dataset="d", run_dir="r", resize=[80, 64], crop=64, colour_encoding="gradient",
+                    color_jitter=0.3).validate()
+    flag = next(a for a in build_parser()._actions if "--colour-encoding" in a.option_strings)
+    assert tuple(flag.choices) == COLOUR_ENCODINGS

@@ -12,6 +12,7 @@ from fusionloc.calib.target import DEFAULT_TARGET
 from fusionloc.calib.transforms import from_rotvec, invert, perturb, transform_error, transform_points
 from fusionloc.errors import SimulationError
 from fusionloc.sim.camera import camera_rays, depth_image, render_camera
+from fusionloc.sim.conditions import get_condition
 from fusionloc.sim.lidar import POINT_DTYPE, VLP16, scan_lidar
 from fusionloc.sim.record import SWEEP_RIG_XY, default_rig, rig_from_seed
 from fusionloc.sim.trajectory import static_pose, sweep_poses
@@ -51,16 +52,26 @@ def test_world_is_deterministic_and_seeded():
     assert len(a.walkers) == a.condition.pedestrians
 
 
-def test_conditions_change_foliage_but_not_buildings():
-    summer, winter = build_world(1, "train"), build_world(1, "test2")
-    parts_s, parts_w = {p.name: p for p in summer.parts}, {p.name: p for p in winter.parts}
-    np.testing.assert_array_equal(parts_s["buildings"].vertices, parts_w["buildings"].vertices)
-    assert not np.allclose(parts_s["trees"].albedo.mean(0), parts_w["trees"].albedo.mean(0))
+@pytest.mark.parametrize("season", ["test2", "spring"])
+def test_conditions_change_foliage_but_not_buildings(season):
+    summer, other = build_world(1, "train"), build_world(1, season)
+    parts_s, parts_o = {p.name: p for p in summer.parts}, {p.name: p for p in other.parts}
+    np.testing.assert_array_equal(parts_s["buildings"].vertices, parts_o["buildings"].vertices)
+    assert not np.allclose(parts_s["trees"].albedo.mean(0), parts_o["trees"].albedo.mean(0))
+    assert other.condition.foliage_density < summer.condition.foliage_density
+
+
+def test_the_tuning_season_is_none_of_the_test_seasons():
+    spring = get_condition("spring").to_dict()
+    for name in ("train", "test1", "test2"):
+        other = get_condition(name).to_dict()
+        differing = {k for k in spring if k != "name" and spring[k] != other[k]}
+        assert {"sun_azimuth_rad", "foliage_rgb", "foliage_density", "grass_rgb"} <= differing
 
 
 def test_unknown_condition_is_named():
     with pytest.raises(SimulationError, match="condition"):
-        build_world(0, "spring")
+        build_world(0, "monsoon")
 
 
 def test_board_has_four_real_holes(board_setup):

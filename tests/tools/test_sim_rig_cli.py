@@ -57,7 +57,7 @@ def test_unwritable_output(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("argv, field", [
-    (["drive", "OUT", "--condition", "spring"], "condition"),
+    (["drive", "OUT", "--condition", "monsoon"], "condition"),
     (["drive", "OUT", "--resolution", "8x8"], "resolution"),
     (["calib-sweep", "OUT", "--target", "missing.yaml"], "missing.yaml"),
     (["calib-sweep", "OUT", "--target", "BAD"], "hole"),

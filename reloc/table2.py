@@ -1,8 +1,8 @@
 """Table 2 of Jo et al. 2019: median pose errors of the four systems on each test split; beside them
 the rgbd network queried on its range channel alone (``--range-only``) or on its range channel where
 the image is unlike the training season (``--gated``), the filters driven by LiDAR
-odometry and the odometry consensus of the CNN poses (``--odometry``) and, with a LiDAR map, the rows
-"Proposed + map" and "+ ICP"."""
+odometry and the odometry consensus of the CNN poses (``--odometry``), the retrieval baseline
+(``--retrieval``) and, with a LiDAR map, the rows "Proposed + map" and "+ ICP"."""
 
 from __future__ import annotations
 
@@ -75,6 +75,9 @@ GATED_SYSTEMS = (
 GATED_ODOMETRY_SYSTEMS = (System("Proposed, gated + odometry", "rgbd", True, "odom", gated=True),
                           System("PoseNet+Depth, gated + consensus", "rgbd", False, "cons", gated=True),
                           System("PoseNet+Depth, gated + offline consensus", "rgbd", False, "offline", gated=True))
+# the pose of the training frame whose image looks most alike (eval-reloc --table ... --retrieval;
+# fusionloc.reloc.retrieval): a baseline that says how much of the place the images carry
+RETRIEVAL_SYSTEMS = (System("Retrieval (nearest training image)", "retrieval", False),)
 MAP_ODOMETRY_NOTE = "The filter of the map rows predicts with LiDAR odometry (--odometry)."
 # and with a LiDAR map of the training split (eval-reloc --table ... --map MAP)
 MAP_SYSTEMS = (
@@ -82,10 +85,12 @@ MAP_SYSTEMS = (
     System("+ ICP", "rgbd", True, "icp"),
 )
 OPTIONAL_SYSTEMS = (RANGE_SYSTEMS + ODOMETRY_SYSTEMS + RANGE_ODOMETRY_SYSTEMS + CONSENSUS_SYSTEMS
-                    + RANGE_CONSENSUS_SYSTEMS + GATED_SYSTEMS + GATED_ODOMETRY_SYSTEMS + MAP_SYSTEMS)
+                    + RANGE_CONSENSUS_SYSTEMS + GATED_SYSTEMS + GATED_ODOMETRY_SYSTEMS + RETRIEVAL_SYSTEMS
+                    + MAP_SYSTEMS)
 
 
-def table_systems(*, range_only: bool, odometry: bool, mapped: bool, gated: bool = False) -> tuple[System, ...]:
+def table_systems(*, range_only: bool, odometry: bool, mapped: bool, gated: bool = False,
+                  retrieval: bool = False) -> tuple[System, ...]:
     """The rows of a table with these options, in the order they are printed."""
     chosen = set(SYSTEMS)
     chosen |= set(RANGE_SYSTEMS) if range_only else set()
@@ -93,6 +98,7 @@ def table_systems(*, range_only: bool, odometry: bool, mapped: bool, gated: bool
     chosen |= set(RANGE_ODOMETRY_SYSTEMS + RANGE_CONSENSUS_SYSTEMS) if range_only and odometry else set()
     chosen |= set(GATED_SYSTEMS) if gated else set()
     chosen |= set(GATED_ODOMETRY_SYSTEMS) if gated and odometry else set()
+    chosen |= set(RETRIEVAL_SYSTEMS) if retrieval else set()
     chosen |= set(MAP_SYSTEMS) if mapped else set()
     return tuple(s for s in SYSTEMS + OPTIONAL_SYSTEMS if s in chosen)
 

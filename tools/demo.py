@@ -59,6 +59,7 @@ class DemoConfig:
     color_jitter: float = 0.0   # both networks; at 0.8 most networks stayed at the mean pose on loops
     rgb_dropout: float = 0.5    # rgbd only: samples seen with range alone
     range_encoding: str = "metres"  # rgbd only; metres-filled was no better over seeds (docs/benchmarks.md)
+    colour_encoding: str = "rgb"  # both networks (reloc/data.py, encode_colour)
     batch_size: int = 16
     # PyTorch threads of each training; the rgb and rgbd networks train at the same time, one thread each
     # (1.6x faster on 2 cores than one after the other with two threads). Training is bit-identical
@@ -242,7 +243,8 @@ def train_argv(c: DemoConfig, channels: str, dataset: str, run_dir: str, *, resi
     return ["train-reloc", dataset, "-o", run_dir, "--channels", channels, "--epochs", str(c.epochs),
             "--batch-size", str(c.batch_size), "--lr", str(c.lr), "--lr-schedule", c.lr_schedule,
             "--beta", f"{c.beta:g}",
-            "--color-jitter", str(c.color_jitter), *modality, "--resize", resize or c.dataset_size,
+            "--color-jitter", str(c.color_jitter), "--colour-encoding", c.colour_encoding, *modality,
+            "--resize", resize or c.dataset_size,
             "--crop", str(crop or c.crop), *(["--train-frames", str(frames)] if frames else []), "--seed", str(seed),
             "--val-split", "val",
             "--workers", "0", "--threads", str(c.threads), "--no-progress", "--overwrite"]
@@ -295,7 +297,7 @@ def run_demo(out: Path, config: DemoConfig, preset: str) -> int:
     table2 = demo.run("Table 2", [
         "eval-reloc", "--table", demo.path("run_rgb"), demo.path("run_rgbd"), "--splits", *splits,
         "--sigma-from", "val", "--particles", str(c.particles), "--range-only", "--gated",
-        "--odometry", "--map", demo.path("map"), "-o", demo.path("table2"), "--overwrite"],
+        "--odometry", "--retrieval", "--map", demo.path("map"), "-o", demo.path("table2"), "--overwrite"],
         capture=True)
 
     findings = ordering_findings(out / "table2", splits, c.proposed_target_m)
@@ -349,6 +351,8 @@ def write_report(demo: Demo, preset: str, calib_line: str, table1: str, table2: 
         f"{c.epochs} epochs on {c.crop}-px crops ({c.lr_schedule} learning rate from {c.lr:g}; quaternion weight "
         f"beta {c.beta:g} against the paper's 500; "
         + (f"colour jitter {c.color_jitter:g} for both networks and " if c.color_jitter else "")
+        + (f"the colour channels as the {c.colour_encoding} encoding for both networks and "
+           if c.colour_encoding != "rgb" else "")
         + f"RGB dropout {c.rgb_dropout:g} and the range channel {c.range_encoding} for rgbd, which the paper "
         "does not use: see docs/method.md). "
         "The paper's scale (5 000-frame splits, 455x256 → 224 crops, "

@@ -69,6 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--gated", action="store_true", help="query the rgbd network on its range channel alone "
                         "where the image is unlike every training frame's colour statistics, with its colour "
                         "elsewhere (RUN: every output; --table: more rows)")
+    parser.add_argument("--retrieval", action="store_true", help="--table: one more row, the retrieval baseline "
+                        "(retrieve-poses): each frame takes the pose of the training frame whose normalised-gradient "
+                        "image is nearest")
     parser.add_argument("--test-crops", type=positive_int, default=1, metavar="K",
                         help="query each image with K crops spread across its width and take the median of "
                         "their poses (default 1: the centre crop)")
@@ -102,6 +105,8 @@ def _mode(args: argparse.Namespace) -> str:
                         ("--test-crops", args.test_crops != 1)):
         if given and mode == "pred":
             raise UsageError(f"{flag} queries a network: use it with RUN --split NAME or --table")
+    if args.retrieval and mode != "table":
+        raise UsageError("--retrieval is a row of --table; for one split use retrieve-poses and --pred")
     if args.range_only and args.gated and mode == "run":
         raise UsageError("RUN: give one of --range-only and --gated (--table takes both)")
     if args.sigma_from and mode == "pred":
@@ -269,7 +274,7 @@ def _table_mode(args: argparse.Namespace) -> int:
     from fusionloc.reloc.table2 import MAP_ODOMETRY_NOTE, format_table2, query_name, table_systems
 
     systems = table_systems(range_only=args.range_only, odometry=args.odometry, mapped=args.map is not None,
-                            gated=args.gated)
+                            gated=args.gated, retrieval=args.retrieval)
     results: dict[str, dict[str, tuple[float, float]]] = {s.name: {} for s in systems}
     # (run, channels, range only, gated): each query of a network, named as System.query names it
     queries = [(args.table[0], "rgb", False, False), (args.table[1], "rgbd", False, False)]
@@ -306,12 +311,37 @@ def _table_mode(args: argparse.Namespace) -> int:
                                    **gate_info(predictor, dataset, split)}}
                 write_evaluation(tmp / f"{split}_{query}", ev, train_positions_m=predictor.train_positions_m,
                                  info=info, title=f"{split} ({query})", overwrite=True)
+        if args.retrieval:
+            _retrieval_rows(args, results, tmp)
         notes = [MAP_ODOMETRY_NOTE] if args.map is not None and args.odometry else []
         table = format_table2(results, args.splits, notes)
         (tmp / "table2.md").write_text(table, encoding="utf-8")
     print(table, end="")
     print(f"wrote {args.output / 'table2.md'}")
     return 0
+
+
+def _retrieval_rows(args: argparse.Namespace, results: dict[str, dict[str, tuple[float, float]]], tmp: Path) -> None:
+    """Table 2's retrieval row: every split against the rgb run's training split, evaluated as a regressor."""
+    from fusionloc.reloc.eval_io import write_evaluation
+    from fusionloc.reloc.evaluate import evaluate_sequence
+    from fusionloc.reloc.inference import load_run
+    from fusionloc.reloc.retrieval import RetrievalIndex
+    from fusionloc.reloc.split_eval import run_dataset, split_truth
+    from fusionloc.reloc.table2 import RETRIEVAL_SYSTEMS
+
+    dataset = run_dataset(args.table[0], args.dataset)
+    database = load_run(args.table[0], device=args.device, which=args.which).train_split
+    index = RetrievalIndex.from_split(dataset, database, "gradient")
+    for split in args.splits:
+        stamps_ns, T_gt = split_truth(dataset, split)
+        ev = evaluate_sequence(stamps_ns, index.query_split(dataset, split)[0], T_gt)
+        for system in RETRIEVAL_SYSTEMS:
+            results[system.name][split] = ev.medians(system.source)
+        info = {"source": {"dataset": str(dataset), "split": split, "database": database,
+                           "colour_encoding": index.encoding}}
+        write_evaluation(tmp / f"{split}_retrieval", ev, train_positions_m=index.T_world_cam[:, :3, 3], info=info,
+                         title=f"{split} (retrieval)", raw_label="retrieved", overwrite=True)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -293,3 +293,25 @@ def test_table2_gated_rows(seasons_run: tuple[Path, Path, Path], tmp_path: Path,
     assert eval_main([str(run_rgbd), "--split", "test2", "--gated", "--pf", "--particles", "100",
                       "--sigma-from", "test1", "-o", str(single)]) == 0
     assert yaml.safe_load((single / "metrics.yaml").read_text())["raw"] == metrics["test2_rgbd-gated"]["raw"]
+
+
+def test_table2_retrieval_row_is_the_nearest_training_image(tiny_runs: tuple[Path, Path, Path], tmp_path: Path,
+                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    from fusionloc.reloc.metrics import pose_errors
+    from fusionloc.reloc.retrieval import RetrievalIndex
+    from fusionloc.reloc.split_eval import split_truth
+
+    dataset, run_rgb, run_rgbd = tiny_runs
+    out = tmp_path / "table"
+    assert eval_main(["--table", str(run_rgb), str(run_rgbd), "--splits", "test1", "--dataset", str(dataset),
+                      "--particles", "100", "--sigma-from", "train", "--retrieval", "-o", str(out)]) == 0
+    rows = {r.split(" | ")[0].strip("| "): r.strip("| ").split(" | ") for r in
+            (out / "table2.md").read_text().splitlines()[2:]}
+    retrieved, _ = RetrievalIndex.from_split(dataset, "train").query_split(dataset, "test1")
+    t_err, r_err = pose_errors(retrieved, split_truth(dataset, "test1")[1], "retrieved", "truth")
+    assert float(rows["Retrieval (nearest training image)"][1]) == pytest.approx(np.median(t_err), abs=5e-4)
+    assert float(rows["Retrieval (nearest training image)"][2]) == pytest.approx(np.median(r_err), abs=5e-3)
+    assert yaml.safe_load((out / "test1_retrieval" / "metrics.yaml").read_text())["source"]["database"] == "train"
+    capsys.readouterr()
+    assert eval_main([str(run_rgbd), "--split", "test1", "--retrieval", "-o", str(tmp_path / "x")]) == 2
+    assert "--retrieval is a row of --table" in capsys.readouterr().err and not (tmp_path / "x").exists()

@@ -34,7 +34,7 @@ CHANNELS = {"rgb": 3, "rgbd": 4}
 MM_PER_M = 1000.0
 STATS_MAX_FRAMES = 256
 RANGE_ENCODINGS = ("metres", "metres-filled", "inverse", "inverse-filled")
-COLOUR_ENCODINGS = ("rgb", "gradient", "gradient-unsigned")
+COLOUR_ENCODINGS = ("rgb", "gradient")
 # the gradient encoding divides the grey image's Sobel gradient by its mean magnitude over this window,
 # plus a floor (Sobel units of a [0, 1] grey image) that keeps flat areas (sky, road) near zero
 GRADIENT_WINDOW_PX = 9
@@ -71,8 +71,6 @@ def encode_colour(rgb: NDArray[np.float32], encoding: str) -> NDArray[np.float32
     magnitude = np.sqrt(gx * gx + gy * gy)
     local = cv2.blur(magnitude, (GRADIENT_WINDOW_PX, GRADIENT_WINDOW_PX), borderType=cv2.BORDER_REFLECT)
     local += np.float32(GRADIENT_FLOOR)
-    if encoding == "gradient-unsigned":
-        gx, gy = np.abs(gx), np.abs(gy)
     return np.stack([gx / local, gy / local, magnitude / local], axis=-1)
 
 

@@ -68,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--range-encoding", choices=("metres", "metres-filled", "inverse", "inverse-filled"),
                         help="rgbd: the range channel in metres (default) or as inverse range (1/m, no return = 0); "
                              "-filled: with the rows between the LiDAR's rings filled")
-    parser.add_argument("--colour-encoding", choices=("rgb", "gradient", "gradient-unsigned"),
+    parser.add_argument("--colour-encoding", choices=("rgb", "gradient"),
                         help="the colour channels as RGB (default) or as the grey image's gradient divided by its "
                              "local mean magnitude (g_x, g_y, |g|), which changes less between seasons")
     parser.add_argument("--swa-epochs", type=non_negative_int, metavar="N",

@@ -287,5 +287,8 @@ def test_colour_encoding_travels_from_the_config_to_the_samples(tmp_path: Path) 
     with pytest.raises(TrainingError, match="color_jitter, shadows: .*'gradient' has none"):
         TrainConfig(dataset="d", run_dir="r", resize=[80, 64], crop=64, colour_encoding="gradient",
                     color_jitter=0.3).validate()
-    flag = next(a for a in build_parser()._actions if "--colour-encoding" in a.option_strings)
-    assert tuple(flag.choices) == COLOUR_ENCODINGS
+    from fusionloc.tools.retrieve_poses import build_parser as retrieval_parser
+
+    for parser in (build_parser(), retrieval_parser()):  # both spell the choices out, free of the data module
+        flag = next(a for a in parser._actions if "--colour-encoding" in a.option_strings)
+        assert tuple(flag.choices) == COLOUR_ENCODINGS

@@ -33,7 +33,7 @@ def test_tiny_demo_runs_the_whole_pipeline(tmp_path):
                 "PoseNet+Depth + consensus", "PoseNet+Depth, range only + consensus", "Proposed, gated",
                 "Proposed, gated + odometry", "PoseNet+Depth, gated + consensus",
                 "PoseNet+Depth, range only + offline consensus", "PoseNet+Depth, gated + offline consensus",
-                "Proposed + map", "+ ICP"):
+                "Retrieval (nearest training image)", "Proposed + map", "+ ICP"):
         assert re.search(rf"^\| {re.escape(row)} \|", table2, re.MULTILINE), table2
     assert "predicts with LiDAR odometry" in table2
     # the odometry registered the test drive's scans: its filter ran on them, and so did the map's

@@ -6,7 +6,7 @@ import sys
 import pytest
 
 SCRIPTS = ["calib_lidar_cam", "build_dataset", "export_poses", "train_reloc", "eval_reloc", "relocalize", "build_map",
-           "sim_rig", "learning_curve"]
+           "sim_rig", "learning_curve", "retrieve_poses"]
 
 
 @pytest.mark.parametrize("module", SCRIPTS)

@@ -63,7 +63,7 @@ def encode_colour(rgb: NDArray[np.float32], encoding: str) -> NDArray[np.float32
     the mean |g| over a ``GRADIENT_WINDOW_PX`` window plus ``GRADIENT_FLOOR``. Light, exposure and
     the colour of foliage and ground change the values of a place between seasons; where its edges
     lie and which way they turn changes far less, and the local division removes their contrast."""
-    if encoding == "rgb":
+    if check_colour_encoding(encoding) == "rgb":
         return rgb
     grey = rgb @ LUMA_RGB
     gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)

@@ -246,6 +246,8 @@ def test_gradient_encoding_keeps_edges_under_other_light_and_colours() -> None:
     rng = np.random.default_rng(3)
     scene = _blocks_scene(rng)
     assert encode_colour(scene, "rgb") is scene
+    with pytest.raises(TrainingError, match="colour_encoding: expected one of"):
+        encode_colour(scene, "hsv")
     # another light: a gain and an offset per channel, as exposure and the colour of the sun change
     relit = np.clip(scene * np.float32([0.6, 0.7, 0.5]) + np.float32(0.1), 0.0, 1.0)
     a, b = encode_colour(scene, "gradient"), encode_colour(relit, "gradient")

@@ -200,9 +200,11 @@ class Predictor:
         else:
             range_mm = None
         image = stack_channels(rgb, range_mm, self.resize_wh, "frame", self.range_encoding, self.colour_encoding)
-        # the gate looks at the colour itself, as split_colour_features does, whatever the colour encoding
-        familiar = not self.gated or self.appearance().familiar(
-            colour_features(self.centre_crop(stack_channels(rgb, None, self.resize_wh))))[0]
+        familiar = True
+        if self.gated:
+            # the gate looks at the colour itself, as split_colour_features does, whatever the colour encoding
+            colour = image if self.colour_encoding == "rgb" else stack_channels(rgb, None, self.resize_wh)
+            familiar = bool(self.appearance().familiar(colour_features(self.centre_crop(colour)))[0])
         if self.range_only or not familiar:
             blank_colour(image, self.norm.mean)
         batch = evaluation_input(image, self.crop, self.crops, self.norm)[None].to(self.device)

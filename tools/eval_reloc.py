@@ -289,6 +289,8 @@ def _table_mode(args: argparse.Namespace) -> int:
                 raise FilterError(f"{run_dir}: Table 2 needs a {channels} run here, this run is {predictor.channels}")
             query = query_name(channels, range_only, gated)
             dataset = run_dataset(run_dir, args.dataset)
+            if channels == "rgb":
+                training = (dataset, predictor.train_split)  # the retrieval row's database
             configs = split_filter_configs(predictor, run_dir, dataset, args)
             mapping = load_map(args, configs(args.splits[0])[1]) if args.map is not None and query == "rgbd" else None
             for split in args.splits:
@@ -312,7 +314,7 @@ def _table_mode(args: argparse.Namespace) -> int:
                 write_evaluation(tmp / f"{split}_{query}", ev, train_positions_m=predictor.train_positions_m,
                                  info=info, title=f"{split} ({query})", overwrite=True)
         if args.retrieval:
-            _retrieval_rows(args, results, tmp)
+            _retrieval_rows(args.splits, *training, results, tmp)
         notes = [MAP_ODOMETRY_NOTE] if args.map is not None and args.odometry else []
         table = format_table2(results, args.splits, notes)
         (tmp / "table2.md").write_text(table, encoding="utf-8")
@@ -321,19 +323,18 @@ def _table_mode(args: argparse.Namespace) -> int:
     return 0
 
 
-def _retrieval_rows(args: argparse.Namespace, results: dict[str, dict[str, tuple[float, float]]], tmp: Path) -> None:
-    """Table 2's retrieval row: every split against the rgb run's training split, evaluated as a regressor."""
+def _retrieval_rows(splits: Sequence[str], dataset: Path, database: str,
+                    results: dict[str, dict[str, tuple[float, float]]], tmp: Path) -> None:
+    """Table 2's retrieval row: every split of ``dataset`` against its ``database`` split (the rgb run's
+    training split), evaluated as a regressor."""
     from fusionloc.reloc.eval_io import write_evaluation
     from fusionloc.reloc.evaluate import evaluate_sequence
-    from fusionloc.reloc.inference import load_run
     from fusionloc.reloc.retrieval import RetrievalIndex
-    from fusionloc.reloc.split_eval import run_dataset, split_truth
+    from fusionloc.reloc.split_eval import split_truth
     from fusionloc.reloc.table2 import RETRIEVAL_SYSTEMS
 
-    dataset = run_dataset(args.table[0], args.dataset)
-    database = load_run(args.table[0], device=args.device, which=args.which).train_split
     index = RetrievalIndex.from_split(dataset, database, "gradient")
-    for split in args.splits:
+    for split in splits:
         stamps_ns, T_gt = split_truth(dataset, split)
         ev = evaluate_sequence(stamps_ns, index.query_split(dataset, split)[0], T_gt)
         for system in RETRIEVAL_SYSTEMS:

@@ -15,37 +15,34 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from fusionloc.dataset.layout import read_manifest
-from fusionloc.reloc.data import check_colour_encoding, read_rgb, stack_channels
+from fusionloc.reloc.data import FrameReader, check_colour_encoding, read_rgb
 
 DESCRIPTOR_WH = (28, 16)  # descriptor image size (W, H): about a quarter of the demo's 114x64 per side
 QUERY_CHUNK = 256  # query descriptors per distance matrix block
 
 
-def image_descriptor(rgb_uint8: NDArray[np.uint8], size_wh: tuple[int, int], encoding: str) -> NDArray[np.float32]:
-    """Descriptor (D,) of one RGB image (H,W,3) uint8, resized to ``size_wh`` first when it is not."""
-    channels = stack_channels(rgb_uint8, None, size_wh, "query", colour_encoding=encoding)
-    return np.asarray(cv2.resize(channels, DESCRIPTOR_WH, interpolation=cv2.INTER_AREA), np.float32).ravel()
+def descriptor(channels_hwc: NDArray[np.float32]) -> NDArray[np.float32]:
+    """Descriptor (D,) of one image's encoded colour channels (H,W,3): shrunk to ``DESCRIPTOR_WH``, flattened."""
+    return np.asarray(cv2.resize(channels_hwc, DESCRIPTOR_WH, interpolation=cv2.INTER_AREA), np.float32).ravel()
 
 
 def split_descriptors(dataset: str | os.PathLike[str], split: str, size_wh: tuple[int, int] | None,
                       encoding: str) -> tuple[NDArray[np.float32], NDArray[np.float64], tuple[int, int]]:
     """(descriptors (N,D), T_world_cam (N,4,4), the image size used) of every frame of ``split``, in
-    manifest order; ``size_wh`` None: the size of the split's first image."""
-    manifest = read_manifest(dataset, split)
-    descriptors = []
-    for rel in manifest.rgb_paths:
-        rgb = read_rgb(os.path.join(dataset, rel))
-        if size_wh is None:
-            size_wh = (rgb.shape[1], rgb.shape[0])
-        descriptors.append(image_descriptor(rgb, size_wh, encoding))
-    assert size_wh is not None  # read_manifest refuses an empty split
-    return np.stack(descriptors), manifest.T_world_cam, size_wh
+    manifest order, each read at ``size_wh`` (None: the size of the split's first image)."""
+    manifest = read_manifest(dataset, split)  # refuses an empty split
+    if size_wh is None:
+        height, width = read_rgb(Path(dataset) / manifest.rgb_paths[0]).shape[:2]
+        size_wh = (width, height)
+    reader = FrameReader(dataset, manifest, "rgb", size_wh, colour_encoding=encoding)
+    return np.stack([descriptor(reader.load(i)) for i in range(len(reader))]), manifest.T_world_cam, size_wh
 
 
 @dataclass(frozen=True)

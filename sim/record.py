@@ -24,6 +24,7 @@ scans. Same config -> byte-identical messages.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -45,7 +46,7 @@ from fusionloc.dataset.rosmsg import BAG_FORMATS
 from fusionloc.errors import FormatError, SimulationError
 from fusionloc.rng import as_generator
 from fusionloc.sim.camera import render_camera
-from fusionloc.sim.conditions import CONDITIONS, get_condition
+from fusionloc.sim.conditions import Condition, get_condition
 from fusionloc.sim.lidar import VLP16, scan_lidar
 from fusionloc.sim.trajectory import loop_drive, static_pose, sweep_poses
 from fusionloc.sim.world import World, build_world
@@ -144,9 +145,14 @@ class DriveConfig:
     pedestrians: int | None = None      # None: the condition's default
     extrinsic_seed: int | None = None
     compressed: bool = False
+    sun_deg: tuple[float, float] | None = None  # (azimuth, elevation): the season at another hour; None: its own
 
     def __post_init__(self) -> None:
         get_condition(self.condition)
+        if self.sun_deg is not None and not (len(self.sun_deg) == 2 and -360.0 <= self.sun_deg[0] <= 360.0
+                                             and 0.0 < self.sun_deg[1] <= 90.0):
+            raise SimulationError(f"sun_deg: expected (azimuth in [-360, 360], elevation in (0, 90]) degrees, "
+                                  f"got {self.sun_deg!r}")
         if not (isinstance(self.frames, int) and self.frames >= 1):
             raise SimulationError(f"frames: expected a positive number of scans, got {self.frames!r}")
         if not (0.0 <= self.loops <= 100.0):
@@ -157,6 +163,14 @@ class DriveConfig:
             raise SimulationError(f"pedestrians: expected a count >= 0, got {self.pedestrians}")
         _check_common(self.format, self.resolution, self.camera_hz,
                       {"seed": self.seed, "world_seed": self.world_seed, "extrinsic_seed": self.extrinsic_seed})
+
+    def lighting(self) -> Condition:
+        """The condition the drive is recorded under: ``condition``, lit from ``sun_deg`` when given."""
+        cond = get_condition(self.condition)
+        if self.sun_deg is None:
+            return cond
+        return dataclasses.replace(cond, sun_azimuth_rad=float(np.radians(self.sun_deg[0])),
+                                   sun_elevation_rad=float(np.radians(self.sun_deg[1])))
 
     def to_dict(self) -> dict[str, Any]:
         return config_to_dict(self)
@@ -316,12 +330,13 @@ def _write_truth(tmp: Path, rig: Rig, plan: _Plan, config: DriveConfig | SweepCo
     T_map_cam = plan.T_map_base(t_cam) @ rig.T_base_cam if len(t_cam) else np.zeros((0, 4, 4))
     write_tum(tmp / "gt.tum", plan.camera_stamps, T_map_cam,
               comment=f"sim-rig {kind}: {FRAME_CAMERA} in {FRAME_MAP} at every camera stamp")
+    lighting = config.lighting() if isinstance(config, DriveConfig) else get_condition(config.condition)
     info = {"simulation": {"kind": kind, "config": config.to_dict(),
                            "tf_frames": {"map": FRAME_MAP, "base": FRAME_BASE},
                            "start_stamp_ns": START_STAMP_NS, "scan_stamp": "start of revolution",
                            "lidar": {"beams": len(VLP16.elevations_deg), "range_sigma_m": VLP16.range_sigma_m,
                                      "azimuth_step_deg": VLP16.azimuth_step_deg, "rate_hz": VLP16.rate_hz}},
-            "condition": config.condition, "lighting": CONDITIONS[config.condition].to_dict(),
+            "condition": config.condition, "lighting": lighting.to_dict(),
             "seeds": {"seed": config.seed, "world_seed": config.world_seed, "extrinsic_seed": config.extrinsic_seed},
             "T_base_lidar": _nested_list(rig.T_base_lidar), "T_base_cam": _nested_list(rig.T_base_cam), **extra}
     provenance = {"tool": "sim-rig", "version": __version__, "inputs": []}
@@ -341,7 +356,7 @@ def _stamps(n_scans: int, camera_hz: float) -> tuple[NDArray[np.int64], NDArray[
 
 def record_drive(out: str | Path, config: DriveConfig, *, overwrite: bool = False) -> RecordSummary:
     """Record a loop drive into ``out`` (see the module docstring)."""
-    world = build_world(config.world_seed, config.condition, pedestrians=config.pedestrians)
+    world = build_world(config.world_seed, config.lighting(), pedestrians=config.pedestrians)
     rig = rig_from_seed(config.extrinsic_seed, config.resolution)
     drive = loop_drive(world.length_m, as_generator([config.seed, 100]))
     n_scans = config.frames if config.loops == 0 else \

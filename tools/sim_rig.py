@@ -15,6 +15,17 @@ from fusionloc.dataset.rosmsg import BAG_FORMATS
 from fusionloc.tools.cli import add_verbose, non_negative_int, positive_float, positive_int, run_main, size_wxh
 
 
+def sun_direction(text: str) -> tuple[float, float]:
+    """argparse type: ``AZ,EL`` in degrees, elevation in (0, 90], e.g. ``-130,38``."""
+    try:
+        azimuth, elevation = (float(p) for p in text.split(","))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected AZ,EL in degrees such as -130,38, got {text!r}") from err
+    if not (-360.0 <= azimuth <= 360.0 and 0.0 < elevation <= 90.0):
+        raise argparse.ArgumentTypeError(f"expected azimuth in [-360, 360] and elevation in (0, 90], got {text!r}")
+    return azimuth, elevation
+
+
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("out", type=Path, help="output folder (bag, truth.yaml, gt.tum, config.yaml)")
     p.add_argument("--format", choices=BAG_FORMATS, default="ros1",
@@ -50,6 +61,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "--camera-hz)")
     drive.add_argument("--pedestrians", type=non_negative_int, default=None,
                        help="pedestrians on the sidewalks (default: the condition's)")
+    drive.add_argument("--sun", type=sun_direction, default=None, metavar="AZ,EL",
+                       help="sun azimuth (from the avenue's +x towards +y) and elevation in degrees: the "
+                            "condition's season at another hour (default: the condition's sun)")
     sweep = sub.add_parser("calib-sweep", help="record a static rig facing the calibration board")
     _add_common(sweep)
     sweep.add_argument("--poses", type=positive_int, default=8, help="board poses, each held about 1 s")
@@ -67,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
               "extrinsic_seed": args.extrinsic_seed, "compressed": args.compressed, "condition": args.condition}
     if args.command == "drive":
         config = DriveConfig(frames=args.frames, loops=args.loops, images=args.images, pedestrians=args.pedestrians,
-                             **common)
+                             sun_deg=args.sun, **common)
         summary = record_drive(args.out, config, overwrite=args.overwrite)
     else:
         target: dict[str, Any] = {} if args.target is None else {"target": read_target(args.target).to_dict()}

@@ -69,6 +69,27 @@ def test_the_tuning_season_is_none_of_the_test_seasons():
         assert {"sun_azimuth_rad", "foliage_rgb", "foliage_density", "grass_rgb"} <= differing
 
 
+def test_the_sun_of_another_hour_moves_the_light_and_nothing_else(tmp_path):
+    from fusionloc.sim.record import DriveConfig, record_drive
+
+    truths, images = [], []
+    for name, sun in (("own", None), ("other", (-130.0, 38.0))):
+        cfg = DriveConfig(frames=2, seed=1, world_seed=2, resolution=(64, 36), camera_hz=10.0, pedestrians=0,
+                          sun_deg=sun)
+        record_drive(tmp_path / name, cfg)
+        truths.append((tmp_path / name / "gt.tum").read_text(encoding="utf-8"))
+        lighting = DriveConfig.from_dict(cfg.to_dict()).lighting()
+        rig = default_rig((64, 36))
+        images.append(render_camera(build_world(2, lighting, pedestrians=0),
+                                    static_pose(*SWEEP_RIG_XY) @ rig.T_base_cam, rig.camera, 0))
+    assert truths[0] == truths[1]  # the same drive
+    assert lighting.sun_azimuth_rad == pytest.approx(np.radians(-130.0))
+    assert lighting.foliage_rgb == get_condition("train").foliage_rgb
+    assert np.abs(images[0].astype(int) - images[1].astype(int)).mean() > 2.0
+    with pytest.raises(SimulationError, match="sun_deg"):
+        DriveConfig(sun_deg=(0.0, -5.0))
+
+
 def test_unknown_condition_is_named():
     with pytest.raises(SimulationError, match="condition"):
         build_world(0, "monsoon")

@@ -84,6 +84,8 @@ def test_bad_values_exit_1(tmp_path, capsys, argv, field):
     ["drive", "OUT", "--camera-hz", "-5"],
     ["drive", "OUT", "--seed", "-1"],
     ["drive", "OUT", "--format", "ros3"],
+    ["drive", "OUT", "--sun", "40"],
+    ["drive", "OUT", "--sun=40,95"],
     ["calib-sweep", "OUT", "--poses", "0"],
     ["fly", "OUT"],
 ])

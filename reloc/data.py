@@ -5,7 +5,7 @@ range) channels, resized to ``resize_wh`` when stored at another size, cropped t
 in training; in evaluation centred, or ``crops`` crops spread across the width, a sample then
 being (K,C,S,S)) and normalised with per-channel statistics of the training
 split; RGB is scaled to [0, 1] and given in the run's colour encoding (the colour itself, or the
-grey image's normalised gradient: :func:`encode_colour`), range by the run's range encoding to
+normalised gradient of the grey or of the illumination-invariant image: :func:`encode_colour`), range by the run's range encoding to
 metres (0 = no return) or to inverse range (1/m, 0 = no return, as for a return at infinity), either
 with or without the rows between the LiDAR's rings filled (:func:`encode_range`), before
 normalisation.
@@ -34,12 +34,18 @@ CHANNELS = {"rgb": 3, "rgbd": 4}
 MM_PER_M = 1000.0
 STATS_MAX_FRAMES = 256
 RANGE_ENCODINGS = ("metres", "metres-filled", "inverse", "inverse-filled")
-COLOUR_ENCODINGS = ("rgb", "gradient")
+COLOUR_ENCODINGS = ("rgb", "gradient", "invariant")
 # the gradient encoding divides the grey image's Sobel gradient by its mean magnitude over this window,
 # plus a floor (Sobel units of a [0, 1] grey image) that keeps flat areas (sky, road) near zero
 GRADIENT_WINDOW_PX = 9
 GRADIENT_FLOOR = 0.01
 LUMA_RGB = np.array([0.299, 0.587, 0.114], np.float32)  # ITU-R BT.601 grey
+# the invariant encoding's weight a of log B (Maddern et al. 2014) solves 1/l_G = a/l_B + (1-a)/l_R for the
+# wavelengths at which a camera's red, green and blue channels peak (typical values; a = 0.464)
+INVARIANT_PEAKS_NM = (620.0, 540.0, 470.0)
+INVARIANT_ALPHA = ((1 / INVARIANT_PEAKS_NM[1] - 1 / INVARIANT_PEAKS_NM[0])
+                   / (1 / INVARIANT_PEAKS_NM[2] - 1 / INVARIANT_PEAKS_NM[0]))
+INVARIANT_FLOOR = 0.5 / 255  # log of a value below this (a black 8-bit pixel) is taken at it
 # a gap between returns of one column up to this fraction of the image height is filled: a 16-ring
 # LiDAR's rings lie 2 deg apart, 4 % of a 54 deg field of view
 FILL_MAX_GAP_FRACTION = 0.06
@@ -58,16 +64,24 @@ def check_colour_encoding(encoding: str) -> str:
 
 
 def encode_colour(rgb: NDArray[np.float32], encoding: str) -> NDArray[np.float32]:
-    """The three colour channels (H,W,3) as the network sees them: the RGB values in [0, 1], or
-    ``gradient``: the grey image's Sobel gradient (g_x, g_y) and its magnitude |g|, each divided by
-    the mean |g| over a ``GRADIENT_WINDOW_PX`` window plus ``GRADIENT_FLOOR``. Light, exposure and
-    the colour of foliage and ground change the values of a place between seasons; where its edges
-    lie and which way they turn changes far less, and the local division removes their contrast."""
+    """The three colour channels (H,W,3) as the network sees them: the RGB values in [0, 1], or an image's
+    Sobel gradient (g_x, g_y) and its magnitude |g|, each divided by the mean |g| over a
+    ``GRADIENT_WINDOW_PX`` window plus ``GRADIENT_FLOOR``: of the grey image (``gradient``), or of the
+    illumination-invariant image I = log G - a log B - (1 - a) log R (``invariant``; Maddern et al. 2014).
+    Where a place's edges lie and which way they turn changes less between seasons than its values. In I
+    any factor common to the three channels (exposure, shading; a power-law gamma only scales I) cancels,
+    and so does a change of the light's colour along the daylight locus: a cast shadow looks as the sunlit
+    ground beside it, so edges that move with the sun (shadows, lit and shaded sides) are not in it."""
     if check_colour_encoding(encoding) == "rgb":
         return rgb
-    grey = rgb @ LUMA_RGB
-    gx = cv2.Sobel(grey, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(grey, cv2.CV_32F, 0, 1, ksize=3)
+    if encoding == "invariant":
+        log_rgb = np.log(np.maximum(rgb, np.float32(INVARIANT_FLOOR)))
+        a = np.float32(INVARIANT_ALPHA)
+        image = log_rgb[..., 1] - a * log_rgb[..., 2] - (1 - a) * log_rgb[..., 0]
+    else:
+        image = rgb @ LUMA_RGB
+    gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3)
     magnitude = np.sqrt(gx * gx + gy * gy)
     local = cv2.blur(magnitude, (GRADIENT_WINDOW_PX, GRADIENT_WINDOW_PX), borderType=cv2.BORDER_REFLECT)
     local += np.float32(GRADIENT_FLOOR)

@@ -272,6 +272,39 @@ def test_gradient_encoding_keeps_edges_under_other_light_and_colours() -> None:
     assert (g[:, 7:9, 0] > 0.5).all() and np.abs(g[..., 1]).max() < 1e-6
 
 
+def _black_body_rgb(temperature_k: float, peaks_nm: tuple[float, float, float]) -> np.ndarray:
+    """Relative radiance (3,) of a black body at the camera's R, G, B peak wavelengths (Wien's approximation)."""
+    lam = np.array(peaks_nm) * 1e-9
+    radiance = lam ** -5.0 * np.exp(-1.4388e-2 / (lam * temperature_k))
+    return (radiance / radiance.max()).astype(np.float32)
+
+
+def test_invariant_encoding_removes_shadows_shading_and_the_colour_of_daylight() -> None:
+    from fusionloc.reloc.data import INVARIANT_PEAKS_NM, encode_colour
+
+    rng = np.random.default_rng(5)
+    albedo = 0.15 + 0.8 * _blocks_scene(rng)
+    # sun (5 500 K) on the left with shading that falls off across the image, a cast shadow lit by the
+    # sky alone (12 000 K, a fifth as bright) over the right half, then a power-law gamma
+    sun, sky = _black_body_rgb(5500, INVARIANT_PEAKS_NM), 0.2 * _black_body_rgb(12000, INVARIANT_PEAKS_NM)
+    shading = np.linspace(1.0, 0.5, 96, dtype=np.float32)[None, :, None]
+    light = np.where(np.arange(96)[None, :, None] < 48, sun * shading, sky).astype(np.float32)
+    image = (albedo * light) ** np.float32(1 / 2.2)
+    under_other_sun = (albedo * 0.8 * _black_body_rgb(4000, INVARIANT_PEAKS_NM)) ** np.float32(1 / 2.2)
+    a, b = encode_colour(image, "invariant"), encode_colour(under_other_sun, "invariant")
+    assert a.shape == (64, 96, 3) and a.dtype == np.float32 and np.isfinite(a).all()
+    # I is the same under every light up to one constant, so its normalised gradient is the same
+    assert np.abs(a - b).max() < 1e-3
+    assert (a[..., 2] > 0.5).mean() > 0.05  # the blocks' own edges are in it
+    # the shadow's edge (columns 47-48) is gone where the albedo is one colour around it (the 3x3 Sobel
+    # and the 9-px mean of rows r-4..r+4), while the grey image's normalised gradient has an edge there
+    flat = np.all(np.abs(albedo[:, 42:54] - albedo[:, 47:48]) < 1e-6, axis=(1, 2))
+    same = np.array([flat[max(r - 4, 0):r + 5].all() for r in range(64)])
+    assert same.sum() > 20
+    assert np.abs(a[same, 47:49]).max() < 1e-2
+    assert np.min(encode_colour(image, "gradient")[same, 47:49, 2].max(axis=1)) > 1.0
+
+
 def test_colour_encoding_travels_from_the_config_to_the_samples(tmp_path: Path) -> None:
     from fusionloc.reloc.data import COLOUR_ENCODINGS
     from fusionloc.reloc.run_config import TrainConfig
@@ -284,6 +317,9 @@ def test_colour_encoding_travels_from_the_config_to_the_samples(tmp_path: Path) 
     assert np.abs(gradient.mean[:2]).max() < np.abs(rgb.mean[:2]).min()  # signed gradients centre near 0
     data = PoseDataset(root, "train", "rgbd", (80, 64), 64, gradient, train=False, colour_encoding="gradient")
     assert data.reader.colour_encoding == "gradient"
+    invariant = compute_normalization(root, "train", "rgbd", (80, 64), colour_encoding="invariant")
+    assert invariant.mean[3] == pytest.approx(rgb.mean[3])
+    assert np.abs(invariant.mean[:2]).max() < np.abs(rgb.mean[:2]).min()
     with pytest.raises(TrainingError, match="colour_encoding: expected one of"):
         TrainConfig(dataset="d", run_dir="r", resize=[80, 64], crop=64, colour_encoding="hsv").validate()
     with pytest.raises(TrainingError, match="color_jitter, shadows: .*'gradient' has none"):

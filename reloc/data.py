@@ -5,10 +5,10 @@ range) channels, resized to ``resize_wh`` when stored at another size, cropped t
 in training; in evaluation centred, or ``crops`` crops spread across the width, a sample then
 being (K,C,S,S)) and normalised with per-channel statistics of the training
 split; RGB is scaled to [0, 1] and given in the run's colour encoding (the colour itself, or the
-normalised gradient of the grey or of the illumination-invariant image: :func:`encode_colour`), range by the run's range encoding to
-metres (0 = no return) or to inverse range (1/m, 0 = no return, as for a return at infinity), either
-with or without the rows between the LiDAR's rings filled (:func:`encode_range`), before
-normalisation.
+normalised gradient of the grey or of the illumination-invariant image: :func:`encode_colour`),
+range by the run's range encoding to metres (0 = no return) or to inverse range (1/m, 0 = no
+return, as for a return at infinity), either with or without the rows between the LiDAR's rings
+filled (:func:`encode_range`), before normalisation.
 Labels: camera position in the world minus the training split's mean position (computed in
 float64: map coordinates can be large) and the unit quaternion on the w >= 0 hemisphere.
 """

@@ -26,9 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--database", default="train", help="split whose frames and poses are retrieved "
                                                             "(default train)")
     parser.add_argument("--colour-encoding", choices=("rgb", "gradient", "invariant"), default="gradient",
-                        help="descriptor channels: the colour, the grey image's normalised gradient (default) or the "
-                             "illumination-invariant image and its gradient ("
-                             "as train-reloc --colour-encoding)")
+                        help="descriptor channels: the colour, or the normalised gradient of the grey image "
+                             "(default) or of the illumination-invariant image (as train-reloc --colour-encoding)")
     parser.add_argument("-o", "--out", required=True, type=Path, metavar="PRED.tum", help="output TUM file")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output")
     add_verbose(parser)

@@ -16,13 +16,11 @@ from fusionloc.tools.cli import add_verbose, non_negative_int, positive_float, p
 
 
 def sun_direction(text: str) -> tuple[float, float]:
-    """argparse type: ``AZ,EL`` in degrees, elevation in (0, 90], e.g. ``-130,38``."""
+    """argparse type: ``AZ,EL`` in degrees, e.g. ``-130,38`` (the drive's config checks the ranges)."""
     try:
         azimuth, elevation = (float(p) for p in text.split(","))
     except ValueError as err:
         raise argparse.ArgumentTypeError(f"expected AZ,EL in degrees such as -130,38, got {text!r}") from err
-    if not (-360.0 <= azimuth <= 360.0 and 0.0 < elevation <= 90.0):
-        raise argparse.ArgumentTypeError(f"expected azimuth in [-360, 360] and elevation in (0, 90], got {text!r}")
     return azimuth, elevation
 
 

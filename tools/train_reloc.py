@@ -69,10 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="rgbd: the range channel in metres (default) or as inverse range (1/m, no return = 0); "
                              "-filled: with the rows between the LiDAR's rings filled")
     parser.add_argument("--colour-encoding", choices=("rgb", "gradient", "invariant"),
-                        help="the colour channels as RGB (default), as the grey image's gradient divided by its "
-                             "local mean magnitude (g_x, g_y, |g|), or as the illumination-invariant image "
-                             "log G - a log B - (1-a) log R and its gradient, in which shadows and the sun's "
-                             "direction leave no mark")
+                        help="the colour channels as RGB (default), or as an image's gradient divided by its "
+                             "local mean magnitude (g_x, g_y, |g|): of the grey image (gradient), or of the "
+                             "illumination-invariant image log G - a log B - (1-a) log R (invariant), in which "
+                             "shadows and the sun's side leave no mark")
     parser.add_argument("--swa-epochs", type=non_negative_int, metavar="N",
                         help="also write checkpoint_swa.pt, the mean of the weights after each of the last N "
                              "epochs (stochastic weight averaging; default 0 = off)")

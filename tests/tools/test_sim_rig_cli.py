@@ -59,6 +59,7 @@ def test_unwritable_output(tmp_path, capsys):
 @pytest.mark.parametrize("argv, field", [
     (["drive", "OUT", "--condition", "monsoon"], "condition"),
     (["drive", "OUT", "--resolution", "8x8"], "resolution"),
+    (["drive", "OUT", "--sun=40,95"], "sun_deg"),
     (["calib-sweep", "OUT", "--target", "missing.yaml"], "missing.yaml"),
     (["calib-sweep", "OUT", "--target", "BAD"], "hole"),
 ])
@@ -85,7 +86,6 @@ def test_bad_values_exit_1(tmp_path, capsys, argv, field):
     ["drive", "OUT", "--seed", "-1"],
     ["drive", "OUT", "--format", "ros3"],
     ["drive", "OUT", "--sun", "40"],
-    ["drive", "OUT", "--sun=40,95"],
     ["calib-sweep", "OUT", "--poses", "0"],
     ["fly", "OUT"],
 ])

@@ -330,13 +330,12 @@ def _write_truth(tmp: Path, rig: Rig, plan: _Plan, config: DriveConfig | SweepCo
     T_map_cam = plan.T_map_base(t_cam) @ rig.T_base_cam if len(t_cam) else np.zeros((0, 4, 4))
     write_tum(tmp / "gt.tum", plan.camera_stamps, T_map_cam,
               comment=f"sim-rig {kind}: {FRAME_CAMERA} in {FRAME_MAP} at every camera stamp")
-    lighting = config.lighting() if isinstance(config, DriveConfig) else get_condition(config.condition)
     info = {"simulation": {"kind": kind, "config": config.to_dict(),
                            "tf_frames": {"map": FRAME_MAP, "base": FRAME_BASE},
                            "start_stamp_ns": START_STAMP_NS, "scan_stamp": "start of revolution",
                            "lidar": {"beams": len(VLP16.elevations_deg), "range_sigma_m": VLP16.range_sigma_m,
                                      "azimuth_step_deg": VLP16.azimuth_step_deg, "rate_hz": VLP16.rate_hz}},
-            "condition": config.condition, "lighting": lighting.to_dict(),
+            "condition": config.condition, "lighting": plan.world_at(0.0).condition.to_dict(),
             "seeds": {"seed": config.seed, "world_seed": config.world_seed, "extrinsic_seed": config.extrinsic_seed},
             "T_base_lidar": _nested_list(rig.T_base_lidar), "T_base_cam": _nested_list(rig.T_base_cam), **extra}
     provenance = {"tool": "sim-rig", "version": __version__, "inputs": []}

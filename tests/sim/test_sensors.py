@@ -7,6 +7,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import yaml
 
 from fusionloc.calib.target import DEFAULT_TARGET
 from fusionloc.calib.transforms import from_rotvec, invert, perturb, transform_error, transform_points
@@ -84,6 +85,9 @@ def test_the_sun_of_another_hour_moves_the_light_and_nothing_else(tmp_path):
                                     static_pose(*SWEEP_RIG_XY) @ rig.T_base_cam, rig.camera, 0))
     assert truths[0] == truths[1]  # the same drive
     assert lighting.sun_azimuth_rad == pytest.approx(np.radians(-130.0))
+    recorded = yaml.safe_load((tmp_path / "other" / "truth.yaml").read_text(encoding="utf-8"))["lighting"]
+    assert recorded["sun_azimuth_rad"] == pytest.approx(np.radians(-130.0))
+    assert recorded["sun_elevation_rad"] == pytest.approx(np.radians(38.0))
     assert lighting.foliage_rgb == get_condition("train").foliage_rgb
     assert np.abs(images[0].astype(int) - images[1].astype(int)).mean() > 2.0
     with pytest.raises(SimulationError, match="sun_deg"):

@@ -522,13 +522,15 @@ class ParticleFilter:
             s[ANG] += gain * quat.log_rotvec(q_c[None, :])[0][:, None]
 
     def _reseed(self, position: Array, quat_xyzw: Array) -> None:
-        """Replace the lowest-weight fraction of particles by draws around the measurement."""
+        """Replace the lowest-weight fraction of particles by draws around the measurement, with the
+        mean linear velocity and, as at the first measurement, no angular velocity: a filter that took
+        a turned outlier's spin would otherwise turn every re-seeded particle away again, and each
+        re-seed would last one frame."""
         n = self.config.particles
         k = max(1, int(round(self.config.reseed_fraction * n)))
         rows = np.argsort(self.log_weights)[:k]
         velocity = self.state[VEL] @ self.weights
-        angular = self.state[ANG] @ self.weights
-        self._seed(rows, position, quat_xyzw, velocity, angular)
+        self._seed(rows, position, quat_xyzw, velocity, np.zeros(3))
         self.log_weights[rows] = self.log_weights.max()
 
     def _finish(self, events: tuple[str, ...]) -> StepResult:

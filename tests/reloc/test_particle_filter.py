@@ -69,6 +69,27 @@ def test_recovers_after_a_kidnap_jump() -> None:
     assert np.median(err[100:]) < 1.0
 
 
+def test_a_reseed_does_not_keep_the_spin_of_a_lost_filter() -> None:
+    # a filter that took a turned outlier's spin (1 rad/s of yaw on a straight drive): the right
+    # measurements are outliers to it until it re-seeds, and after one re-seed it must follow them
+    n, dt_ns = 40, 400_000_000
+    stamps = np.arange(n, dtype=np.int64) * dt_ns
+    T_true = np.tile(np.eye(4), (n, 1, 1))
+    T_true[:, 0, 3] = 5.0 * stamps * 1e-9
+    pf = ParticleFilter(FilterConfig(sigma_position_m=0.3, sigma_orientation=0.02, gate_orientation_deg=10.0,
+                                     recovery_after=3, particles=500), rng=3)
+    pf.step(T_true[0], int(stamps[0]))
+    pf.state[10:13] = np.array([[0.0], [0.0], [1.0]])  # angular velocity rows, rad/s
+    results = [pf.step(T, int(stamp)) for T, stamp in zip(T_true[1:], stamps[1:], strict=True)]
+    events = [r.events for r in results]
+    first = next(i for i, e in enumerate(events) if "reseed" in e)
+    assert first < 5, events
+    assert not any("reseed" in e or "outlier" in e for e in events[first + 1:]), events
+    T_est = np.stack([r.T_world_cam for r in results])
+    err_deg = quat.angle_error_deg(*_quats(T_est, T_true[1:]))
+    assert np.all(err_deg[first:] < 10.0), np.round(err_deg, 1)  # within the gate
+
+
 def test_degenerate_weights_are_reported_and_recovered() -> None:
     config = FilterConfig(particles=200, sigma=0.01, gate_position_m=1e6, gate_orientation_deg=180.0,
                           recovery_after=2)

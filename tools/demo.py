@@ -59,7 +59,9 @@ class DemoConfig:
     color_jitter: float = 0.0   # both networks; at 0.8 most networks stayed at the mean pose on loops
     rgb_dropout: float = 0.5    # rgbd only: samples seen with range alone
     range_encoding: str = "metres"  # rgbd only; metres-filled was no better over seeds (docs/benchmarks.md)
-    colour_encoding: str = "rgb"  # both networks (reloc/data.py, encode_colour)
+    # both networks (reloc/data.py, encode_colour): the illumination-invariant image's gradient, where the sun's
+    # direction does not turn the networks around (docs/benchmarks.md)
+    colour_encoding: str = "invariant"
     batch_size: int = 16
     # PyTorch threads of each training; the rgb and rgbd networks train at the same time, one thread each
     # (1.6x faster on 2 cores than one after the other with two threads). Training is bit-identical
@@ -74,11 +76,12 @@ class DemoConfig:
 
 PRESETS = {
     "demo": DemoConfig(),
-    # make reproduce: the same recipe at a larger scale, with one learning-curve point (docs/benchmarks.md)
-    # (4 training loops: lower val errors than 2, 47.7 minutes on world 7, docs/benchmarks.md)
+    # make reproduce: the recipe at a larger scale, with one learning-curve point (docs/benchmarks.md)
+    # (4 training loops: lower val errors than 2, 47.7 minutes on world 7, docs/benchmarks.md), on the colour
+    # as it was measured: the invariant encoding has not been run at this scale
     "reproduce": DemoConfig(drive_images={"train": 3200, "val": 300, "test1": 300, "test2": 300},
                             drive_loops={"train": 4.0, "val": 1.0, "test1": 1.0, "test2": 1.0}, epochs=32,
-                            curve_frames=400, proposed_target_m=1.5),
+                            colour_encoding="rgb", curve_frames=400, proposed_target_m=1.5),
     "tiny": DemoConfig(sweep_poses=4, sweep_resolution="640x360",
                        drive_images={"train": 24, "val": 12, "test1": 12, "test2": 12},
                        drive_loops=dict.fromkeys(DRIVE_SEEDS, 0.1),

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from fusionloc.errors import FilterError
 from fusionloc.reloc import quaternion as quat
-from fusionloc.reloc.particle_filter import FilterConfig, ParticleFilter, filter_sequence, systematic_resample
+from fusionloc.reloc.particle_filter import ANG, FilterConfig, ParticleFilter, filter_sequence, systematic_resample
 from fusionloc.reloc.synthetic import noisy_measurements, vehicle_trajectory
 
 # measurement noise of the synthetic regressor and the matching filter scales
@@ -79,7 +79,7 @@ def test_a_reseed_does_not_keep_the_spin_of_a_lost_filter() -> None:
     pf = ParticleFilter(FilterConfig(sigma_position_m=0.3, sigma_orientation=0.02, gate_orientation_deg=10.0,
                                      recovery_after=3, particles=500), rng=3)
     pf.step(T_true[0], int(stamps[0]))
-    pf.state[10:13] = np.array([[0.0], [0.0], [1.0]])  # angular velocity rows, rad/s
+    pf.state[ANG] = np.array([[0.0], [0.0], [1.0]])  # rad/s
     results = [pf.step(T, int(stamp)) for T, stamp in zip(T_true[1:], stamps[1:], strict=True)]
     events = [r.events for r in results]
     first = next(i for i, e in enumerate(events) if "reseed" in e)

@@ -77,11 +77,10 @@ class DemoConfig:
 PRESETS = {
     "demo": DemoConfig(),
     # make reproduce: the recipe at a larger scale, with one learning-curve point (docs/benchmarks.md)
-    # (4 training loops: lower val errors than 2, 47.7 minutes on world 7, docs/benchmarks.md), on the colour
-    # as it was measured: the invariant encoding has not been run at this scale
+    # (4 training loops: lower val errors than 2, 47.7 minutes on world 7, docs/benchmarks.md)
     "reproduce": DemoConfig(drive_images={"train": 3200, "val": 300, "test1": 300, "test2": 300},
                             drive_loops={"train": 4.0, "val": 1.0, "test1": 1.0, "test2": 1.0}, epochs=32,
-                            colour_encoding="rgb", curve_frames=400, proposed_target_m=1.5),
+                            curve_frames=400, proposed_target_m=1.5),
     "tiny": DemoConfig(sweep_poses=4, sweep_resolution="640x360",
                        drive_images={"train": 24, "val": 12, "test1": 12, "test2": 12},
                        drive_loops=dict.fromkeys(DRIVE_SEEDS, 0.1),

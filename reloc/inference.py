@@ -83,8 +83,8 @@ def label_errors(xyz_pred: NDArray[np.float64], q_pred_wxyz: NDArray[np.float64]
 
 class Predictor:
     """A trained PoseNet with the normalisation and label frame of its training split. ``range_only``
-    (rgbd models): every query's colour is replaced by the training mean colour, as RGB dropout did in
-    training, so the network localises from the range channel alone, which another season's light
+    (rgbd models trained with RGB dropout): every query's colour is replaced by the training mean colour, as RGB
+    dropout did in training, so the network localises from the range channel alone, which another season's light
     and foliage change less than the colours. ``gated`` (rgbd models): only the colour of queries
     unlike every training frame is replaced (:mod:`fusionloc.reloc.appearance`). ``crops`` > 1: each
     query is that many crops spread across the width, their poses combined by :func:`median_of_crops`
@@ -100,6 +100,9 @@ class Predictor:
                 raise TrainingError(f"{source}: {flag} queries need an rgbd model, this one is {self.channels}")
         if range_only and gated:
             raise TrainingError(f"{source}: a query is either range-only or gated, not both")
+        if (range_only or gated) and not float(cfg.get("rgb_dropout", 0.0)) > 0:
+            raise TrainingError(f"{source}: {'range-only' if range_only else 'gated'} queries need a network trained "
+                                "with --rgb-dropout > 0; this one never saw a sample without its colour")
         if crops < 1:
             raise TrainingError(f"{source}: crops: expected at least 1, got {crops}")
         self.range_only = range_only

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from train_fixtures import write_tiny_dataset
+from train_fixtures import CHANNEL_FLAGS, write_tiny_dataset
 
 from fusionloc.dataset.tum import read_tum, write_tum
 from fusionloc.reloc.metrics import METRIC_KEYS
@@ -115,8 +115,9 @@ def tiny_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Pat
     runs = []
     for channels in ("rgb", "rgbd"):
         run = root / f"run_{channels}"
-        rc = train_main([str(dataset), "-o", str(run), "--channels", channels, "--epochs", "1", "--batch-size", "4",
-                         "--resize", "80x64", "--crop", "64", "--workers", "0", "--no-progress", "--threads", "1"])
+        rc = train_main([str(dataset), "-o", str(run), "--channels", channels, *CHANNEL_FLAGS[channels], "--epochs",
+                         "1", "--batch-size", "4", "--resize", "80x64", "--crop", "64", "--workers", "0",
+                         "--no-progress", "--threads", "1"])
         assert rc == 0
         runs.append(run)
     return dataset, runs[0], runs[1]
@@ -226,6 +227,26 @@ def test_table2_range_only_rows(tiny_runs: tuple[Path, Path, Path], tmp_path: Pa
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
+def test_range_only_and_gated_queries_refuse_a_network_trained_without_rgb_dropout(
+        tiny_runs: tuple[Path, Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from fusionloc.errors import TrainingError
+    from fusionloc.reloc.inference import load_run
+
+    dataset, run_rgb, _ = tiny_runs
+    run = tmp_path / "run_no_dropout"
+    assert train_main([str(dataset), "-o", str(run), "--channels", "rgbd", "--epochs", "1", "--batch-size", "4",
+                       "--resize", "80x64", "--crop", "64", "--workers", "0", "--no-progress", "--threads", "1"]) == 0
+    load_run(run)  # queried with its colour it is fine
+    with pytest.raises(TrainingError, match="gated queries need a network trained with --rgb-dropout > 0"):
+        load_run(run, gated=True)
+    capsys.readouterr()
+    out = tmp_path / "table"
+    assert eval_main(["--table", str(run_rgb), str(run), "--splits", "test1", "--range-only", "-o", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "range-only queries need a network trained with --rgb-dropout" in err[0]
+    assert str(run) in err[0] and not out.exists()
+
+
 @pytest.fixture(scope="module")
 def seasons_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path]:
     """A dataset whose test2 is test1 under snow (every colour lifted towards white), and an rgb and
@@ -238,9 +259,9 @@ def seasons_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, P
     runs = []
     for channels in ("rgb", "rgbd"):
         run = root / f"run_{channels}"
-        assert train_main([str(dataset), "-o", str(run), "--channels", channels, "--epochs", "1", "--batch-size",
-                           "4", "--resize", "80x64", "--crop", "64", "--workers", "0", "--no-progress",
-                           "--threads", "1"]) == 0
+        assert train_main([str(dataset), "-o", str(run), "--channels", channels, *CHANNEL_FLAGS[channels], "--epochs",
+                           "1", "--batch-size", "4", "--resize", "80x64", "--crop", "64", "--workers", "0",
+                           "--no-progress", "--threads", "1"]) == 0
         runs.append(run)
     return dataset, runs[0], runs[1]
 

@@ -12,6 +12,8 @@ from fusionloc.dataset.layout import rgb_relpath, write_dataset_yaml, write_mani
 from fusionloc.dataset.tum import write_tum
 
 MAP_OFFSET_M = np.array([4.5e5, 5.4e6, 30.0])  # UTM-like coordinates: centring must be float64
+# train-reloc flags per channel set: range-only and gated queries need an rgbd network trained with RGB dropout
+CHANNEL_FLAGS = {"rgb": [], "rgbd": ["--rgb-dropout", "0.5"]}
 
 
 def scene_frame(x_m: float, size_wh: tuple[int, int], rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -83,12 +83,12 @@ def label_errors(xyz_pred: NDArray[np.float64], q_pred_wxyz: NDArray[np.float64]
 
 class Predictor:
     """A trained PoseNet with the normalisation and label frame of its training split. ``range_only``
-    (rgbd models trained with RGB dropout): every query's colour is replaced by the training mean colour, as RGB
-    dropout did in training, so the network localises from the range channel alone, which another season's light
-    and foliage change less than the colours. ``gated`` (rgbd models): only the colour of queries
-    unlike every training frame is replaced (:mod:`fusionloc.reloc.appearance`). ``crops`` > 1: each
-    query is that many crops spread across the width, their poses combined by :func:`median_of_crops`
-    (one centre crop otherwise)."""
+    (rgbd models trained with RGB dropout): every query's colour is replaced by the training mean colour,
+    as RGB dropout did in training, so the network localises from the range channel alone, which another
+    season's light and foliage change less than the colours. ``gated`` (the same models): only the colour
+    of queries unlike every training frame is replaced (:mod:`fusionloc.reloc.appearance`). ``crops`` > 1:
+    each query is that many crops spread across the width, their poses combined by
+    :func:`median_of_crops` (one centre crop otherwise)."""
 
     def __init__(self, checkpoint: dict, device: str = "cpu", source: str = "checkpoint",
                  range_only: bool = False, gated: bool = False, crops: int = 1) -> None:

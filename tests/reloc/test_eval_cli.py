@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from train_fixtures import CHANNEL_FLAGS, write_tiny_dataset
+from train_fixtures import tiny_training_args, write_tiny_dataset
 
 from fusionloc.dataset.tum import read_tum, write_tum
 from fusionloc.reloc.metrics import METRIC_KEYS
@@ -115,9 +115,7 @@ def tiny_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Pat
     runs = []
     for channels in ("rgb", "rgbd"):
         run = root / f"run_{channels}"
-        rc = train_main([str(dataset), "-o", str(run), "--channels", channels, *CHANNEL_FLAGS[channels], "--epochs",
-                         "1", "--batch-size", "4", "--resize", "80x64", "--crop", "64", "--workers", "0",
-                         "--no-progress", "--threads", "1"])
+        rc = train_main(tiny_training_args(dataset, run, channels, 4))
         assert rc == 0
         runs.append(run)
     return dataset, runs[0], runs[1]
@@ -234,8 +232,7 @@ def test_range_only_and_gated_queries_refuse_a_network_trained_without_rgb_dropo
 
     dataset, run_rgb, _ = tiny_runs
     run = tmp_path / "run_no_dropout"
-    assert train_main([str(dataset), "-o", str(run), "--channels", "rgbd", "--epochs", "1", "--batch-size", "4",
-                       "--resize", "80x64", "--crop", "64", "--workers", "0", "--no-progress", "--threads", "1"]) == 0
+    assert train_main(tiny_training_args(dataset, run, "rgbd", 4, rgb_dropout=False)) == 0
     load_run(run)  # queried with its colour it is fine
     with pytest.raises(TrainingError, match="gated queries need a network trained with --rgb-dropout > 0"):
         load_run(run, gated=True)
@@ -259,9 +256,7 @@ def seasons_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, P
     runs = []
     for channels in ("rgb", "rgbd"):
         run = root / f"run_{channels}"
-        assert train_main([str(dataset), "-o", str(run), "--channels", channels, *CHANNEL_FLAGS[channels], "--epochs",
-                           "1", "--batch-size", "4", "--resize", "80x64", "--crop", "64", "--workers", "0",
-                           "--no-progress", "--threads", "1"]) == 0
+        assert train_main(tiny_training_args(dataset, run, channels, 4)) == 0
         runs.append(run)
     return dataset, runs[0], runs[1]
 

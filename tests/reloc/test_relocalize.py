@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from train_fixtures import CHANNEL_FLAGS
+from train_fixtures import tiny_training_args
 
 from fusionloc.calib.formats import read_calibration
 from fusionloc.dataset.bagread import Bag
@@ -38,9 +38,7 @@ def drive(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     out = {"bag": bag, "calib": calib, "data": data}
     for channels in ("rgbd", "rgb"):
         run = root / f"run_{channels}"
-        assert train_main([str(data), "-o", str(run), "--channels", channels, *CHANNEL_FLAGS[channels], "--epochs", "1",
-                           "--batch-size", "8", "--resize", "80x64", "--crop", "64", "--workers", "0",
-                           "--no-progress", "--threads", "1"]) == 0
+        assert train_main(tiny_training_args(data, run, channels, 8)) == 0
         out[channels] = run
     return out
 

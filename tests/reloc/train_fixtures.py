@@ -12,8 +12,6 @@ from fusionloc.dataset.layout import rgb_relpath, write_dataset_yaml, write_mani
 from fusionloc.dataset.tum import write_tum
 
 MAP_OFFSET_M = np.array([4.5e5, 5.4e6, 30.0])  # UTM-like coordinates: centring must be float64
-# train-reloc flags per channel set: range-only and gated queries need an rgbd network trained with RGB dropout
-CHANNEL_FLAGS = {"rgb": [], "rgbd": ["--rgb-dropout", "0.5"]}
 
 
 def scene_frame(x_m: float, size_wh: tuple[int, int], rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -52,3 +50,11 @@ def write_tiny_dataset(root: Path, splits: dict[str, int] | None = None, size_wh
         write_tum(root / split / "poses.tum", np.arange(n, dtype=np.int64) * 100_000_000, T_world_cam)
     write_dataset_yaml(root, {"splits": sorted(splits), "image_size": list(size_wh)})
     return root
+
+
+def tiny_training_args(dataset: Path, run: Path, channels: str, batch_size: int, rgb_dropout: bool = True) -> list[str]:
+    """`train-reloc` arguments for one epoch at 80x64 on one thread; an rgbd run trains with RGB dropout 0.5
+    (range-only and gated queries need it) unless ``rgb_dropout`` is False."""
+    dropout = ["--rgb-dropout", "0.5"] if channels == "rgbd" and rgb_dropout else []
+    return [str(dataset), "-o", str(run), "--channels", channels, *dropout, "--epochs", "1", "--batch-size",
+            str(batch_size), "--resize", "80x64", "--crop", "64", "--workers", "0", "--no-progress", "--threads", "1"]
